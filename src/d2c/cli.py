@@ -1,0 +1,185 @@
+"""The ``d2c`` command line: ``d2c tasks``, ``d2c train``, ``d2c evaluate``.
+
+Every failure the user can fix ends in one line ``d2c: error: ...`` on stderr
+and exit code 2 (no traceback); set D2C_DEBUG=1 to see the traceback.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Decoupled Data-based Control (D2C) for MuJoCo models.")
+
+
+def _fail(message: str, code: int = 2) -> "typer.Exit":
+    typer.echo(f"d2c: error: {message}", err=True)
+    return typer.Exit(code)
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from d2c.identify import identify_ltv  # noqa: F401  (import errors surface here, not later)
+    from d2c.policy import RunDirError
+    from d2c.system import SimulationDiverged
+    from d2c.task import TaskError
+    from d2c.train import TrainError
+
+    return (TaskError, RunDirError, TrainError, SimulationDiverged, ValueError, FileNotFoundError, PermissionError)
+
+
+def _run(fn, *args, **kwargs):
+    """Call fn, turning user-facing errors into one-line messages."""
+    try:
+        return fn(*args, **kwargs)
+    except typer.Exit:
+        raise
+    except KeyboardInterrupt:
+        raise _fail("interrupted", code=130)
+    except Exception as exc:
+        if os.environ.get("D2C_DEBUG"):
+            raise
+        known = isinstance(exc, _user_errors())
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if not known:
+            msg = f"{type(exc).__name__}: {msg} (unexpected; rerun with D2C_DEBUG=1 for the traceback and report it)"
+        raise _fail(msg)
+
+
+def load_task(name_or_path: str):
+    """A built-in task by name."""
+    from d2c import tasks
+
+    return tasks.load(name_or_path)
+
+
+@app.command("tasks")
+def tasks_cmd() -> None:
+    """List the built-in tasks and their settings."""
+
+    def body():
+        from d2c import tasks
+
+        rows = []
+        for name in tasks.names():
+            t = tasks.load(name)
+            rows.append((name, f"{t.model.nq + t.model.nv}/{t.nx}/{t.nu}", f"{t.horizon} x {t.control_dt:g} s",
+                         str(t.substeps), f"[{t.control_low.min():g}, {t.control_high.max():g}]", t.description))
+        head = ("task", "nx/dx/nu", "horizon", "substeps", "limits", "goal")
+        widths = [max(len(r[i]) for r in rows + [head]) for i in range(len(head))]
+        for r in [head] + rows:
+            typer.echo("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip())
+
+    _run(body)
+
+
+@app.command("train")
+def train_cmd(
+    task: str = typer.Argument(..., help="Built-in task name (see 'd2c tasks')."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run directory to write."),
+    method: str = typer.Option("gd", help="Open-loop optimiser: gd (the paper's gradient descent)."),
+    seed: int = typer.Option(0, help="Seed of every random number the run draws."),
+    threads: Optional[int] = typer.Option(None, help="Rollout threads (default: all cores)."),
+    max_iterations: Optional[int] = typer.Option(None, help="Open-loop iteration cap (default: the method's own)."),
+    id_samples: Optional[int] = typer.Option(None, help="Perturbations per step for identification (default nx + nu)."),
+    id_sigma: float = typer.Option(1e-4, help="Identification perturbation size."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Train a D2C policy: open loop, identification, LQR; write the run directory."""
+
+    def body():
+        from d2c.train import TrainConfig, train, write_run
+
+        if threads is not None and threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {threads}")
+        if max_iterations is not None and max_iterations < 1:
+            raise ValueError(f"--max-iterations must be >= 1, got {max_iterations}")
+        config = TrainConfig(task=task, method=method, seed=seed, threads=threads, max_iterations=max_iterations,
+                             id_samples=id_samples, id_sigma=id_sigma)
+        t = load_task(task)
+        from tqdm import tqdm
+
+        bar = tqdm(desc=f"{t.name} [{method}]", unit="it", disable=quiet, file=sys.stderr, dynamic_ncols=True)
+
+        def progress(it, cost, info):
+            bar.update(1)
+            bar.set_postfix(cost=f"{cost:.6g}", refresh=False)
+
+        try:
+            result = train(t, config, callback=progress)
+        finally:
+            bar.close()
+        write_run(out, t, result, seed)
+        s = result.summary
+        typer.echo(
+            f"{t.name}: cost {s['initial_cost']:.6g} -> {s['final_cost']:.6g}, terminal error {s['terminal_error']:.4g}, "
+            f"open loop {s['open_loop_seconds']:.2f} s ({s['iterations']} it), closed loop {s['closed_loop_seconds']:.2f} s, "
+            f"{s['rollouts']} rollouts -> {out}"
+        )
+
+    _run(body)
+
+
+@app.command("evaluate")
+def evaluate_cmd(
+    run_dir: Path = typer.Argument(..., help="A run directory written by 'd2c train'."),
+    noise: str = typer.Option("0:1:0.05", help="Noise levels START:STOP:STEP or a comma list (fractions of max |ubar|)."),
+    runs: int = typer.Option(100, help="Monte-Carlo runs per level."),
+    seed: int = typer.Option(0, help="Seed of the noise."),
+    threads: Optional[int] = typer.Option(None, help="Rollout threads (default: all cores)."),
+) -> None:
+    """Terminal error vs process noise, closed loop and open loop; writes DIR/evaluation.json."""
+
+    def body():
+        import mujoco
+        import numpy as np
+
+        from d2c import fileio
+        from d2c.evaluate import evaluate, parse_levels
+        from d2c.policy import TASK_FILE, Policy, read_json
+        from d2c.task import build_task
+
+        if runs < 1:
+            raise ValueError(f"--runs must be >= 1, got {runs}")
+        levels = parse_levels(noise)
+        policy = Policy.load(run_dir)
+        info = read_json(run_dir / TASK_FILE)
+        spec = mujoco.MjSpec.from_file(str(run_dir / "model.xml"))
+        # The saved model already has the cost sensors; rebuild the cost on it without adding more.
+        task = _task_from_run(run_dir, info, spec)
+        from d2c.system import MujocoSystem
+
+        with MujocoSystem(policy.model, policy.substeps, nthread=threads) as system:
+            res = evaluate(system, policy, task.cost, np.asarray(info["x0"]), levels, runs, seed)
+        fileio.write_json(run_dir / "evaluation.json", res)
+        typer.echo(f"{'noise':>6}  {'closed loop mean':>16}  {'std':>9}  {'open loop mean':>14}  {'std':>9}")
+        for e in res["levels"]:
+            c, o = e["closed_loop"], e["open_loop"]
+            fmt = lambda v: "diverged" if v is None else f"{v:.4g}"  # noqa: E731
+            typer.echo(f"{e['noise']:>6.3g}  {fmt(c['mean']):>16}  {fmt(c['std']):>9}  {fmt(o['mean']):>14}  {fmt(o['std']):>9}")
+        typer.echo(f"-> {run_dir / 'evaluation.json'}")
+
+    _run(body)
+
+
+def _task_from_run(run_dir: Path, info: dict, spec):
+    """Rebuild the Task of a run from its task.json and model.xml."""
+    from d2c.task import build_task
+
+    config = dict(info["config"])
+    # The cost sensors are already in model.xml; strip them so build_task adds them once.
+    for s in list(spec.sensors):
+        if s.name.startswith("d2c_cost_"):
+            spec.delete(s)
+    return build_task(spec, config, where=str(run_dir / "task.json"))
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,192 @@
+"""Quadratic task costs built from weighted squared errors.
+
+The cost of a trajectory is
+
+    J = sum_{t=0}^{T-1} [ sum_k w_k ||r_k(x_t)||^2 + u_t' R u_t ]  +  sum_k W_k ||r_k(x_T)||^2
+
+with running weights ``w_k`` and terminal weights ``W_k`` per term (the terminal
+cost is *added* after the last running step, never overwriting it). A residual
+``r_k`` is either a joint's wrapped position error / velocity, or the world
+position error of a site, body or geom (read from a ``framepos`` sensor the task
+adds to the model, so it comes out of batched rollouts for free).
+
+The cost is known to the user, so its derivatives may be analytic: positions use
+MuJoCo's kinematic Jacobians. The *dynamics* are never differentiated here.
+Derivatives are with respect to the tangent-space state difference (``2 nv``
+entries, see :mod:`d2c.system`) and use the Gauss-Newton Hessian ``2 w J'J``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angle wrapped to [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@dataclass(frozen=True)
+class JointTerm:
+    """Squared error of one hinge/slide joint's position (wrapped for hinges) and velocity."""
+
+    name: str
+    qpos_adr: int
+    dof_adr: int
+    wrap: bool
+    target: float = 0.0
+    running: float = 0.0
+    terminal: float = 0.0
+    velocity_running: float = 0.0
+    velocity_terminal: float = 0.0
+
+    def position_error(self, x: np.ndarray) -> np.ndarray:
+        e = x[..., self.qpos_adr] - self.target
+        return wrap_angle(e) if self.wrap else e
+
+
+@dataclass(frozen=True)
+class PositionTerm:
+    """Squared error of the world position (x, y[, z]) of a site, body or geom."""
+
+    name: str
+    kind: str  # "site" | "body" | "geom"
+    obj_id: int
+    sensor_adr: int
+    target: tuple[float, ...]
+    running: float = 0.0
+    terminal: float = 0.0
+
+    @property
+    def dims(self) -> int:
+        return len(self.target)
+
+    def error(self, sensordata: np.ndarray) -> np.ndarray:
+        return sensordata[..., self.sensor_adr : self.sensor_adr + self.dims] - np.asarray(self.target)
+
+
+@dataclass
+class Cost:
+    """A trajectory cost; see the module docstring.
+
+    Args:
+        model: the model the position terms refer to (for their Jacobians).
+        R: (nu, nu) control weight.
+        joints: joint terms.
+        positions: position terms.
+    """
+
+    model: mujoco.MjModel
+    R: np.ndarray
+    joints: list[JointTerm] = field(default_factory=list)
+    positions: list[PositionTerm] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.R = np.asarray(self.R, dtype=float)
+        self._data = mujoco.MjData(self.model)
+
+    # --------------------------------------------------------------- values
+    def stage_costs(self, x: np.ndarray, u: np.ndarray, sensordata: np.ndarray) -> np.ndarray:
+        """Per-step costs (..., T+1): entries 0..T-1 running, entry T terminal.
+
+        Args:
+            x: (..., T+1, nq+nv) states.
+            u: (..., T, nu) controls.
+            sensordata: (..., T+1, nsensordata) sensors at the states.
+        """
+        c = np.zeros(x.shape[:-1])
+        c[..., :-1] += np.einsum("...i,ij,...j->...", u, self.R, u)
+        for j in self.joints:
+            e = j.position_error(x) ** 2
+            v = x[..., self.model.nq + j.dof_adr] ** 2
+            c[..., :-1] += j.running * e[..., :-1] + j.velocity_running * v[..., :-1]
+            c[..., -1] += j.terminal * e[..., -1] + j.velocity_terminal * v[..., -1]
+        for p in self.positions:
+            e = np.sum(p.error(sensordata) ** 2, axis=-1)
+            c[..., :-1] += p.running * e[..., :-1]
+            c[..., -1] += p.terminal * e[..., -1]
+        return c
+
+    def total(self, x: np.ndarray, u: np.ndarray, sensordata: np.ndarray) -> np.ndarray:
+        """Trajectory costs (...,)."""
+        return self.stage_costs(x, u, sensordata).sum(axis=-1)
+
+    def terminal_residual(self, x: np.ndarray, sensordata: np.ndarray) -> np.ndarray:
+        """Unweighted errors (..., m) of every term that has a terminal weight."""
+        parts = []
+        for j in self.joints:
+            if j.terminal > 0:
+                parts.append(j.position_error(x)[..., None])
+            if j.velocity_terminal > 0:
+                parts.append(x[..., self.model.nq + j.dof_adr, None])
+        for p in self.positions:
+            if p.terminal > 0:
+                parts.append(p.error(sensordata))
+        if not parts:
+            return np.zeros(x.shape[:-1] + (0,))
+        return np.concatenate(parts, axis=-1)
+
+    def terminal_error(self, x_T: np.ndarray, sensordata_T: np.ndarray) -> np.ndarray:
+        """The task's terminal error: norm of the terminal residuals (the paper's metric)."""
+        return np.linalg.norm(self.terminal_residual(x_T, sensordata_T), axis=-1)
+
+    # ---------------------------------------------------------- derivatives
+    def derivatives(
+        self, x: np.ndarray, u: np.ndarray, sensordata: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Gradients and Gauss-Newton Hessians along one trajectory.
+
+        Args:
+            x: (T+1, nq+nv), u: (T, nu), sensordata: (T+1, nsensordata).
+
+        Returns:
+            lx (T+1, nx), lxx (T+1, nx, nx), lu (T, nu), luu (T, nu, nu), with
+            nx = 2 nv; index T holds the terminal cost. The cross term lux is 0.
+        """
+        m = self.model
+        nv, nq = m.nv, m.nq
+        horizon = u.shape[0]
+        lx = np.zeros((horizon + 1, 2 * nv))
+        lxx = np.zeros((horizon + 1, 2 * nv, 2 * nv))
+        lu = 2.0 * u @ self.R.T
+        luu = np.broadcast_to(2.0 * self.R, (horizon, m.nu, m.nu)).copy()
+        last = np.arange(horizon + 1) == horizon
+        for j in self.joints:
+            w = np.where(last, j.terminal, j.running)
+            wv = np.where(last, j.velocity_terminal, j.velocity_running)
+            e = j.position_error(x)
+            lx[:, j.dof_adr] += 2.0 * w * e
+            lxx[:, j.dof_adr, j.dof_adr] += 2.0 * w
+            v = x[:, nq + j.dof_adr]
+            lx[:, nv + j.dof_adr] += 2.0 * wv * v
+            lxx[:, nv + j.dof_adr, nv + j.dof_adr] += 2.0 * wv
+        if self.positions:
+            d = self._data
+            jac = np.zeros((3, nv))
+            for t in range(horizon + 1):
+                terms = [(p, p.terminal if t == horizon else p.running) for p in self.positions]
+                terms = [(p, w) for p, w in terms if w != 0.0]
+                if not terms:
+                    continue
+                d.qpos[:] = x[t, :nq]
+                mujoco.mj_kinematics(m, d)
+                mujoco.mj_comPos(m, d)
+                for p, w in terms:
+                    _jacobian(m, d, p, jac)
+                    J = jac[: p.dims]
+                    e = p.error(sensordata[t])
+                    lx[t, :nv] += 2.0 * w * (J.T @ e)
+                    lxx[t, :nv, :nv] += 2.0 * w * (J.T @ J)
+        return lx, lxx, lu, luu
+
+
+def _jacobian(m: mujoco.MjModel, d: mujoco.MjData, p: PositionTerm, out: np.ndarray) -> None:
+    if p.kind == "site":
+        mujoco.mj_jacSite(m, d, out, None, p.obj_id)
+    elif p.kind == "geom":
+        mujoco.mj_jacGeom(m, d, out, None, p.obj_id)
+    else:
+        mujoco.mj_jacBody(m, d, out, None, p.obj_id)

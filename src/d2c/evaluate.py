@@ -1,0 +1,92 @@
+"""Monte-Carlo evaluation of a policy under process noise (the paper's Fig. 2).
+
+At noise level eps every control gets i.i.d. noise before clipping:
+u_t = clip(ubar_t + K_t dx_t + eps * u_max * w_t), w_t ~ N(0, I), u_max = max |ubar|.
+The open loop is the same with K = 0. All runs of all levels step together, one
+batched rollout per control step.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from d2c.cost import Cost
+from d2c.policy import Policy
+from d2c.system import MujocoSystem
+
+
+def parse_levels(spec: str) -> np.ndarray:
+    """'0:1:0.05' -> 0, 0.05, ..., 1 (inclusive); '0.1' or '0,0.1,0.5' also work."""
+    try:
+        if ":" in spec:
+            a, b, step = (float(v) for v in spec.split(":"))
+            if step <= 0 or b < a:
+                raise ValueError
+            n = int(np.floor((b - a) / step + 1e-9)) + 1
+            levels = a + step * np.arange(n)
+        else:
+            levels = np.array([float(v) for v in spec.split(",")])
+    except ValueError:
+        raise ValueError(f"--noise {spec!r} is not START:STOP:STEP (e.g. 0:1:0.05) or a comma list of levels") from None
+    if np.any(levels < 0) or not np.all(np.isfinite(levels)):
+        raise ValueError(f"--noise {spec!r}: levels must be finite and >= 0")
+    return np.round(levels, 12)
+
+
+def simulate(
+    system: MujocoSystem, policy: Policy, x0: np.ndarray, noise: np.ndarray, feedback: bool = True
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closed-loop (or open-loop) rollouts with given scaled noise.
+
+    Args:
+        noise: (N, T, nu) noise added to every control before clipping.
+
+    Returns:
+        x (N, T+1, nq+nv), sensordata at x_T (N, nsensordata), diverged (N,).
+    """
+    n, horizon, _ = noise.shape
+    full = np.repeat(system.full_state(x0)[None], n, axis=0)
+    xs = np.empty((n, horizon + 1, system.nq + system.nv))
+    xs[:, 0] = system.state_of(full)
+    diverged = np.zeros(n, dtype=bool)
+    sens = None
+    for t in range(horizon):
+        if feedback:
+            u = policy.act(t, xs[:, t], noise[:, t])
+        else:
+            u = np.clip(policy.u_nominal[t] + noise[:, t], policy.control_low, policy.control_high)
+        out = system.rollout_full(full, u[:, None, :], check=False)
+        full = out.full[:, 1]
+        xs[:, t + 1] = out.x[:, 1]
+        sens = out.sensordata[:, 1]
+        diverged |= out.diverged
+    return xs, sens, diverged
+
+
+def evaluate(
+    system: MujocoSystem, policy: Policy, cost: Cost, x0: np.ndarray, levels: np.ndarray, runs: int, seed: int = 0
+) -> dict:
+    """Terminal error statistics per noise level, closed and open loop."""
+    rng = np.random.default_rng(seed)
+    horizon, nu = policy.u_nominal.shape
+    u_max = float(np.max(np.abs(policy.u_nominal)))
+    w = rng.standard_normal((len(levels), runs, horizon, nu))
+    noise = (levels[:, None, None, None] * u_max * w).reshape(-1, horizon, nu)
+    result = {"u_max": u_max, "runs": runs, "seed": seed, "levels": []}
+    stats = {}
+    for name, fb in (("closed_loop", True), ("open_loop", False)):
+        xs, sens, div = simulate(system, policy, x0, noise, feedback=fb)
+        err = cost.terminal_error(xs[:, -1], sens).reshape(len(levels), runs)
+        stats[name] = (err, div.reshape(len(levels), runs))
+    for i, eps in enumerate(levels):
+        entry = {"noise": float(eps)}
+        for name, (err, div) in stats.items():
+            ok = err[i][~div[i]]
+            entry[name] = {
+                "mean": float(ok.mean()) if ok.size else None,
+                "std": float(ok.std()) if ok.size else None,
+                "median": float(np.median(ok)) if ok.size else None,
+                "diverged": int(div[i].sum()),
+            }
+        result["levels"].append(entry)
+    return result

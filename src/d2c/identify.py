@@ -1,0 +1,153 @@
+"""Linear time-varying system identification from perturbation data (paper Sec. IV-B).
+
+Around a nominal trajectory (xbar_t, ubar_t), t = 0..T-1, the deviations obey
+
+    dx_{t+1} = A_t dx_t + B_t du_t      A_t: (nx, nx), B_t: (nx, nu)
+
+:func:`identify_ltv` is the pure least-squares fit of eqs. 20-22 for all t at
+once. :func:`collect_perturbations` produces its data from the simulator with
+one-control-step rollouts started on the nominal at every t (all T time steps in
+one batched ``mujoco.rollout`` call), so the data at step t do not depend on how
+errors grew before t.
+
+Shapes: N samples, T steps; dX (N, T, nx), dU (N, T, nu), dX_next (N, T, nx).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from d2c.system import MujocoSystem
+
+
+def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares [A_t | B_t] = argmin sum_n ||dx_{t+1}^n - A_t dx_t^n - B_t du_t^n||^2.
+
+    Solves the normal equations of every t in one batched solve. The regressors
+    are scaled to unit RMS first, so the Gram matrix is well conditioned even
+    when states and controls have very different magnitudes (no assumption that
+    X X' = sigma I, as the paper's eq. 22 makes).
+
+    Args:
+        dX: (N, T, nx) state deviations at t.
+        dU: (N, T, nu) control deviations at t.
+        dX_next: (N, T, nx) resulting state deviations at t+1.
+
+    Returns:
+        A (T, nx, nx), B (T, nx, nu).
+
+    Raises:
+        ValueError: on inconsistent shapes, too few samples (N < nx + nu), or
+            data that do not determine A_t, B_t (degenerate perturbations).
+    """
+    dX, dU, dX_next = (np.asarray(a, dtype=float) for a in (dX, dU, dX_next))
+    if dX.ndim != 3 or dU.ndim != 3 or dX_next.ndim != 3:
+        raise ValueError("dX, dU, dX_next must be 3-D arrays (N, T, n)")
+    n, horizon, nx = dX.shape
+    nu = dU.shape[2]
+    if dU.shape[:2] != (n, horizon) or dX_next.shape != (n, horizon, nx):
+        raise ValueError(f"shapes disagree: dX {dX.shape}, dU {dU.shape}, dX_next {dX_next.shape}; want (N, T, nx), (N, T, nu), (N, T, nx)")
+    m = nx + nu
+    if n < m:
+        raise ValueError(f"{n} samples cannot determine A_t, B_t with nx + nu = {m} unknowns per row; use at least {m}")
+    Z = np.concatenate([dX, dU], axis=2).transpose(1, 0, 2)  # (T, N, m)
+    Y = dX_next.transpose(1, 0, 2)  # (T, N, nx)
+    scale = np.sqrt(np.mean(Z**2, axis=1, keepdims=True))  # (T, 1, m)
+    if np.any(scale == 0):
+        raise ValueError("a state or control component was never perturbed; the data cannot determine A_t, B_t")
+    Zs = Z / scale
+    G = Zs.transpose(0, 2, 1) @ Zs  # (T, m, m)
+    C = Zs.transpose(0, 2, 1) @ Y  # (T, m, nx)
+    cond = np.linalg.cond(G)
+    if not np.all(np.isfinite(cond)) or np.any(cond > 1e12):
+        raise ValueError("perturbation data are degenerate (Gram matrix singular); use more or independent samples")
+    theta = np.linalg.solve(G, C) / scale.transpose(0, 2, 1)  # (T, m, nx)
+    AB = theta.transpose(0, 2, 1)  # (T, nx, m)
+    return AB[:, :, :nx].copy(), AB[:, :, nx:].copy()
+
+
+def perturbation_directions(rng: np.random.Generator, n: int, dim: int, kind: str = "orthogonal") -> np.ndarray:
+    """(n, dim) unit-RMS perturbation directions.
+
+    ``orthogonal``: blocks of a random orthogonal basis (times sqrt(dim)), so
+    that with n = dim the regressors are exactly orthogonal and the least
+    squares is perfectly conditioned. ``gaussian``: i.i.d. standard normal, as in
+    the paper.
+    """
+    if kind == "gaussian":
+        return rng.standard_normal((n, dim))
+    if kind != "orthogonal":
+        raise ValueError(f"unknown perturbation kind {kind!r}; use 'orthogonal' or 'gaussian'")
+    blocks = []
+    remaining = n
+    while remaining > 0:
+        q, r = np.linalg.qr(rng.standard_normal((dim, dim)))
+        q = q * np.sign(np.diag(r))  # Haar-distributed
+        blocks.append(q.T[: min(remaining, dim)])
+        remaining -= dim
+    return np.concatenate(blocks, axis=0) * np.sqrt(dim)
+
+
+def collect_perturbations(
+    system: MujocoSystem,
+    full_nominal: np.ndarray,
+    u_nominal: np.ndarray,
+    *,
+    rng: np.random.Generator,
+    samples: int | None = None,
+    sigma_x: float = 1e-4,
+    sigma_u: float | np.ndarray = 1e-4,
+    control_low: np.ndarray | None = None,
+    control_high: np.ndarray | None = None,
+    kind: str = "orthogonal",
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Perturbation data around a nominal trajectory, with central differences.
+
+    For every sample n and step t, the simulator is started at xbar_t (+) dx and
+    at xbar_t (-) dx, driven for one control step with ubar_t + du and
+    ubar_t - du, and dx_{t+1} is half the difference of the two end states.
+    Central differences cancel the second-order terms, so the only error left is
+    O(sigma^2) curvature. Near a control limit the perturbation centre is moved
+    inside the box by 4 sigma (and du clipped to 4 sigma), so MuJoCo's control
+    clamping never halves the identified B_t.
+
+    Args:
+        system: the simulator.
+        full_nominal: (T+1, nstate) full physics states of the nominal.
+        u_nominal: (T, nu) nominal controls.
+        rng: random generator (the data depend on nothing else).
+        samples: N, perturbations per step; default nx + nu.
+        sigma_x, sigma_u: perturbation sizes (scalars or per-component).
+        control_low, control_high: the box the controls must stay in.
+        kind: ``orthogonal`` or ``gaussian`` directions (see perturbation_directions).
+
+    Returns:
+        dX (N, T, nx), dU (N, T, nu), dX_next (N, T, nx) for :func:`identify_ltv`.
+        Uses 2 N T one-step rollouts (2 N trajectories' worth of physics steps).
+    """
+    horizon, nu = u_nominal.shape
+    nx = system.nx
+    n = samples or nx + nu
+    sig = np.concatenate([np.broadcast_to(np.asarray(sigma_x, float), (nx,)), np.broadcast_to(np.asarray(sigma_u, float), (nu,))])
+    Z = perturbation_directions(rng, n * horizon, nx + nu, kind).reshape(n, horizon, nx + nu)
+    if kind == "gaussian":
+        Z = np.clip(Z, -4.0, 4.0)
+    Z = Z * sig
+    dX, dU = Z[..., :nx], Z[..., nx:]
+    u_centre = np.asarray(u_nominal, float)
+    if control_low is not None and control_high is not None:
+        margin = 4.0 * np.max(np.abs(dU), axis=(0, 1)) if kind == "orthogonal" else 4.0 * sig[nx:]
+        u_centre = np.clip(u_centre, control_low + margin, control_high - margin)
+    x_nominal = system.state_of(full_nominal[:horizon])  # (T, nq+nv)
+    # Initial full states: the nominal's (time, act, mocap...) with x replaced.
+    starts = np.empty((2, n, horizon, system.nstate))
+    for k, sign in enumerate((1.0, -1.0)):
+        x = system.add(x_nominal[None], sign * dX)  # (n, T, nq+nv)
+        starts[k] = full_nominal[None, :horizon]
+        starts[k, ..., system._qpos_at : system._qpos_at + system.nq] = x[..., : system.nq]
+        starts[k, ..., system._qvel_at : system._qvel_at + system.nv] = x[..., system.nq :]
+    controls = np.stack([u_centre[None] + dU, u_centre[None] - dU])  # (2, n, T, nu)
+    out = system.rollout_full(starts.reshape(-1, system.nstate), controls.reshape(-1, 1, nu))
+    x_end = out.x[:, 1].reshape(2, n, horizon, -1)
+    dX_next = 0.5 * system.diff(x_end[0], x_end[1])
+    return dX, dU, dX_next

@@ -1,0 +1,55 @@
+"""Open-loop trajectory optimisers (step 1 of D2C).
+
+Each optimiser is a function ``(task, system, u_init, options, rng, callback) ->
+OpenLoopResult`` that touches the simulator only through rollouts:
+
+- :mod:`d2c.optimize.gd`: the paper's gradient descent with a perturbation
+  (zeroth-order) gradient estimate, Sec. IV-A.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+
+@dataclass
+class OpenLoopResult:
+    """A nominal trajectory and how it was found.
+
+    u: (T, nu) nominal controls; x: (T+1, nq+nv) nominal states;
+    full: (T+1, nstate) full physics states; sensordata: (T+1, nsensordata).
+    history: cost after every iteration (history[0]: the initial guess).
+    """
+
+    u: np.ndarray
+    x: np.ndarray
+    full: np.ndarray
+    sensordata: np.ndarray
+    cost: float
+    iterations: int
+    rollouts: int
+    physics_steps: int
+    converged: bool
+    history: list[float] = field(default_factory=list)
+    message: str = ""
+
+
+# callback(iteration, cost, info) after every iteration; return True to stop early.
+Callback = Callable[[int, float, dict], "bool | None"]
+
+
+class RolloutCounter:
+    """Counts rollouts and physics steps as a method spends them."""
+
+    def __init__(self, substeps: int) -> None:
+        self.substeps = substeps
+        self.rollouts = 0
+        self.physics_steps = 0
+
+    def add(self, n: int, control_steps: int) -> None:
+        """n rollouts of control_steps control steps each (+1 sensor step)."""
+        self.rollouts += n
+        self.physics_steps += n * (control_steps * self.substeps + 1)

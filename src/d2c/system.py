@@ -1,0 +1,238 @@
+"""The black-box system: a MuJoCo model driven one control step at a time.
+
+Notation used throughout d2c
+----------------------------
+- ``T``: horizon, the number of control steps. States are indexed ``t = 0..T``,
+  controls ``t = 0..T-1``; ``x_{t+1} = f(x_t, u_t)``.
+- A *state* ``x = [qpos; qvel]`` has ``nq + nv`` entries. A *state difference*
+  ``dx`` lives in the tangent space and has ``nx = 2 * nv`` entries:
+  ``dx = [mj_differentiatePos(qpos_ref, qpos); qvel - qvel_ref]``. For models
+  with only hinge and slide joints ``nq == nv`` and ``dx`` is a plain subtraction.
+- A *control step* holds ``u_t`` for ``substeps`` physics steps of the model.
+- Batched arrays put the batch first: states ``(N, T+1, nq+nv)``, controls
+  ``(N, T, nu)``, sensor data ``(N, T+1, nsensordata)``.
+
+The D2C algorithms touch the simulator only through :meth:`MujocoSystem.rollout`
+(and :meth:`MujocoSystem.step_batch` for feedback rollouts): no analytic
+derivatives of the dynamics are used anywhere except in ``--method ilqr-model``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import mujoco
+import mujoco.rollout
+import numpy as np
+
+FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS
+
+
+class SimulationDiverged(RuntimeError):
+    """A rollout produced NaN/Inf or triggered a MuJoCo instability warning."""
+
+
+def _state_offset(model: mujoco.MjModel, component: mujoco.mjtState) -> int:
+    """Offset of one state component inside a FULLPHYSICS state vector."""
+    offset = 0
+    bit = 1
+    while bit < int(component):
+        if int(FULL) & bit:
+            offset += mujoco.mj_stateSize(model, bit)
+        bit <<= 1
+    return offset
+
+
+@dataclass
+class Rollouts:
+    """Result of a batch of open-loop rollouts.
+
+    x: (N, T+1, nq+nv) states, x[:, 0] the initial states.
+    sensordata: (N, T+1, nsensordata) sensors evaluated *at* x[:, t].
+    full: (N, T+1, nstate) full physics states (time, act, mocap, ...).
+    diverged: (N,) True where the rollout blew up (NaN/Inf, or MuJoCo's
+        instability reset, which shows as simulation time jumping back).
+    """
+
+    x: np.ndarray
+    sensordata: np.ndarray
+    full: np.ndarray
+    diverged: np.ndarray
+
+
+class MujocoSystem:
+    """A MuJoCo model stepped with a zero-order-hold control.
+
+    Args:
+        model: the compiled model. Its ``opt.timestep`` is the physics step.
+        substeps: physics steps per control step (the control is held).
+        nthread: rollout threads; default: all cores.
+    """
+
+    def __init__(self, model: mujoco.MjModel, substeps: int = 1, nthread: int | None = None):
+        if substeps < 1:
+            raise ValueError(f"substeps must be >= 1, got {substeps}")
+        self.model = model
+        self.substeps = int(substeps)
+        self.nthread = int(nthread or os.cpu_count() or 1)
+        self.nq, self.nv, self.nu = model.nq, model.nv, model.nu
+        self.nsensordata = model.nsensordata
+        self.nstate = mujoco.mj_stateSize(model, FULL)
+        self._qpos_at = _state_offset(model, mujoco.mjtState.mjSTATE_QPOS)
+        self._qvel_at = _state_offset(model, mujoco.mjtState.mjSTATE_QVEL)
+        # Tangent-space arithmetic is needed only with quaternion joints.
+        self.has_quaternions = bool(
+            np.any(np.isin(model.jnt_type, [int(mujoco.mjtJoint.mjJNT_FREE), int(mujoco.mjtJoint.mjJNT_BALL)]))
+        )
+        self._data = mujoco.MjData(model)
+        self._thread_data = [mujoco.MjData(model) for _ in range(self.nthread)]
+        self._pool: mujoco.rollout.Rollout | None = None
+        mujoco.mj_resetData(model, self._data)
+        self._template = np.empty(self.nstate)
+        mujoco.mj_getState(model, self._data, self._template, FULL)
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def control_dt(self) -> float:
+        return float(self.model.opt.timestep) * self.substeps
+
+    @property
+    def nx(self) -> int:
+        """Dimension of a state difference (tangent space)."""
+        return 2 * self.nv
+
+    # ------------------------------------------------------------ lifecycle
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
+
+    def __enter__(self) -> "MujocoSystem":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # pragma: no cover - best effort
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def _rollout_pool(self) -> mujoco.rollout.Rollout:
+        if self._pool is None:
+            self._pool = mujoco.rollout.Rollout(nthread=self.nthread)
+        return self._pool
+
+    # ---------------------------------------------------------------- states
+    def full_state(self, x: np.ndarray) -> np.ndarray:
+        """Full physics states (..., nstate) for states x (..., nq+nv) at time 0."""
+        x = np.asarray(x, dtype=float)
+        full = np.broadcast_to(self._template, x.shape[:-1] + (self.nstate,)).copy()
+        full[..., self._qpos_at : self._qpos_at + self.nq] = x[..., : self.nq]
+        full[..., self._qvel_at : self._qvel_at + self.nv] = x[..., self.nq :]
+        return full
+
+    def state_of(self, full: np.ndarray) -> np.ndarray:
+        """States x (..., nq+nv) of full physics states (..., nstate)."""
+        return np.concatenate(
+            [full[..., self._qpos_at : self._qpos_at + self.nq], full[..., self._qvel_at : self._qvel_at + self.nv]],
+            axis=-1,
+        )
+
+    def diff(self, x: np.ndarray, x_ref: np.ndarray) -> np.ndarray:
+        """Tangent-space difference dx = x (-) x_ref, shape (..., 2 nv)."""
+        x = np.asarray(x, dtype=float)
+        x_ref = np.broadcast_to(np.asarray(x_ref, dtype=float), x.shape)
+        nq = self.nq
+        dv = x[..., nq:] - x_ref[..., nq:]
+        if not self.has_quaternions:
+            return np.concatenate([x[..., :nq] - x_ref[..., :nq], dv], axis=-1)
+        q, qr = x[..., :nq].reshape(-1, nq), x_ref[..., :nq].reshape(-1, nq)
+        dq = np.empty((q.shape[0], self.nv))
+        for i in range(q.shape[0]):
+            mujoco.mj_differentiatePos(self.model, dq[i], 1.0, qr[i], q[i])
+        return np.concatenate([dq.reshape(x.shape[:-1] + (self.nv,)), dv], axis=-1)
+
+    def add(self, x_ref: np.ndarray, dx: np.ndarray) -> np.ndarray:
+        """Tangent-space sum x = x_ref (+) dx (quaternions stay unit)."""
+        dx = np.asarray(dx, dtype=float)
+        x_ref = np.broadcast_to(np.asarray(x_ref, dtype=float), dx.shape[:-1] + (self.nq + self.nv,))
+        nq, nv = self.nq, self.nv
+        vel = x_ref[..., nq:] + dx[..., nv:]
+        if not self.has_quaternions:
+            return np.concatenate([x_ref[..., :nq] + dx[..., :nv], vel], axis=-1)
+        qr, dq = x_ref[..., :nq].reshape(-1, nq), dx[..., :nv].reshape(-1, nv)
+        q = qr.copy()
+        for i in range(q.shape[0]):
+            mujoco.mj_integratePos(self.model, q[i], dq[i], 1.0)
+        return np.concatenate([q.reshape(dx.shape[:-1] + (nq,)), vel], axis=-1)
+
+    # -------------------------------------------------------------- rollouts
+    def rollout_full(self, initial_full: np.ndarray, controls: np.ndarray, check: bool = True) -> Rollouts:
+        """Open-loop rollouts from full physics states.
+
+        Args:
+            initial_full: (N, nstate) or (nstate,) initial full states.
+            controls: (N, T, nu) or (T, nu) controls, one per control step.
+            check: raise if any rollout diverged; with False, callers read
+                ``Rollouts.diverged`` and decide (e.g. reject a line-search step).
+
+        Returns:
+            Rollouts with x, sensordata and full of shape (N, T+1, ...).
+
+        Raises:
+            SimulationDiverged: a state became NaN/Inf or MuJoCo flagged instability.
+        """
+        controls = np.asarray(controls, dtype=float)
+        if controls.ndim == 2:
+            controls = controls[None]
+        if controls.ndim != 3 or controls.shape[2] != self.nu:
+            raise ValueError(f"controls must have shape (N, T, {self.nu}), got {controls.shape}")
+        n, horizon, _ = controls.shape
+        initial_full = np.asarray(initial_full, dtype=float)
+        if initial_full.ndim == 1:
+            initial_full = initial_full[None]
+        initial_full = np.ascontiguousarray(np.broadcast_to(initial_full, (n, self.nstate)))
+        s = self.substeps
+        # One extra physics step at the end: sensors are computed before each
+        # step's integration, so that step's sensor data is the one *at* x_T.
+        ctrl = np.empty((n, horizon * s + 1, self.nu))
+        ctrl[:, : horizon * s] = np.repeat(controls, s, axis=1)
+        ctrl[:, -1] = controls[:, -1] if horizon else 0.0
+        state, sensordata = self._rollout_pool().rollout(
+            self.model, self._thread_data, initial_full, ctrl, skip_checks=False
+        )
+        full = np.empty((n, horizon + 1, self.nstate))
+        full[:, 0] = initial_full
+        full[:, 1:] = state[:, s - 1 : horizon * s : s]
+        sens = sensordata[:, 0 : horizon * s + 1 : s]
+        # MuJoCo resets an unstable simulation to qpos0 with time 0 and carries
+        # on, so a clock that does not advance by exactly one step flags it.
+        times = state[:, :, 0]
+        expected = initial_full[:, :1] + self.model.opt.timestep * np.arange(1, horizon * s + 2)
+        diverged = ~np.all(np.isfinite(full), axis=(1, 2)) | ~np.all(np.isfinite(sens), axis=(1, 2))
+        diverged |= np.any(np.abs(times - expected) > 1e-6 * (1.0 + np.abs(expected)), axis=1)
+        if check and diverged.any():
+            raise SimulationDiverged(
+                f"simulation diverged in {int(diverged.sum())} of {n} rollouts (NaN/Inf or MuJoCo instability); "
+                "reduce the timestep, the control limits or the initial controls"
+            )
+        return Rollouts(x=self.state_of(full), sensordata=sens, full=full, diverged=diverged)
+
+    def rollout(self, x0: np.ndarray, controls: np.ndarray, check: bool = True) -> Rollouts:
+        """Open-loop rollouts from states x0 ((N or 1, nq+nv)) at time 0."""
+        return self.rollout_full(self.full_state(np.atleast_2d(x0)), controls, check=check)
+
+    def sensors(self, x: np.ndarray) -> np.ndarray:
+        """Sensor data at states x (..., nq+nv), computed the same way as in rollouts."""
+        x = np.asarray(x, dtype=float)
+        flat = x.reshape(-1, x.shape[-1])
+        out = np.empty((flat.shape[0], self.nsensordata))
+        d = self._data
+        for i, xi in enumerate(flat):
+            mujoco.mj_setState(self.model, d, self.full_state(xi), FULL)
+            mujoco.mj_forward(self.model, d)
+            out[i] = d.sensordata
+        return out.reshape(x.shape[:-1] + (self.nsensordata,))

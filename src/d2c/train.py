@@ -1,0 +1,154 @@
+"""The D2C pipeline (the paper's Algorithm 1) and the run directory it writes.
+
+1. open loop: optimise ubar for the noiseless system (``d2c.optimize``);
+2. identification: fit A_t, B_t around the nominal (``d2c.identify``);
+3. closed loop: time-varying LQR gains K_t on (A_t, B_t) (``d2c.lqr``).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import mujoco
+import numpy as np
+
+from d2c import fileio
+from d2c.identify import collect_perturbations, identify_ltv
+from d2c.lqr import tvlqr
+from d2c.optimize import OpenLoopResult, gd
+from d2c.policy import MODEL_FILE, POLICY_FILE, SUMMARY_FILE, TASK_FILE, Policy
+from d2c.task import Task
+
+METHODS = ("gd",)
+
+
+class TrainError(RuntimeError):
+    """Training cannot go on; the message says why and what to change."""
+
+
+@dataclass
+class TrainConfig:
+    """One training run; every field is a ``d2c train`` option of the same name.
+
+    task: built-in task name or path to a task file.
+    method: open-loop optimiser.
+    seed: seed of every random number the run draws.
+    threads: rollout threads (default: all cores).
+    max_iterations: open-loop iteration cap (default: the method's own).
+    id_samples: perturbations per time step for the final identification
+        (default nx + nu).
+    id_sigma: perturbation size for the identification (states, and controls
+        as a fraction of the half-range).
+    """
+
+    task: str
+    method: str = "gd"
+    seed: int = 0
+    threads: int | None = None
+    max_iterations: int | None = None
+    id_samples: int | None = None
+    id_sigma: float = 1e-4
+
+
+@dataclass
+class TrainResult:
+    policy: Policy
+    open_loop: OpenLoopResult
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+def initial_controls(task: Task, rng: np.random.Generator) -> np.ndarray:
+    """Zero controls, or Gaussian ones of ``init_noise`` times the half-range (clipped)."""
+    mid = 0.5 * (task.control_high + task.control_low)
+    half = 0.5 * (task.control_high - task.control_low)
+    u = np.broadcast_to(mid, (task.horizon, task.nu)).copy()
+    if task.init_noise > 0:
+        u += task.init_noise * half * rng.standard_normal((task.horizon, task.nu))
+    return task.clip(u)
+
+
+def identify_around(task: Task, system, full: np.ndarray, u: np.ndarray, rng: np.random.Generator,
+                    samples: int | None, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """A_t, B_t around a nominal (full states (T+1, nstate), controls (T, nu))."""
+    half = 0.5 * (task.control_high - task.control_low)
+    dX, dU, dXn = collect_perturbations(
+        system, full, u, rng=rng, samples=samples, sigma_x=sigma, sigma_u=sigma * half,
+        control_low=task.control_low, control_high=task.control_high,
+    )
+    return identify_ltv(dX, dU, dXn)
+
+
+def train(task: Task, config: TrainConfig, callback: Callable[[int, float, dict], Any] | None = None) -> TrainResult:
+    """Run D2C on ``task``: open loop, identification, LQR. Deterministic given config.seed."""
+    if config.method not in METHODS:
+        raise TrainError(f"unknown method {config.method!r}; choose one of {', '.join(METHODS)}")
+    rng = np.random.default_rng(config.seed)
+    # Separate streams, so changing one stage's sample count leaves the others alone.
+    rng_init, rng_open, rng_id = (np.random.default_rng(s) for s in rng.bit_generator.seed_seq.spawn(3))
+    with task.system(config.threads) as system:
+        u0 = initial_controls(task, rng_init)
+        t0 = time.perf_counter()
+        opts = gd.GDOptions()
+        if config.max_iterations is not None:
+            opts.max_iterations = config.max_iterations
+        result = gd.optimize(task, system, u0, opts, rng_open, callback)
+        t1 = time.perf_counter()
+        A, B = identify_around(task, system, result.full, result.u, rng_id, config.id_samples, config.id_sigma)
+        K, _ = tvlqr(A, B, task.Q, task.R, task.QT)
+        t2 = time.perf_counter()
+        samples = config.id_samples or task.nx + task.nu
+        id_rollouts = 2 * samples * task.horizon
+    policy = Policy(
+        u_nominal=result.u, x_nominal=result.x, K=K, A=A, B=B,
+        control_low=task.control_low, control_high=task.control_high, substeps=task.substeps, model=task.model,
+    )
+    terminal_error = float(task.cost.terminal_error(result.x[-1], result.sensordata[-1]))
+    summary = {
+        "task": task.name,
+        "method": config.method,
+        "seed": config.seed,
+        "open_loop_seconds": t1 - t0,
+        "closed_loop_seconds": t2 - t1,
+        "iterations": result.iterations,
+        "converged": result.converged,
+        "stop_reason": result.message,
+        "rollouts": result.rollouts + id_rollouts,
+        "open_loop_rollouts": result.rollouts,
+        "identification_rollouts": id_rollouts,
+        "physics_steps": result.physics_steps + id_rollouts * task.substeps,
+        "initial_cost": result.history[0],
+        "final_cost": result.cost,
+        "terminal_error": terminal_error,
+        "cost_history": result.history,
+        "threads": system.nthread,
+        "mujoco_version": mujoco.__version__,
+        "config": asdict(config),
+    }
+    return TrainResult(policy=policy, open_loop=result, summary=summary)
+
+
+def write_run(out: str | Path, task: Task, result: TrainResult, seed: int) -> Path:
+    """Write a complete run directory atomically: it appears whole or not at all."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = fileio.make_staging_dir(out)
+    try:
+        fileio.write_npz(staging / POLICY_FILE, result.policy.arrays())
+        fileio.write_text(staging / MODEL_FILE, task.xml)
+        fileio.write_json(staging / TASK_FILE, task.to_json(seed))
+        fileio.write_json(staging / SUMMARY_FILE, result.summary)
+        # Keep anything the run directory already had that we do not replace (e.g. checkpoints).
+        if out.is_dir():
+            for p in out.iterdir():
+                if not (staging / p.name).exists():
+                    os.replace(p, staging / p.name)
+        fileio.publish_dir(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return out
