@@ -1,7 +1,19 @@
 """Open-loop trajectory optimisers (step 1 of D2C).
 
-Each optimiser is a function ``(task, system, u_init, options, rng, callback) ->
-OpenLoopResult`` that touches the simulator only through rollouts:
+Each optimiser is a function
+
+    optimize(task, system, u_init, options, rng, callback=None,
+             checkpoint=None, resume=None) -> OpenLoopResult
+
+that touches the simulator only through rollouts. The contract every optimiser keeps:
+
+- ``callback(iteration, cost, info)`` after every iteration; a True return stops.
+- ``checkpoint(state)`` at the end of every iteration with the *complete*
+  optimiser state as a flat dict of numpy arrays, Python scalars, lists and the
+  generator state ``rng.bit_generator.state``; ``optimize(..., resume=state)``
+  then continues exactly (bit for bit) as the uninterrupted run would.
+- Candidates whose rollout diverges (``Rollouts.diverged``) are rejected like a
+  cost increase, never accepted, and no NaN/Inf ever reaches the result.
 
 - :mod:`d2c.optimize.gd`: the paper's gradient descent with a perturbation
   (zeroth-order) gradient estimate, Sec. IV-A.
@@ -35,6 +47,10 @@ class OpenLoopResult:
     converged: bool
     history: list[float] = field(default_factory=list)
     message: str = ""
+    # Identification around the final nominal, when the method made one
+    # (model-free iLQR does every iteration); the closed loop then reuses it.
+    A: np.ndarray | None = None
+    B: np.ndarray | None = None
 
 
 # callback(iteration, cost, info) after every iteration; return True to stop early.
