@@ -85,7 +85,7 @@ def train_cmd(
     threads: Optional[int] = typer.Option(None, help="Rollout threads (default: all cores)."),
     max_iterations: Optional[int] = typer.Option(None, help="Open-loop iteration cap (default: the method's own)."),
     id_samples: Optional[int] = typer.Option(None, help="Perturbations per step for identification (default nx + nu)."),
-    id_sigma: float = typer.Option(1e-4, help="Identification perturbation size."),
+    id_sigma: float = typer.Option(1e-6, help="Identification perturbation size."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Train a D2C policy: open loop, identification, LQR; write the run directory."""

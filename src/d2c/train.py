@@ -52,7 +52,7 @@ class TrainConfig:
     threads: int | None = None
     max_iterations: int | None = None
     id_samples: int | None = None
-    id_sigma: float = 1e-4
+    id_sigma: float = 1e-6
 
 
 @dataclass
