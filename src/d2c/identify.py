@@ -79,10 +79,13 @@ def perturbation_directions(rng: np.random.Generator, n: int, dim: int, kind: st
     blocks = []
     remaining = n
     while remaining > 0:
-        q, r = np.linalg.qr(rng.standard_normal((dim, dim)))
-        q = q * np.sign(np.diag(r))  # Haar-distributed
-        blocks.append(q.T[: min(remaining, dim)])
-        remaining -= dim
+        k = min(remaining, dim)
+        # Reduced QR of a (dim, k) Gaussian: k orthonormal columns, uniformly
+        # distributed, at O(dim k^2) cost instead of a full dim x dim basis.
+        q, r = np.linalg.qr(rng.standard_normal((dim, k)))
+        q = q * np.sign(np.diag(r))
+        blocks.append(q.T)
+        remaining -= k
     return np.concatenate(blocks, axis=0) * np.sqrt(dim)
 
 
