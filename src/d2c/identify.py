@@ -144,12 +144,7 @@ def collect_perturbations(
         u_centre = np.clip(u_centre, control_low + margin, control_high - margin)
     x_nominal = system.state_of(full_nominal[:horizon])  # (T, nq+nv)
     # Initial full states: the nominal's (time, act, mocap...) with x replaced.
-    starts = np.empty((2, n, horizon, system.nstate))
-    for k, sign in enumerate((1.0, -1.0)):
-        x = system.add(x_nominal[None], sign * dX)  # (n, T, nq+nv)
-        starts[k] = full_nominal[None, :horizon]
-        starts[k, ..., system._qpos_at : system._qpos_at + system.nq] = x[..., : system.nq]
-        starts[k, ..., system._qvel_at : system._qvel_at + system.nv] = x[..., system.nq :]
+    starts = np.stack([system.with_x(full_nominal[:horizon], system.add(x_nominal[None], sign * dX)) for sign in (1.0, -1.0)])
     controls = np.stack([u_centre[None] + dU, u_centre[None] - dU])  # (2, n, T, nu)
     out = system.rollout_full(starts.reshape(-1, system.nstate), controls.reshape(-1, 1, nu))
     x_end = out.x[:, 1].reshape(2, n, horizon, -1)

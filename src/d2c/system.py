@@ -129,10 +129,19 @@ class MujocoSystem:
     def full_state(self, x: np.ndarray) -> np.ndarray:
         """Full physics states (..., nstate) for states x (..., nq+nv) at time 0."""
         x = np.asarray(x, dtype=float)
-        full = np.broadcast_to(self._template, x.shape[:-1] + (self.nstate,)).copy()
-        full[..., self._qpos_at : self._qpos_at + self.nq] = x[..., : self.nq]
-        full[..., self._qvel_at : self._qvel_at + self.nv] = x[..., self.nq :]
-        return full
+        return self.with_x(np.broadcast_to(self._template, x.shape[:-1] + (self.nstate,)), x)
+
+    def with_x(self, full: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Copies of full states (..., nstate) with qpos and qvel replaced by x (..., nq+nv).
+
+        Everything else (time, actuator activations, mocap, ...) is kept, so a
+        rollout can restart mid-trajectory from a perturbed state.
+        """
+        x = np.asarray(x, dtype=float)
+        out = np.broadcast_to(full, x.shape[:-1] + (self.nstate,)).copy()
+        out[..., self._qpos_at : self._qpos_at + self.nq] = x[..., : self.nq]
+        out[..., self._qvel_at : self._qvel_at + self.nv] = x[..., self.nq :]
+        return out
 
     def state_of(self, full: np.ndarray) -> np.ndarray:
         """States x (..., nq+nv) of full physics states (..., nstate)."""
