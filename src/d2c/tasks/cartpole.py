@@ -1,9 +1,10 @@
 """Cart-pole swing-up, held upright at the rail centre.
 
 Control Suite ``cartpole.xml`` (RK4), edited to a force limit of +-12 N (gear 1,
-so the control is the force in newtons, as in the paper) and a 0.02 s timestep
-(RK4 at 0.02 s ends within 1e-4 of the suite's 0.01 s over a swing-up, at half
-the cost). 30 control steps of 0.1 s (5 physics steps each), from pole down (x = 0,
+so the control is the force in newtons, as in the paper) and a 0.05 s timestep:
+the paper's models used one RK4 step of 0.1 s; two of 0.05 s end within 1e-4 of
+the suite's 0.01 s over a random swing-up (while the cart stays off the rail
+limits), at a fifth of the cost. 30 control steps of 0.1 s (2 physics steps each), from pole down (x = 0,
 theta = pi) to pole up at x = 0 at rest. Cost as the authors':
 Q = 5 diag(2, 8, 0.2, 0.3), Q_T = 900 diag(3, 10, 3, 3) on (x, theta, xdot,
 thetadot), R = 0.005. Terminal error: ||(x, wrapped theta, xdot, thetadot)||.
@@ -37,5 +38,5 @@ CONFIG = {
 def cartpole() -> Task:
     spec = load_spec("cartpole.xml")
     set_ctrlrange(spec, -12.0, 12.0, gear=1.0)
-    spec.option.timestep = 0.02
+    spec.option.timestep = 0.05
     return build_task(spec, CONFIG)
