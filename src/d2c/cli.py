@@ -11,6 +11,12 @@ import sys
 from pathlib import Path
 from typing import Optional
 
+# One BLAS thread: the rollouts already use every core, and a multi-threaded
+# OpenBLAS fighting them for 2 shared cores made a 240 x 240 QR 27x slower
+# (0.14 s instead of 5 ms, measured). Set before numpy is first imported.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 import typer
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Decoupled Data-based Control (D2C) for MuJoCo models.")
@@ -42,6 +48,10 @@ def _run(fn, *args, **kwargs):
     except Exception as exc:
         if os.environ.get("D2C_DEBUG"):
             raise
+        from d2c.checkpoint import Interrupted
+
+        if isinstance(exc, Interrupted):
+            raise _fail(str(exc), code=130)
         known = isinstance(exc, _user_errors())
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         if not known:
@@ -50,10 +60,18 @@ def _run(fn, *args, **kwargs):
 
 
 def load_task(name_or_path: str):
-    """A built-in task by name."""
-    from d2c import tasks
+    """A built-in task by name, or a TOML task file by path."""
+    from d2c import taskfile, tasks
 
+    if looks_like_task_file(name_or_path):
+        return taskfile.load(name_or_path)
     return tasks.load(name_or_path)
+
+
+def looks_like_task_file(arg: str) -> bool:
+    from d2c import taskfile
+
+    return taskfile.looks_like_path(arg)
 
 
 @app.command("tasks")
@@ -78,8 +96,10 @@ def tasks_cmd() -> None:
 
 @app.command("train")
 def train_cmd(
-    task: str = typer.Argument(..., help="Built-in task name (see 'd2c tasks')."),
+    task: str = typer.Argument(..., help="Built-in task name (see 'd2c tasks') or path to a .toml task file."),
     out: Path = typer.Option(..., "--out", "-o", help="Run directory to write."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the interrupted run in --out from its checkpoint."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a finished (or unfinished) run in --out."),
     method: str = typer.Option("gd", help="Open-loop optimiser: gd (the paper's gradient descent)."),
     seed: int = typer.Option(0, help="Seed of every random number the run draws."),
     threads: Optional[int] = typer.Option(None, help="Rollout threads (default: all cores)."),
@@ -91,7 +111,8 @@ def train_cmd(
     """Train a D2C policy: open loop, identification, LQR; write the run directory."""
 
     def body():
-        from d2c.train import TrainConfig, train, write_run
+        from d2c.checkpoint import run
+        from d2c.train import TrainConfig
 
         if threads is not None and threads < 1:
             raise ValueError(f"--threads must be >= 1, got {threads}")
@@ -109,10 +130,9 @@ def train_cmd(
             bar.set_postfix(cost=f"{cost:.6g}", refresh=False)
 
         try:
-            result = train(t, config, callback=progress)
+            result = run(t, config, out, resume=resume, overwrite=overwrite, callback=progress)
         finally:
             bar.close()
-        write_run(out, t, result, seed)
         s = result.summary
         typer.echo(
             f"{t.name}: cost {s['initial_cost']:.6g} -> {s['final_cost']:.6g}, terminal error {s['terminal_error']:.4g}, "
@@ -170,10 +190,7 @@ def _task_from_run(run_dir: Path, info: dict, spec):
     from d2c.task import build_task
 
     config = dict(info["config"])
-    # The cost sensors are already in model.xml; strip them so build_task adds them once.
-    for s in list(spec.sensors):
-        if s.name.startswith("d2c_cost_"):
-            spec.delete(s)
+    # The cost sensors already in model.xml are stripped by build_task, which adds them once.
     return build_task(spec, config, where=str(run_dir / "task.json"))
 
 

@@ -151,6 +151,39 @@ def _number(table: dict, key: str, where: str, default: float = 0.0) -> float:
 
 _OBJ = {"site": mujoco.mjtObj.mjOBJ_SITE, "geom": mujoco.mjtObj.mjOBJ_GEOM, "body": mujoco.mjtObj.mjOBJ_XBODY}
 _KNOWN_KEYS = {"name", "model", "horizon", "control_dt", "initial", "limits", "cost", "feedback", "init_noise", "description"}
+# Keys of the sub-tables; a misspelt key (e.g. "teminal") must not be silently ignored.
+_TABLE_KEYS = {
+    "initial": {"qpos", "qvel"},
+    "limits": {"low", "high"},
+    "cost": {"control", "term"},
+    "feedback": {"Q", "R", "QT"},
+}
+_TERM_KEYS = {
+    "joint": {"kind", "name", "target", "running", "terminal", "velocity_running", "velocity_terminal"},
+    "site": {"kind", "name", "target", "running", "terminal"},
+}
+_TERM_KEYS["body"] = _TERM_KEYS["geom"] = _TERM_KEYS["site"]
+# Sensors with this prefix are the cost's own; build_task (re)adds them.
+COST_SENSOR_PREFIX = "d2c_cost_"
+
+
+def _table(config: dict, key: str, where: str) -> dict:
+    value = config.get(key, {})
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise TaskError(f"{where}: {key} must be a table ([{key}] with keys {', '.join(sorted(_TABLE_KEYS[key]))}), got {value!r}")
+    unknown = sorted(set(value) - _TABLE_KEYS[key])
+    if unknown:
+        raise TaskError(f"{where}: unknown key {key}.{unknown[0]}; {_close(unknown[0], sorted(_TABLE_KEYS[key]))}")
+    return value
+
+
+def strip_cost_sensors(spec: mujoco.MjSpec) -> None:
+    """Remove d2c's own cost sensors (e.g. from a run directory's model.xml)."""
+    for s in list(spec.sensors):
+        if s.name.startswith(COST_SENSOR_PREFIX):
+            spec.delete(s)
 
 
 def build_task(spec: mujoco.MjSpec, config: dict[str, Any], name: str | None = None, where: str = "task") -> Task:
@@ -173,6 +206,13 @@ def build_task(spec: mujoco.MjSpec, config: dict[str, Any], name: str | None = N
     if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon <= 0:
         raise TaskError(f"{where}: horizon must be a whole number > 0, got {horizon!r}")
 
+    initial = _table(config, "initial", where)
+    limits = _table(config, "limits", where)
+    cost_cfg = _table(config, "cost", where)
+    fb = _table(config, "feedback", where)
+    # A model saved by d2c (run directory, export) already has cost sensors.
+    strip_cost_sensors(spec)
+
     # Compile once to learn names and the timestep; sensors come after.
     try:
         probe = spec.compile()
@@ -192,13 +232,12 @@ def build_task(spec: mujoco.MjSpec, config: dict[str, Any], name: str | None = N
     nq, nv, nu = probe.nq, probe.nv, probe.nu
     if nu == 0:
         raise TaskError(f"{where}: the model has no actuators; add an <actuator> for each control input")
-    initial = config.get("initial", {}) or {}
     qpos = _vector(initial["qpos"], nq, f"{where}: initial.qpos") if "qpos" in initial else probe.qpos0.copy()
+    _normalise_quaternions(probe, qpos, f"{where}: initial.qpos")
     qvel = _vector(initial["qvel"], nv, f"{where}: initial.qvel") if "qvel" in initial else np.zeros(nv)
 
     ctrlrange = probe.actuator_ctrlrange
     limited = probe.actuator_ctrllimited.astype(bool)
-    limits = config.get("limits", {}) or {}
     if "low" in limits or "high" in limits:
         low = _vector(limits.get("low"), nu, f"{where}: limits.low")
         high = _vector(limits.get("high"), nu, f"{where}: limits.high")
@@ -211,7 +250,9 @@ def build_task(spec: mujoco.MjSpec, config: dict[str, Any], name: str | None = N
         low, high = ctrlrange[:, 0].copy(), ctrlrange[:, 1].copy()
     if np.any(low >= high):
         raise TaskError(f"{where}: limits.low must be below limits.high for every control, got {low} and {high}")
-    wider = limited & ((low < ctrlrange[:, 0] - 1e-12) | (high > ctrlrange[:, 1] + 1e-12))
+    # MuJoCo clamps ctrl to ctrlrange unless the model disables it (<flag clampctrl="disable"/>).
+    clamps = not (int(probe.opt.disableflags) & int(mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL))
+    wider = clamps & limited & ((low < ctrlrange[:, 0] - 1e-12) | (high > ctrlrange[:, 1] + 1e-12))
     if wider.any():
         i = int(np.argmax(wider))
         raise TaskError(
@@ -219,15 +260,30 @@ def build_task(spec: mujoco.MjSpec, config: dict[str, Any], name: str | None = N
             f"ctrlrange [{ctrlrange[i, 0]}, {ctrlrange[i, 1]}], which MuJoCo clamps to; narrow [limits] or widen ctrlrange"
         )
 
-    cost_cfg = config.get("cost", {}) or {}
     R = _weight_matrix(cost_cfg.get("control", 0.0), nu, f"{where}: cost.control", positive=False)
     joints: list[JointTerm] = []
     positions: list[tuple[dict, str]] = []
     joint_names = [probe.joint(i).name for i in range(probe.njnt)]
-    for k, term in enumerate(cost_cfg.get("term", []) or []):
+    terms = cost_cfg.get("term", []) or []
+    if isinstance(terms, dict):
+        terms = [terms]
+    if not isinstance(terms, list):
+        raise TaskError(f"{where}: cost.term must be an array of tables ([[cost.term]] ...), got {terms!r}")
+    for k, term in enumerate(terms):
         at = f"{where}: cost.term[{k}]"
+        if not isinstance(term, dict):
+            raise TaskError(f"{at} must be a table with kind, name, target and weights, got {term!r}")
         kind = term.get("kind")
         tname = term.get("name")
+        if kind in _TERM_KEYS:
+            unknown = sorted(set(term) - _TERM_KEYS[kind])
+            if unknown:
+                raise TaskError(f"{at}: unknown key {unknown[0]!r} for a {kind} term; {_close(unknown[0], sorted(_TERM_KEYS[kind]))}")
+            if not isinstance(tname, str) or not tname:
+                raise TaskError(f"{at}: a {kind} term needs name = \"<{kind} name in the model>\"")
+            weights = [_number(term, w, at) for w in sorted(_TERM_KEYS[kind]) if w.endswith(("running", "terminal"))]
+            if not any(w > 0 for w in weights):
+                raise TaskError(f"{at}: every weight of the {kind} term {tname!r} is 0; give running or terminal > 0 (or drop the term)")
         if kind == "joint":
             jid = mujoco.mj_name2id(probe, mujoco.mjtObj.mjOBJ_JOINT, str(tname))
             if jid < 0:
@@ -298,7 +354,6 @@ def build_task(spec: mujoco.MjSpec, config: dict[str, Any], name: str | None = N
         )
     cost = Cost(model=model, R=R, joints=joints, positions=position_terms)
 
-    fb = config.get("feedback", {}) or {}
     nx = 2 * nv
     Q = _weight_matrix(fb.get("Q", 10.0), nx, f"{where}: feedback.Q", positive=False)
     Rf = _weight_matrix(fb.get("R", 2.0), nu, f"{where}: feedback.R", positive=True)
@@ -324,6 +379,31 @@ def build_task(spec: mujoco.MjSpec, config: dict[str, Any], name: str | None = N
         description=str(config.get("description", "")),
         config=json.loads(json.dumps(config, default=_jsonable)),
     )
+
+
+def _normalise_quaternions(model: mujoco.MjModel, qpos: np.ndarray, where: str) -> None:
+    """Make the free/ball joint quaternions in qpos unit length, in place.
+
+    Rounded user input (e.g. 0.7071) is normalised; a quaternion far from unit
+    length is almost certainly a mistake (e.g. a position in its place).
+    """
+    for j in range(model.njnt):
+        jtype = int(model.jnt_type[j])
+        if jtype == int(mujoco.mjtJoint.mjJNT_FREE):
+            adr = int(model.jnt_qposadr[j]) + 3
+        elif jtype == int(mujoco.mjtJoint.mjJNT_BALL):
+            adr = int(model.jnt_qposadr[j])
+        else:
+            continue
+        q = qpos[adr : adr + 4]
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > 1e-2:
+            name = model.joint(j).name or str(j)
+            raise TaskError(
+                f"{where}[{adr}:{adr + 4}] is the quaternion (w, x, y, z) of joint {name!r} but has norm {norm:.4g}; "
+                "give a unit quaternion, e.g. [1, 0, 0, 0]"
+            )
+        qpos[adr : adr + 4] = q / norm
 
 
 def _jsonable(o: Any) -> Any:

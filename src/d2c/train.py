@@ -7,7 +7,6 @@
 
 from __future__ import annotations
 
-import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -83,8 +82,19 @@ def identify_around(task: Task, system, full: np.ndarray, u: np.ndarray, rng: np
     return identify_ltv(dX, dU, dXn)
 
 
-def train(task: Task, config: TrainConfig, callback: Callable[[int, float, dict], Any] | None = None) -> TrainResult:
-    """Run D2C on ``task``: open loop, identification, LQR. Deterministic given config.seed."""
+def train(
+    task: Task,
+    config: TrainConfig,
+    callback: Callable[[int, float, dict], Any] | None = None,
+    checkpoint: Callable[[dict], None] | None = None,
+    resume: dict | None = None,
+) -> TrainResult:
+    """Run D2C on ``task``: open loop, identification, LQR. Deterministic given config.seed.
+
+    ``checkpoint`` and ``resume`` are handed to the open-loop optimiser (see the
+    contract in :mod:`d2c.optimize`); the stages after it draw from their own
+    seeded streams, so a resumed run ends with the same policy bit for bit.
+    """
     if config.method not in METHODS:
         raise TrainError(f"unknown method {config.method!r}; choose one of {', '.join(METHODS)}")
     rng = np.random.default_rng(config.seed)
@@ -96,7 +106,7 @@ def train(task: Task, config: TrainConfig, callback: Callable[[int, float, dict]
         opts = gd.GDOptions()
         if config.max_iterations is not None:
             opts.max_iterations = config.max_iterations
-        result = gd.optimize(task, system, u0, opts, rng_open, callback)
+        result = gd.optimize(task, system, u0, opts, rng_open, callback, checkpoint=checkpoint, resume=resume)
         t1 = time.perf_counter()
         A, B = identify_around(task, system, result.full, result.u, rng_id, config.id_samples, config.id_sigma)
         K, _ = tvlqr(A, B, task.Q, task.R, task.QT)
@@ -142,11 +152,9 @@ def write_run(out: str | Path, task: Task, result: TrainResult, seed: int) -> Pa
         fileio.write_text(staging / MODEL_FILE, task.xml)
         fileio.write_json(staging / TASK_FILE, task.to_json(seed))
         fileio.write_json(staging / SUMMARY_FILE, result.summary)
-        # Keep anything the run directory already had that we do not replace (e.g. checkpoints).
-        if out.is_dir():
-            for p in out.iterdir():
-                if not (staging / p.name).exists():
-                    os.replace(p, staging / p.name)
+        # The new folder replaces the old one whole: the training checkpoint and
+        # any files of a run being overwritten (e.g. a stale evaluation.json) go
+        # with it, in the same rename that publishes the finished run.
         fileio.publish_dir(staging, out)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)

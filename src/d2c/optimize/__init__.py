@@ -55,6 +55,8 @@ class OpenLoopResult:
 
 # callback(iteration, cost, info) after every iteration; return True to stop early.
 Callback = Callable[[int, float, dict], "bool | None"]
+# checkpoint(state) at the end of every iteration; state resumes the run exactly.
+Checkpoint = Callable[[dict], None]
 
 
 class RolloutCounter:

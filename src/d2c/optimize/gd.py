@@ -24,8 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from d2c.identify import perturbation_directions
-from d2c.optimize import Callback, OpenLoopResult, RolloutCounter
-from d2c.system import MujocoSystem
+from d2c.optimize import Callback, Checkpoint, OpenLoopResult, RolloutCounter
+from d2c.system import MujocoSystem, SimulationDiverged
 from d2c.task import Task
 
 
@@ -61,7 +61,15 @@ def optimize(
     options: GDOptions,
     rng: np.random.Generator,
     callback: Callback | None = None,
+    checkpoint: Checkpoint | None = None,
+    resume: dict | None = None,
 ) -> OpenLoopResult:
+    """Gradient descent from ``u_init`` (or from a checkpointed ``resume`` state).
+
+    ``checkpoint(state)`` gets the complete state after every iteration; the
+    state of a finished run has ``done`` set, and resuming from it returns the
+    same result without another rollout.
+    """
     horizon, nu = u_init.shape
     half = 0.5 * (task.control_high - task.control_low)
     counter = RolloutCounter(system.substeps)
@@ -71,71 +79,105 @@ def optimize(
         out = system.rollout_full(x0, U, check=False)
         counter.add(U.shape[0], horizon)
         J = task.cost.total(out.x, U, out.sensordata)
-        J[out.diverged] = np.inf
+        # A diverged rollout (NaN/Inf or MuJoCo's instability reset) never wins.
+        J[out.diverged | ~np.isfinite(J)] = np.inf
         return J, out
 
-    u = task.clip(u_init)
-    J, out = costs(u[None])
-    cost = float(J[0])
-    if not np.isfinite(cost):
-        raise ValueError("the initial controls make the simulation diverge; lower init_noise or the control limits")
-    best = out
-    history = [cost]
     dim = horizon * nu
     m = options.directions or min(dim, 64)
-    alpha = options.step
-    stalls = 0
     beta1, beta2 = 0.9, 0.999
-    mom = np.zeros((horizon, nu))
-    sec = np.zeros((horizon, nu))
-    converged = False
-    message = "iteration cap reached"
-    it = 0
-    for it in range(1, options.max_iterations + 1):
+    if resume is None:
+        u = task.clip(u_init)
+        J, out = costs(u[None])
+        cost = float(J[0])
+        if not np.isfinite(cost):
+            raise SimulationDiverged(
+                "the initial controls make the simulation diverge (NaN/Inf or MuJoCo instability); "
+                "lower init_noise or the control limits, or reduce the model timestep"
+            )
+        best_x, best_full, best_sens = out.x[0], out.full[0], out.sensordata[0]
+        history = [cost]
+        alpha = options.step
+        stalls = 0
+        mom = np.zeros((horizon, nu))
+        sec = np.zeros((horizon, nu))
+        converged, done = False, False
+        message = "iteration cap reached"
+        it = 0
+    else:
+        u = np.array(resume["u"], dtype=float)
+        if u.shape != (horizon, nu):
+            raise ValueError(f"checkpoint controls have shape {u.shape}, the task needs {(horizon, nu)}")
+        cost, alpha, stalls = float(resume["cost"]), float(resume["alpha"]), int(resume["stalls"])
+        best_x, best_full, best_sens = (np.array(resume[k], dtype=float) for k in ("x", "full", "sensordata"))
+        mom, sec = np.array(resume["mom"], dtype=float), np.array(resume["sec"], dtype=float)
+        history = [float(v) for v in resume["history"]]
+        converged, done, message = bool(resume["converged"]), bool(resume["done"]), str(resume["message"])
+        it = int(resume["iteration"])
+        counter.rollouts, counter.physics_steps = int(resume["rollouts"]), int(resume["physics_steps"])
+        rng.bit_generator.state = resume["rng"]
+
+    def state() -> dict:
+        return {
+            "iteration": it, "u": u, "cost": cost, "alpha": alpha, "stalls": stalls, "mom": mom, "sec": sec,
+            "x": best_x, "full": best_full, "sensordata": best_sens, "history": list(history),
+            "converged": converged, "done": done, "message": message,
+            "rollouts": counter.rollouts, "physics_steps": counter.physics_steps,
+            "rng": rng.bit_generator.state,
+        }
+
+    while not done and it < options.max_iterations:
+        it += 1
         # Gradient in normalised control units (u / half-range).
         D = perturbation_directions(rng, m, dim).reshape(m, horizon, nu) * options.sigma
         Up = task.clip(u[None] + D * half)
         Um = task.clip(u[None] - D * half)
         Jpm, _ = costs(np.concatenate([Up, Um]))
         dJ = Jpm[:m] - Jpm[m:]
+        # A pair with a diverged side says nothing about the local slope: drop it.
         dJ[~np.isfinite(dJ)] = 0.0
         # Exact projection for orthogonal D: g = D' (D D')^{-1} dJ / 2.
         g = np.einsum("j,jtk->tk", dJ, D) / (2.0 * options.sigma**2 * dim)
         gnorm = np.sqrt(np.mean(g**2))
         if gnorm == 0:
-            converged, message = True, "zero gradient estimate"
-            break
-        # Adam-style moments: a first-order method, but scaled per control so the
-        # badly conditioned terminal costs do not force tiny steps everywhere.
-        mom = beta1 * mom + (1 - beta1) * g
-        sec = beta2 * sec + (1 - beta2) * g**2
-        mhat, vhat = mom / (1 - beta1**it), sec / (1 - beta2**it)
-        direction = mhat / (np.sqrt(vhat) + 1e-12 * gnorm)
-        steps = alpha * _STEP_FACTORS
-        cand = task.clip(u[None] - steps[:, None, None] * direction[None] * half)
-        Jc, outc = costs(cand)
-        k = int(np.argmin(Jc))
-        if Jc[k] < cost:
-            improvement = (cost - Jc[k]) / max(abs(cost), 1e-12)
-            u, cost = cand[k], float(Jc[k])
-            best = type(outc)(x=outc.x[k : k + 1], sensordata=outc.sensordata[k : k + 1], full=outc.full[k : k + 1], diverged=outc.diverged[k : k + 1])
-            alpha = float(steps[k])
-            stalls = stalls + 1 if improvement < options.tol else 0
+            converged, done, message = True, True, "zero gradient estimate"
         else:
-            alpha *= _STEP_FACTORS[-1] ** 2
-            stalls += 1
-        history.append(cost)
-        if callback is not None and callback(it, cost, {"alpha": alpha}):
+            # Adam-style moments: a first-order method, but scaled per control so the
+            # badly conditioned terminal costs do not force tiny steps everywhere.
+            mom = beta1 * mom + (1 - beta1) * g
+            sec = beta2 * sec + (1 - beta2) * g**2
+            mhat, vhat = mom / (1 - beta1**it), sec / (1 - beta2**it)
+            direction = mhat / (np.sqrt(vhat) + 1e-12 * gnorm)
+            steps = alpha * _STEP_FACTORS
+            cand = task.clip(u[None] - steps[:, None, None] * direction[None] * half)
+            Jc, outc = costs(cand)
+            k = int(np.argmin(Jc))
+            if Jc[k] < cost:
+                improvement = (cost - Jc[k]) / max(abs(cost), 1e-12)
+                u, cost = cand[k], float(Jc[k])
+                best_x, best_full, best_sens = outc.x[k], outc.full[k], outc.sensordata[k]
+                alpha = float(steps[k])
+                stalls = stalls + 1 if improvement < options.tol else 0
+            else:
+                # Every candidate costs more or diverged: shrink the step and retry.
+                alpha *= _STEP_FACTORS[-1] ** 2
+                stalls += 1
+            history.append(cost)
+            if stalls >= options.patience:
+                converged, done = True, True
+                message = f"relative cost decrease below {options.tol:g} for {options.patience} iterations"
+        # Checkpoint before the callback, so a stop requested by the callback
+        # (e.g. Ctrl-C) leaves a state that resumes as if nothing had happened.
+        if checkpoint is not None:
+            checkpoint(state())
+        if callback is not None and callback(it, cost, {"alpha": alpha}) and not done:
             message = "stopped by callback"
-            break
-        if stalls >= options.patience:
-            converged, message = True, f"relative cost decrease below {options.tol:g} for {options.patience} iterations"
             break
     return OpenLoopResult(
         u=u,
-        x=best.x[0],
-        full=best.full[0],
-        sensordata=best.sensordata[0],
+        x=best_x,
+        full=best_full,
+        sensordata=best_sens,
         cost=cost,
         iterations=it,
         rollouts=counter.rollouts,

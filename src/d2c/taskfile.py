@@ -1,0 +1,135 @@
+"""Task files: a TOML file that names a MuJoCo XML and says what to do with it.
+
+The file holds exactly the task dictionary that :func:`d2c.task.build_task`
+takes (the built-in tasks' ``CONFIG`` dicts are the same format), plus one key,
+``model``: the path of the MuJoCo XML, relative to the task file. This module is
+the thin layer around ``build_task``: parse the TOML, resolve and load the
+model, and turn every failure into a one-line :class:`~d2c.task.TaskError`.
+
+:func:`to_toml` writes a task dictionary back as TOML (used by
+``d2c tasks --export``), so every built-in is also an example task file.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import mujoco
+
+from d2c.task import Task, TaskError, build_task
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+
+def looks_like_path(arg: str) -> bool:
+    """True if a task argument means a file rather than a built-in name."""
+    return arg.endswith(".toml") or os.sep in arg or "/" in arg or Path(arg).is_file()
+
+
+def read_config(path: str | Path) -> dict[str, Any]:
+    """The parsed TOML of a task file (TaskError on a missing file or a syntax error)."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise TaskError(f"task file {path} not found; check the path (or run 'd2c tasks' for the built-in names)") from None
+    except IsADirectoryError:
+        raise TaskError(f"task file {path} is a directory; give the path of a .toml file") from None
+    except OSError as exc:
+        raise TaskError(f"task file {path} cannot be read: {exc.strerror}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise TaskError(f"{path}: not UTF-8 text (byte {exc.start}); save the task file as UTF-8") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        # tomllib's message ends with "(at line L, column C)".
+        raise TaskError(f"{path}: TOML syntax error: {exc}; fix that line (see https://toml.io)") from None
+
+
+def load_spec(path: Path, config: dict[str, Any]) -> mujoco.MjSpec:
+    """The model spec a task file names (its includes resolve relative to the XML)."""
+    model = config.get("model")
+    if model is None:
+        raise TaskError(f'{path}: no "model" key; add model = "your_model.xml" (a path relative to the task file)')
+    if not isinstance(model, str) or not model:
+        raise TaskError(f"{path}: model must be a file path string, got {model!r}")
+    xml = (path.parent / Path(model).expanduser()).resolve()
+    if not xml.is_file():
+        raise TaskError(
+            f"{path}: model file {xml} not found (model = {model!r} is relative to the task file); fix the model path"
+        )
+    try:
+        return mujoco.MjSpec.from_file(os.fspath(xml))
+    except Exception as exc:  # MuJoCo reports XML and schema errors as ValueError
+        msg = " ".join(str(exc).split())
+        raise TaskError(f"{path}: model {xml.name} does not load: {msg}") from None
+
+
+def load(path: str | Path) -> Task:
+    """Build the Task a TOML task file describes."""
+    path = Path(path)
+    config = read_config(path)
+    spec = load_spec(path, config)
+    config = {k: v for k, v in config.items() if k != "model"}
+    # The name defaults to the file name without its extension.
+    return build_task(spec, config, name=path.stem, where=str(path))
+
+
+# ------------------------------------------------------------------- writing
+def _value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise ValueError(f"TOML task files hold finite numbers only, got {v}")
+        return repr(v)  # shortest round-tripping form
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to a task file")
+
+
+def to_toml(config: dict[str, Any], model: str | None = None) -> str:
+    """A task dictionary as TOML text (with ``model = ...`` first if given).
+
+    Handles what task dictionaries hold: scalars, lists of scalars, tables, and
+    ``cost.term`` as an array of tables. ``read_config(to_toml(c))`` equals c.
+    """
+    lines: list[str] = []
+    top = dict(config)
+    if model is not None:
+        top = {"model": model, **{k: v for k, v in top.items() if k != "model"}}
+
+    def emit(table: dict[str, Any], prefix: str) -> None:
+        subs = []
+        for k, v in table.items():
+            if isinstance(v, dict) or (isinstance(v, list) and v and all(isinstance(x, dict) for x in v)):
+                subs.append((k, v))
+            else:
+                lines.append(f"{k} = {_value(v)}")
+        for k, v in subs:
+            name = f"{prefix}{k}"
+            if isinstance(v, dict):
+                lines.append("")
+                lines.append(f"[{name}]")
+                emit(v, name + ".")
+            else:
+                for item in v:
+                    lines.append("")
+                    lines.append(f"[[{name}]]")
+                    emit(item, name + ".")
+
+    emit(top, "")
+    return "\n".join(lines) + "\n"
