@@ -4,7 +4,7 @@
      velocity in the body frame], and a 6-vector gear maps one control to them).
      The task (free_body.toml) moves the "dock" site on the box's face to a goal. -->
 <mujoco model="free_body">
-  <option timestep="0.01" gravity="0 0 0"/>
+  <option timestep="0.02" gravity="0 0 0"/>
   <worldbody>
     <light pos="0 0 3" dir="0 0 -1"/>
     <geom name="goal_marker" type="sphere" size="0.03" pos="0.5 0.3 0.2" rgba="0 1 0 0.5" contype="0" conaffinity="0"/>

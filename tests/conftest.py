@@ -1,4 +1,97 @@
+"""Shared helpers: run the real CLI in a subprocess, write small real task files."""
+
+from __future__ import annotations
+
 import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SRC = Path(__file__).resolve().parents[1] / "src"
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 # Headless rendering for any test that draws; set before mujoco is imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
+# One BLAS thread (as the CLI sets): the 2 shared cores belong to the rollouts.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+
+def cli_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(SRC) + os.pathsep + env.get("PYTHONPATH", "")
+    env.pop("D2C_DEBUG", None)
+    env["MUJOCO_GL"] = "egl"
+    return env
+
+
+def d2c(*args: str, cwd: Path | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
+    """Run ``d2c ARGS`` (this checkout's source) and capture its output."""
+    return subprocess.run(
+        [sys.executable, "-m", "d2c.cli", *map(str, args)],
+        cwd=cwd, env=cli_env(), capture_output=True, text=True, timeout=timeout,
+    )
+
+
+def d2c_popen(*args: str, cwd: Path | None = None) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "d2c.cli", *map(str, args)],
+        cwd=cwd, env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+
+
+PENDULUM_XML = """<mujoco model="pendulum">
+  <option timestep="0.02"/>
+  <worldbody>
+    <body name="pole">
+      <joint name="hinge" type="hinge" axis="0 1 0" damping="0.1"/>
+      <geom name="pole" type="capsule" fromto="0 0 0 0 0 0.5" size="0.045" mass="1"/>
+      <site name="nose" pos="0 0 0.5"/>
+    </body>
+  </worldbody>
+  <actuator><motor name="torque" joint="hinge" gear="1" ctrlrange="-10 10"/></actuator>
+</mujoco>
+"""
+
+# The issue's example task file, key for key (weights as the built-in pendulum).
+PENDULUM_TOML = """name = "my-pendulum"            # optional, default: file name
+model = "pendulum.xml"          # MuJoCo XML (its includes resolve relative to the XML)
+horizon = 30                    # control steps T (> 0)
+control_dt = 0.1                # seconds; a whole multiple of the model timestep
+[initial]                       # optional; default: the model's qpos0 and zero velocity
+qpos = [3.14159]                # length nq
+qvel = [0.0]                    # length nv
+[limits]                        # optional; default: the actuators' ctrlrange
+low = [-10.0]
+high = [10.0]
+[cost]
+control = 0.01                  # R: a scalar (times identity) or a list (diagonal)
+[[cost.term]]                   # any number of terms, each a weighted squared error
+kind = "joint"                  # position (angle difference wrapped for hinges) and velocity of a joint
+name = "hinge"
+target = 0.0
+running = 0.0                   # weight per step on the position error (default 0)
+terminal = 900.0                # weight at T on the position error (default 0)
+velocity_running = 0.0          # same for the joint velocity (target 0)
+velocity_terminal = 90.0
+[[cost.term]]
+kind = "site"                   # or "body" or "geom": world position of the named object
+name = "nose"
+target = [0.0, 0.0, 0.5]        # 2 (x, y) or 3 (x, y, z) coordinates
+running = 0.0
+terminal = 10.0
+[feedback]                      # closed-loop LQR weights: scalar (times identity) or diagonal list
+Q = 10.0
+R = 2.0
+QT = 100.0
+"""
+
+
+@pytest.fixture
+def pendulum_dir(tmp_path: Path) -> Path:
+    """A folder with pendulum.xml and task.toml (the issue's format)."""
+    (tmp_path / "pendulum.xml").write_text(PENDULUM_XML)
+    (tmp_path / "task.toml").write_text(PENDULUM_TOML)
+    return tmp_path

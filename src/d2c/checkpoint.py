@@ -28,6 +28,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable
 
+import mujoco
 import numpy as np
 
 from d2c import fileio
@@ -210,6 +211,33 @@ class Checkpointer:
             self.out.rmdir()
 
 
+class MujocoWarnings:
+    """Collect MuJoCo's warnings (e.g. "simulation is unstable") instead of printing them.
+
+    A candidate step that diverges is expected and rejected; MuJoCo would print
+    one warning per diverged rollout, hundreds over a run. They are counted into
+    the summary instead, and the CLI prints one line about them.
+    """
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.first: str | None = None
+        self._old: Any = None
+
+    def _handler(self, message: str) -> None:
+        self.count += 1
+        if self.first is None:
+            self.first = " ".join(str(message).split())
+
+    def __enter__(self) -> "MujocoWarnings":
+        self._old = mujoco.get_mju_user_warning()
+        mujoco.set_mju_user_warning(self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        mujoco.set_mju_user_warning(self._old)
+
+
 class StopOnSigint:
     """Turn the first Ctrl-C into a request to stop after the next checkpoint."""
 
@@ -258,7 +286,7 @@ def run(
     def resume_hint() -> str:
         return f"checkpoint at iteration {ckpt.iteration} in {ckpt.path}; resume with: {resume_command(config, out)}"
 
-    with StopOnSigint() as stop:
+    with StopOnSigint() as stop, MujocoWarnings() as warnings:
 
         def step(it: int, cost: float, info: dict) -> Any:
             # Raised from the callback, i.e. after the optimiser checkpointed this iteration.
@@ -283,6 +311,8 @@ def run(
             raise
         if stop.requested:
             raise Interrupted(f"interrupted after the open loop; {resume_hint()}")
+    result.summary["mujoco_warnings"] = warnings.count
+    result.summary["first_mujoco_warning"] = warnings.first
     result.summary["resumed_from_iteration"] = int(state["iteration"]) if state is not None else None
     write_run(out, task, result, config.seed)
     (out / CHECKPOINT_FILE).unlink(missing_ok=True)

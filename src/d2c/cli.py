@@ -75,12 +75,34 @@ def looks_like_task_file(arg: str) -> bool:
 
 
 @app.command("tasks")
-def tasks_cmd() -> None:
-    """List the built-in tasks and their settings."""
+def tasks_cmd(
+    toml: Optional[str] = typer.Option(None, "--toml", metavar="NAME", help="Print the built-in task NAME as a task file."),
+    export: Optional[Path] = typer.Option(
+        None, "--export", metavar="DIR", help="With --toml: write DIR/NAME.toml and its standalone model DIR/NAME.xml."
+    ),
+) -> None:
+    """List the built-in tasks and their settings, or print one as a TOML task file."""
 
     def body():
         from d2c import tasks
 
+        if export is not None and toml is None:
+            raise ValueError("--export DIR needs --toml NAME (the built-in task to export)")
+        if toml is not None:
+            from d2c.taskfile import export_task
+
+            text, xml = export_task(tasks.load(toml), f"{toml}.xml")
+            if export is None:
+                typer.echo(text, nl=False)
+                return
+            from d2c import fileio
+
+            export.mkdir(parents=True, exist_ok=True)
+            fileio.write_text(export / f"{toml}.xml", xml)
+            fileio.write_text(export / f"{toml}.toml", text)
+            typer.echo(f"-> {export / f'{toml}.toml'} (model {export / f'{toml}.xml'}); train it with "
+                       f"'d2c train {export / f'{toml}.toml'} --out DIR'")
+            return
         rows = []
         for name in tasks.names():
             t = tasks.load(name)
@@ -123,22 +145,32 @@ def train_cmd(
         t = load_task(task)
         from tqdm import tqdm
 
-        bar = tqdm(desc=f"{t.name} [{method}]", unit="it", disable=quiet, file=sys.stderr, dynamic_ncols=True)
+        bars = []  # made at the first iteration, so a refused command prints its error line only
 
         def progress(it, cost, info):
-            bar.update(1)
-            bar.set_postfix(cost=f"{cost:.6g}", refresh=False)
+            if not bars:
+                bars.append(tqdm(desc=f"{t.name} [{method}]", unit="it", disable=quiet, file=sys.stderr,
+                                 dynamic_ncols=True, initial=it - 1))
+            bars[0].update(1)
+            bars[0].set_postfix(cost=f"{cost:.6g}", refresh=False)
 
         try:
             result = run(t, config, out, resume=resume, overwrite=overwrite, callback=progress)
         finally:
-            bar.close()
+            if bars:
+                bars[0].close()
         s = result.summary
         typer.echo(
             f"{t.name}: cost {s['initial_cost']:.6g} -> {s['final_cost']:.6g}, terminal error {s['terminal_error']:.4g}, "
             f"open loop {s['open_loop_seconds']:.2f} s ({s['iterations']} it), closed loop {s['closed_loop_seconds']:.2f} s, "
             f"{s['rollouts']} rollouts -> {out}"
         )
+        if s.get("diverged_rollouts") or s.get("mujoco_warnings"):
+            typer.echo(
+                f"note: {s.get('diverged_rollouts', 0)} rollouts diverged and were rejected "
+                f"({s.get('mujoco_warnings', 0)} MuJoCo warnings, first: {s.get('first_mujoco_warning')})",
+                err=True,
+            )
 
     _run(body)
 

@@ -84,6 +84,11 @@ class Policy:
         if not run_dir.is_dir():
             raise RunDirError(f"{run_dir} is not a directory; give the --out directory of a finished 'd2c train'")
         if not path.is_file():
+            if (run_dir / "checkpoint.npz").is_file():
+                raise RunDirError(
+                    f"{run_dir} holds no {POLICY_FILE}: its training was interrupted; finish it with "
+                    f"'d2c train TASK --out {run_dir} --resume'"
+                )
             raise RunDirError(f"{run_dir} holds no {POLICY_FILE}; train first with 'd2c train TASK --out {run_dir}'")
         try:
             with np.load(path) as z:

@@ -20,7 +20,7 @@ from typing import Any
 
 import mujoco
 
-from d2c.task import Task, TaskError, build_task
+from d2c.task import Task, TaskError, build_task, strip_cost_sensors
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -71,7 +71,7 @@ def load_spec(path: Path, config: dict[str, Any]) -> mujoco.MjSpec:
         return mujoco.MjSpec.from_file(os.fspath(xml))
     except Exception as exc:  # MuJoCo reports XML and schema errors as ValueError
         msg = " ".join(str(exc).split())
-        raise TaskError(f"{path}: model {xml.name} does not load: {msg}") from None
+        raise TaskError(f"{path}: model {xml.name} does not load: {msg}; fix the model XML") from None
 
 
 def load(path: str | Path) -> Task:
@@ -133,3 +133,19 @@ def to_toml(config: dict[str, Any], model: str | None = None) -> str:
 
     emit(top, "")
     return "\n".join(lines) + "\n"
+
+
+def export_task(task: Task, model_file: str) -> tuple[str, str]:
+    """(TOML text, standalone XML) of a task, e.g. a built-in one.
+
+    The XML is the task's compiled model without d2c's cost sensors (loading the
+    TOML adds them again), so ``load`` of the pair rebuilds the same Task. The
+    TOML is the task's own dictionary (a built-in's ``CONFIG``), not a copy.
+    """
+    spec = mujoco.MjSpec.from_string(task.xml)
+    strip_cost_sensors(spec)
+    header = (
+        f"# The built-in task {task.name!r} as a task file (written by 'd2c tasks --toml {task.name}').\n"
+        f"# {model_file} is its model, edited and saved as one standalone MuJoCo XML.\n"
+    )
+    return header + to_toml(task.config, model=model_file), spec.to_xml()

@@ -129,6 +129,7 @@ def train(
         "stop_reason": result.message,
         "rollouts": result.rollouts + id_rollouts,
         "open_loop_rollouts": result.rollouts,
+        "diverged_rollouts": result.diverged_rollouts,
         "identification_rollouts": id_rollouts,
         "physics_steps": result.physics_steps + id_rollouts * task.substeps,
         "initial_cost": result.history[0],

@@ -51,6 +51,8 @@ class OpenLoopResult:
     # (model-free iLQR does every iteration); the closed loop then reuses it.
     A: np.ndarray | None = None
     B: np.ndarray | None = None
+    # Rollouts that diverged (NaN/Inf, MuJoCo instability) and were rejected.
+    diverged_rollouts: int = 0
 
 
 # callback(iteration, cost, info) after every iteration; return True to stop early.
@@ -66,6 +68,7 @@ class RolloutCounter:
         self.substeps = substeps
         self.rollouts = 0
         self.physics_steps = 0
+        self.diverged = 0  # rollouts flagged by Rollouts.diverged (and rejected)
 
     def add(self, n: int, control_steps: int) -> None:
         """n rollouts of control_steps control steps each (+1 sensor step)."""

@@ -78,6 +78,7 @@ def optimize(
     def costs(U: np.ndarray):
         out = system.rollout_full(x0, U, check=False)
         counter.add(U.shape[0], horizon)
+        counter.diverged += int(out.diverged.sum())
         J = task.cost.total(out.x, U, out.sensordata)
         # A diverged rollout (NaN/Inf or MuJoCo's instability reset) never wins.
         J[out.diverged | ~np.isfinite(J)] = np.inf
@@ -115,6 +116,7 @@ def optimize(
         converged, done, message = bool(resume["converged"]), bool(resume["done"]), str(resume["message"])
         it = int(resume["iteration"])
         counter.rollouts, counter.physics_steps = int(resume["rollouts"]), int(resume["physics_steps"])
+        counter.diverged = int(resume["diverged"])
         rng.bit_generator.state = resume["rng"]
 
     def state() -> dict:
@@ -122,7 +124,7 @@ def optimize(
             "iteration": it, "u": u, "cost": cost, "alpha": alpha, "stalls": stalls, "mom": mom, "sec": sec,
             "x": best_x, "full": best_full, "sensordata": best_sens, "history": list(history),
             "converged": converged, "done": done, "message": message,
-            "rollouts": counter.rollouts, "physics_steps": counter.physics_steps,
+            "rollouts": counter.rollouts, "physics_steps": counter.physics_steps, "diverged": counter.diverged,
             "rng": rng.bit_generator.state,
         }
 
@@ -170,7 +172,7 @@ def optimize(
         # (e.g. Ctrl-C) leaves a state that resumes as if nothing had happened.
         if checkpoint is not None:
             checkpoint(state())
-        if callback is not None and callback(it, cost, {"alpha": alpha}) and not done:
+        if callback is not None and callback(it, cost, {"alpha": alpha, "diverged": counter.diverged}) and not done:
             message = "stopped by callback"
             break
     return OpenLoopResult(
@@ -185,4 +187,5 @@ def optimize(
         converged=converged,
         history=history,
         message=message,
+        diverged_rollouts=counter.diverged,
     )
