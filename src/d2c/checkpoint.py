@@ -282,6 +282,10 @@ def run(
         # A stale checkpoint of the run being replaced must not be resumed later.
         (out / CHECKPOINT_FILE).unlink()
     ckpt = Checkpointer(out, task, config)
+    if out.is_dir():
+        # A kill during a checkpoint write leaves its temporary file (never a torn checkpoint).
+        for tmp in out.glob(f".{CHECKPOINT_FILE}.*.tmp"):
+            tmp.unlink(missing_ok=True)
 
     def resume_hint() -> str:
         return f"checkpoint at iteration {ckpt.iteration} in {ckpt.path}; resume with: {resume_command(config, out)}"

@@ -1,0 +1,133 @@
+"""Checkpoints and resuming on the real simulator: SIGKILL, Ctrl-C, bit-for-bit policies."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import EXAMPLES, d2c, d2c_popen
+
+from d2c import taskfile
+from d2c.checkpoint import CHECKPOINT_FILE, decode, encode
+from d2c.fileio import write_npz
+from d2c.train import TrainConfig, train
+
+ITERATIONS = "40"
+
+
+def policy_arrays(run: Path) -> dict[str, np.ndarray]:
+    with np.load(run / "policy.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+def checkpoint_iteration(run: Path) -> int:
+    try:
+        return int(decode(run / CHECKPOINT_FILE)[0]["iteration"])
+    except Exception:
+        return -1  # not written yet
+
+
+def wait_for_checkpoint(proc, run: Path, iteration: int, timeout: float = 60.0) -> int:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        it = checkpoint_iteration(run)
+        if it >= iteration:
+            return it
+        assert proc.poll() is None, "the run ended before it could be interrupted"
+        time.sleep(0.005)
+    raise AssertionError("no checkpoint appeared")
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory) -> Path:
+    """The free-body example (7 qpos, 12 tangent states) and its uninterrupted run."""
+    d = tmp_path_factory.mktemp("resume")
+    for f in ("free_body.toml", "free_body.xml"):
+        (d / f).write_text((EXAMPLES / f).read_text())
+    r = d2c("train", "free_body.toml", "--out", "ref", "--max-iterations", ITERATIONS, "--seed", "3", "-q", cwd=d)
+    assert r.returncode == 0, r.stderr
+    assert not (d / "ref" / CHECKPOINT_FILE).exists()  # removed once the run is published
+    return d
+
+
+def test_sigkill_then_resume_gives_the_uninterrupted_policy(work: Path) -> None:
+    run = work / "killed"
+    proc = d2c_popen("train", "free_body.toml", "--out", "killed", "--max-iterations", ITERATIONS, "--seed", "3",
+                     "-q", cwd=work)
+    killed_at = wait_for_checkpoint(proc, run, 3)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    # Only the checkpoint is there (plus, at worst, the temporary file of a write cut short).
+    assert not (run / "policy.npz").exists()
+    assert {p.name for p in run.iterdir() if not p.name.endswith(".tmp")} == {CHECKPOINT_FILE}
+    assert checkpoint_iteration(run) >= killed_at
+    # Without --resume the unfinished run is protected.
+    r = d2c("train", "free_body.toml", "--out", "killed", "--max-iterations", ITERATIONS, "--seed", "3", cwd=work)
+    assert r.returncode == 2 and "unfinished run" in r.stderr and "--resume" in r.stderr
+    r = d2c("train", "free_body.toml", "--out", "killed", "--max-iterations", ITERATIONS, "--seed", "3", "--resume",
+            "-q", cwd=work)
+    assert r.returncode == 0, r.stderr
+    ref, got = policy_arrays(work / "ref"), policy_arrays(run)
+    assert ref.keys() == got.keys()
+    for k in ref:
+        assert np.array_equal(ref[k], got[k]), k
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["resumed_from_iteration"] >= killed_at
+    assert summary["cost_history"] == json.loads((work / "ref" / "summary.json").read_text())["cost_history"]
+    assert sorted(p.name for p in run.iterdir()) == ["model.xml", "policy.npz", "summary.json", "task.json"]
+
+
+def test_ctrl_c_checkpoints_says_how_to_resume_and_resumes_exactly(work: Path) -> None:
+    run = work / "stopped"
+    proc = d2c_popen("train", "free_body.toml", "--out", "stopped", "--max-iterations", ITERATIONS, "--seed", "3",
+                     cwd=work)
+    wait_for_checkpoint(proc, run, 2)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("d2c: error: interrupted; checkpoint at iteration"), last
+    assert "resume with: d2c train free_body.toml --out stopped --resume --seed 3 --max-iterations 40" in last
+    assert not (run / "policy.npz").exists() and (run / CHECKPOINT_FILE).is_file()
+    # Different options or a changed task are refused, naming what differs.
+    r = d2c("train", "free_body.toml", "--out", "stopped", "--max-iterations", ITERATIONS, "--seed", "4", "--resume",
+            cwd=work)
+    assert r.returncode == 2 and "--seed 3, not 4" in r.stderr and "Traceback" not in r.stderr
+    changed = (work / "free_body.toml").read_text().replace("target = [0.5, 0.3, 0.2]", "target = [0.5, 0.3, 0.3]")
+    (work / "changed.toml").write_text(changed)
+    r = d2c("train", "changed.toml", "--out", "stopped", "--max-iterations", ITERATIONS, "--seed", "3", "--resume",
+            cwd=work)
+    assert r.returncode == 2 and "different task" in r.stderr
+    # Threads do not change a number, so they may differ.
+    r = d2c("train", "free_body.toml", "--out", "stopped", "--max-iterations", ITERATIONS, "--seed", "3", "--resume",
+            "--threads", "1", "-q", cwd=work)
+    assert r.returncode == 0, r.stderr
+    ref, got = policy_arrays(work / "ref"), policy_arrays(run)
+    assert all(np.array_equal(ref[k], got[k]) for k in ref)
+
+
+def test_resume_from_any_iteration_is_bit_for_bit(tmp_path: Path) -> None:
+    """Every checkpoint state, through the file format, resumes to the same policy (gd)."""
+    for f in ("free_body.toml", "free_body.xml"):
+        (tmp_path / f).write_text((EXAMPLES / f).read_text())
+    task = taskfile.load(tmp_path / "free_body.toml")
+    config = TrainConfig(task="fb", max_iterations=12, seed=5)
+    states = []
+
+    def keep(state: dict) -> None:
+        path = tmp_path / f"c{len(states)}.npz"
+        write_npz(path, encode({"format": 1}, state))
+        states.append(decode(path)[1])
+
+    ref = train(task, config, checkpoint=keep)
+    assert len(states) == ref.open_loop.iterations == 12
+    for state in (states[0], states[6], states[-1]):
+        got = train(task, config, resume=state)
+        assert got.open_loop.history == ref.open_loop.history
+        a, b = ref.policy.arrays(), got.policy.arrays()
+        assert all(np.array_equal(a[k], b[k]) for k in a)
