@@ -150,3 +150,19 @@ def test_free_body_example_trains_toward_its_goal() -> None:
     # The dock site starts 0.62 m from the goal.
     assert s["terminal_error"] < 0.05, s["terminal_error"]
     assert s["final_cost"] < 0.05 * s["initial_cost"]
+
+
+def test_mesh_files_resolve_relative_to_the_model(pendulum_dir: Path, tmp_path_factory) -> None:
+    (pendulum_dir / "meshes").mkdir()
+    (pendulum_dir / "meshes" / "tet.obj").write_text(
+        "v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0 0 0.5\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
+    xml = (pendulum_dir / "pendulum.xml").read_text()
+    xml = xml.replace('<geom name="pole" type="capsule" fromto="0 0 0 0 0 0.5" size="0.045" mass="1"/>',
+                      '<geom name="pole" type="mesh" mesh="tet" mass="1"/>')
+    xml = xml.replace("<worldbody>", '<compiler meshdir="meshes"/><asset><mesh name="tet" file="tet.obj"/></asset><worldbody>')
+    (pendulum_dir / "pendulum.xml").write_text(xml)
+    elsewhere = tmp_path_factory.mktemp("cwd")  # not the task file's folder
+    r = d2c("train", pendulum_dir / "task.toml", "--out", "run", "--max-iterations", "2", "-q", cwd=elsewhere)
+    assert r.returncode == 0, r.stderr
+    r = d2c("evaluate", "run", "--runs", "2", "--noise", "0", cwd=elsewhere)
+    assert r.returncode == 0, r.stderr

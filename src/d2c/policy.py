@@ -5,7 +5,10 @@ physics steps, where (-) is the tangent-space difference of :mod:`d2c.system`.
 
 A run directory holds ``policy.npz`` (u_nominal (T, nu), x_nominal (T+1, nq+nv),
 K (T, nu, nx), A (T, nx, nx), B (T, nx, nu), control_low, control_high (nu,),
-substeps ()), ``model.xml``, ``task.json`` and ``summary.json``.
+substeps ()), ``model.xml``, ``task.json`` and ``summary.json``. nx = 2 nv: K, A
+and B act on tangent-space deviations (which differ from nq + nv with free or
+ball joints, whose quaternions have 4 numbers but 3 degrees of freedom).
+While training, it holds only ``checkpoint.npz`` (see :mod:`d2c.checkpoint`).
 """
 
 from __future__ import annotations

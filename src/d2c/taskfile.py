@@ -68,10 +68,25 @@ def load_spec(path: Path, config: dict[str, Any]) -> mujoco.MjSpec:
             f"{path}: model file {xml} not found (model = {model!r} is relative to the task file); fix the model path"
         )
     try:
-        return mujoco.MjSpec.from_file(os.fspath(xml))
+        spec = mujoco.MjSpec.from_file(os.fspath(xml))
     except Exception as exc:  # MuJoCo reports XML and schema errors as ValueError
         msg = " ".join(str(exc).split())
         raise TaskError(f"{path}: model {xml.name} does not load: {msg}; fix the model XML") from None
+    # build_task compiles the spec's standalone XML text, which has no file of its
+    # own to resolve mesh/texture/height-field files against: anchor their folders
+    # at the XML's folder (absolute paths), as MuJoCo does when it loads the file.
+    # Only when there are such files, so a file-free model's XML stays unchanged.
+    if _uses_files(spec):
+        spec.meshdir = os.fspath(xml.parent / spec.meshdir)
+        spec.texturedir = os.fspath(xml.parent / spec.texturedir)
+    return spec
+
+
+def _uses_files(spec: mujoco.MjSpec) -> bool:
+    for group in ("meshes", "hfields", "skins"):
+        if any(getattr(a, "file", "") for a in getattr(spec, group, [])):
+            return True
+    return any(t.file or any(t.cubefiles) for t in spec.textures)
 
 
 def load(path: str | Path) -> Task:
