@@ -114,3 +114,11 @@ def test_cli_bad_task_is_one_line_error(tmp_path):
     assert "Traceback" not in r.stderr
     assert r.stderr.strip().count("\n") == 0 and "unknown task 'nope'" in r.stderr
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("args", [["train", "pendulum", "--out", "x", "--bogus"], ["train"], ["train", "pendulum", "--out", "x", "--threads", "two"]])
+def test_cli_usage_errors_are_one_line(tmp_path, args):
+    r = subprocess.run([sys.executable, "-m", "d2c.cli"] + args, capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 2
+    assert r.stderr.startswith("d2c: error: ") and r.stderr.strip().count("\n") == 0, r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "x").exists()

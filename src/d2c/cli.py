@@ -226,8 +226,29 @@ def _task_from_run(run_dir: Path, info: dict, spec):
     return build_task(spec, config, where=str(run_dir / "task.json"))
 
 
-def main() -> None:
-    app()
+# Typer (0.29) vendors its own click; find its UsageError through a public subclass.
+_UsageError = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "UsageError")
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point. Usage errors (unknown option, missing argument) are one line too."""
+    try:
+        code = app(args=argv, standalone_mode=False)  # returns the code of a typer.Exit
+    except _UsageError as exc:
+        ctx = getattr(exc, "ctx", None)
+        if type(exc).__name__ == "NoArgsIsHelpError" and ctx is not None:
+            typer.echo(ctx.get_help())
+            sys.exit(0)
+        command = ctx.command_path if ctx is not None else "d2c"
+        typer.echo(f"d2c: error: {exc.format_message()} (see '{command} --help')", err=True)
+        sys.exit(2)
+    except typer.Abort:
+        typer.echo("d2c: error: aborted", err=True)
+        sys.exit(130)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    if isinstance(code, int) and code:
+        sys.exit(code)
 
 
 if __name__ == "__main__":
