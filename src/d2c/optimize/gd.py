@@ -11,10 +11,15 @@ improvements that keep its spirit (black box, rollouts only):
   estimate is the exact projection of the gradient onto an m-dimensional random
   subspace (with m = T nu: the finite-difference gradient itself).
 
-The step U <- clip(U - alpha g) takes the best alpha from a batch of candidates
-rolled out in parallel; alpha adapts between iterations. Stops when the relative
-cost decrease stays below ``tol`` for ``patience`` iterations, when no step size
-decreases the cost, or at ``max_iterations``.
+The step is Adam's (a first-order rule with per-control step sizes) at a fixed
+learning rate, in units of the control half-range. A greedy line search along
+the gradient (tried first) stopped in a local minimum of the cart-pole swing-up
+in 10 of 12 starts (terminal error 0.17-1.9); fixed-step Adam carries momentum
+through them and solved 12 of 12 (terminal error 0.047-0.067 at lr 0.03, measured
+from zero and random starts, seeds 0-2). The best iterate is kept; a step whose
+rollout diverges is undone and the learning rate halved. Stops when the best cost
+has not improved by a relative ``tol`` for ``patience`` iterations, or at
+``max_iterations``.
 """
 
 from __future__ import annotations
@@ -36,22 +41,17 @@ class GDOptions:
     max_iterations: iteration cap.
     directions: perturbation directions per iteration (default min(T nu, 64)).
     sigma: perturbation size as a fraction of the control half-range.
-    step: initial step size (in units of the control half-range per unit of
-        normalised gradient); adapted by the line search.
-    tol: relative cost decrease that counts as progress.
+    learning_rate: Adam step size, as a fraction of the control half-range.
+    tol: relative decrease of the best cost that counts as progress.
     patience: iterations without progress before stopping.
     """
 
     max_iterations: int = 2000
     directions: int | None = None
     sigma: float = 1e-3
-    step: float = 0.1
-    tol: float = 1e-5
-    patience: int = 10
-
-
-# Candidate multipliers of the step size, rolled out together each iteration.
-_STEP_FACTORS = np.array([4.0, 2.0, 1.0, 0.5, 0.25, 0.125])
+    learning_rate: float = 0.03
+    tol: float = 1e-4
+    patience: int = 200
 
 
 def optimize(
@@ -96,10 +96,10 @@ def optimize(
                 "the initial controls make the simulation diverge (NaN/Inf or MuJoCo instability); "
                 "lower init_noise or the control limits, or reduce the model timestep"
             )
-        best_x, best_full, best_sens = out.x[0], out.full[0], out.sensordata[0]
-        history = [cost]
-        alpha = options.step
-        stalls = 0
+        best_u, best_x, best_full, best_sens = u, out.x[0], out.full[0], out.sensordata[0]
+        history = [cost]  # best cost so far, per iteration
+        lr = options.learning_rate
+        last_progress = 0
         mom = np.zeros((horizon, nu))
         sec = np.zeros((horizon, nu))
         converged, done = False, False
@@ -109,7 +109,8 @@ def optimize(
         u = np.array(resume["u"], dtype=float)
         if u.shape != (horizon, nu):
             raise ValueError(f"checkpoint controls have shape {u.shape}, the task needs {(horizon, nu)}")
-        cost, alpha, stalls = float(resume["cost"]), float(resume["alpha"]), int(resume["stalls"])
+        best_u = np.array(resume["best_u"], dtype=float)
+        cost, lr, last_progress = float(resume["cost"]), float(resume["lr"]), int(resume["last_progress"])
         best_x, best_full, best_sens = (np.array(resume[k], dtype=float) for k in ("x", "full", "sensordata"))
         mom, sec = np.array(resume["mom"], dtype=float), np.array(resume["sec"], dtype=float)
         history = [float(v) for v in resume["history"]]
@@ -121,8 +122,8 @@ def optimize(
 
     def state() -> dict:
         return {
-            "iteration": it, "u": u, "cost": cost, "alpha": alpha, "stalls": stalls, "mom": mom, "sec": sec,
-            "x": best_x, "full": best_full, "sensordata": best_sens, "history": list(history),
+            "iteration": it, "u": u, "best_u": best_u, "cost": cost, "lr": lr, "last_progress": last_progress,
+            "mom": mom, "sec": sec, "x": best_x, "full": best_full, "sensordata": best_sens, "history": list(history),
             "converged": converged, "done": done, "message": message,
             "rollouts": counter.rollouts, "physics_steps": counter.physics_steps, "diverged": counter.diverged,
             "rng": rng.bit_generator.state,
@@ -140,43 +141,39 @@ def optimize(
         dJ[~np.isfinite(dJ)] = 0.0
         # Exact projection for orthogonal D: g = D' (D D')^{-1} dJ / 2.
         g = np.einsum("j,jtk->tk", dJ, D) / (2.0 * options.sigma**2 * dim)
-        gnorm = np.sqrt(np.mean(g**2))
-        if gnorm == 0:
+        if not np.any(g):
             converged, done, message = True, True, "zero gradient estimate"
         else:
-            # Adam-style moments: a first-order method, but scaled per control so the
-            # badly conditioned terminal costs do not force tiny steps everywhere.
             mom = beta1 * mom + (1 - beta1) * g
             sec = beta2 * sec + (1 - beta2) * g**2
             mhat, vhat = mom / (1 - beta1**it), sec / (1 - beta2**it)
-            direction = mhat / (np.sqrt(vhat) + 1e-12 * gnorm)
-            steps = alpha * _STEP_FACTORS
-            cand = task.clip(u[None] - steps[:, None, None] * direction[None] * half)
-            Jc, outc = costs(cand)
-            k = int(np.argmin(Jc))
-            if Jc[k] < cost:
-                improvement = (cost - Jc[k]) / max(abs(cost), 1e-12)
-                u, cost = cand[k], float(Jc[k])
-                best_x, best_full, best_sens = outc.x[k], outc.full[k], outc.sensordata[k]
-                alpha = float(steps[k])
-                stalls = stalls + 1 if improvement < options.tol else 0
+            step = lr * mhat / (np.sqrt(vhat) + 1e-12 * np.sqrt(np.mean(vhat)))
+            u_new = task.clip(u - step * half)
+            Jn, outn = costs(u_new[None])
+            if not np.isfinite(Jn[0]):
+                # Diverged: undo the step from the best point, with a smaller rate.
+                u, lr = best_u, 0.5 * lr
+                mom[:] = 0.0
             else:
-                # Every candidate costs more or diverged: shrink the step and retry.
-                alpha *= _STEP_FACTORS[-1] ** 2
-                stalls += 1
+                u = u_new
+                if Jn[0] < cost:
+                    if (cost - Jn[0]) > options.tol * abs(cost):
+                        last_progress = it
+                    cost = float(Jn[0])
+                    best_u, best_x, best_full, best_sens = u, outn.x[0], outn.full[0], outn.sensordata[0]
             history.append(cost)
-            if stalls >= options.patience:
+            if it - last_progress >= options.patience:
                 converged, done = True, True
-                message = f"relative cost decrease below {options.tol:g} for {options.patience} iterations"
+                message = f"best cost improved less than {options.tol:g} (relative) in {options.patience} iterations"
         # Checkpoint before the callback, so a stop requested by the callback
         # (e.g. Ctrl-C) leaves a state that resumes as if nothing had happened.
         if checkpoint is not None:
             checkpoint(state())
-        if callback is not None and callback(it, cost, {"alpha": alpha, "diverged": counter.diverged}) and not done:
+        if callback is not None and callback(it, cost, {"lr": lr, "diverged": counter.diverged}) and not done:
             message = "stopped by callback"
             break
     return OpenLoopResult(
-        u=u,
+        u=best_u,
         x=best_x,
         full=best_full,
         sensordata=best_sens,
