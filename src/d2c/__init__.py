@@ -11,9 +11,17 @@ The pieces, each a small module:
 - ``d2c.train`` / ``d2c.evaluate``: the pipeline and the noise evaluation.
 """
 
-from d2c.identify import identify_ltv
-from d2c.lqr import tvlqr
-from d2c.policy import Policy
+import os as _os
+import sys as _sys
+
+# Offscreen rendering (d2c render) needs an OpenGL back-end chosen before mujoco
+# is first imported: EGL works headless on Linux. MUJOCO_GL, if set, wins.
+if _sys.platform.startswith("linux"):
+    _os.environ.setdefault("MUJOCO_GL", "egl")
+
+from d2c.identify import identify_ltv  # noqa: E402
+from d2c.lqr import tvlqr  # noqa: E402
+from d2c.policy import Policy  # noqa: E402
 
 __version__ = "0.1.0"
 __all__ = ["identify_ltv", "tvlqr", "Policy", "__version__"]

@@ -129,6 +129,7 @@ def train_cmd(
     id_samples: Optional[int] = typer.Option(None, help="Perturbations per step for identification (default nx + nu)."),
     id_sigma: float = typer.Option(1e-6, help="Identification perturbation size."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    plot: bool = typer.Option(False, "--plot", help="Also draw the cost per iteration to DIR/cost.png."),
 ) -> None:
     """Train a D2C policy: open loop, identification, LQR; write the run directory."""
 
@@ -160,6 +161,11 @@ def train_cmd(
             if bars:
                 bars[0].close()
         s = result.summary
+        if plot:
+            from d2c.plots import plot_cost_history
+
+            plot_cost_history(s["cost_history"], out / "cost.png", title=f"{t.name}: D2C open-loop cost ({method})")
+            typer.echo(f"-> {out / 'cost.png'}")
         typer.echo(
             f"{t.name}: cost {s['initial_cost']:.6g} -> {s['final_cost']:.6g}, terminal error {s['terminal_error']:.4g}, "
             f"open loop {s['open_loop_seconds']:.2f} s ({s['iterations']} it), closed loop {s['closed_loop_seconds']:.2f} s, "
@@ -182,6 +188,7 @@ def evaluate_cmd(
     runs: int = typer.Option(100, help="Monte-Carlo runs per level."),
     seed: int = typer.Option(0, help="Seed of the noise."),
     threads: Optional[int] = typer.Option(None, help="Rollout threads (default: all cores)."),
+    plot: bool = typer.Option(False, "--plot", help="Also draw the noise curves to DIR/noise.png."),
 ) -> None:
     """Terminal error vs process noise, closed loop and open loop; writes DIR/evaluation.json."""
 
@@ -213,6 +220,13 @@ def evaluate_cmd(
             fmt = lambda v: "diverged" if v is None else f"{v:.4g}"  # noqa: E731
             typer.echo(f"{e['noise']:>6.3g}  {fmt(c['mean']):>16}  {fmt(c['std']):>9}  {fmt(o['mean']):>14}  {fmt(o['std']):>9}")
         typer.echo(f"-> {run_dir / 'evaluation.json'}")
+        if plot:
+            from d2c.plots import noise_curve, plot_noise
+
+            curves = {"D2C closed loop": noise_curve(res, "closed_loop"), "D2C open loop": noise_curve(res, "open_loop")}
+            plot_noise(curves, run_dir / "noise.png", title=f"{info.get('name', run_dir.name)}: terminal error vs process noise",
+                       runs=runs)
+            typer.echo(f"-> {run_dir / 'noise.png'}")
 
     _run(body)
 
@@ -224,6 +238,112 @@ def _task_from_run(run_dir: Path, info: dict, spec):
     config = dict(info["config"])
     # The cost sensors already in model.xml are stripped by build_task, which adds them once.
     return build_task(spec, config, where=str(run_dir / "task.json"))
+
+
+@app.command("compare")
+def compare_cmd(
+    task: str = typer.Argument(..., help="Built-in task name (see 'd2c tasks')."),
+    out: Path = typer.Option(..., "--out", "-o", help="Directory for the comparison (created; DDPG's training is kept there)."),
+    ddpg_seconds: Optional[float] = typer.Option(None, help="DDPG wall-clock training budget in seconds."),
+    ddpg_steps: Optional[int] = typer.Option(None, help="DDPG env-step budget (with --ddpg-seconds: whichever comes first)."),
+    noise_runs: int = typer.Option(100, help="Monte-Carlo runs per noise level."),
+    noise: str = typer.Option("0:1:0.05", help="Noise levels START:STOP:STEP or a comma list (fractions of max |ubar|)."),
+    seed: int = typer.Option(0, help="Seed of D2C's training and of the noise."),
+    ddpg_seed: int = typer.Option(0, help="Seed of DDPG."),
+    ddpg_net: str = typer.Option("400,300", help="DDPG actor and critic hidden layers."),
+    ddpg_lr: float = typer.Option(1e-3, help="DDPG Adam learning rate (actor and critic)."),
+    ddpg_noise_sigma: float = typer.Option(0.3, help="DDPG OU exploration noise sigma (fraction of the half-range)."),
+    ddpg_batch: int = typer.Option(256, help="DDPG minibatch size."),
+    ddpg_gamma: float = typer.Option(0.99, help="DDPG discount factor."),
+    threads: Optional[int] = typer.Option(None, help="Rollout threads for D2C and the noise runs (default: all cores)."),
+    retrain_ddpg: bool = typer.Option(False, "--retrain-ddpg", help="Train DDPG again even if DIR holds a finished training of the same settings."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Train D2C and DDPG on TASK; write comparison.json, Fig. 1 and 2 (PNG) and table.md to DIR."""
+
+    def body():
+        from d2c.baselines.ddpg import DDPGConfig, require_baselines
+        from d2c.compare import CompareConfig, compare
+        from d2c.evaluate import parse_levels
+
+        require_baselines()
+        if ddpg_seconds is None and ddpg_steps is None:
+            raise ValueError("give a DDPG budget: --ddpg-seconds S and/or --ddpg-steps N")
+        if threads is not None and threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {threads}")
+        try:
+            net = [int(v) for v in ddpg_net.split(",")]
+        except ValueError:
+            raise ValueError(f"--ddpg-net {ddpg_net!r} is not a comma list of layer sizes, e.g. 400,300") from None
+        ddpg = DDPGConfig(seconds=ddpg_seconds, steps=ddpg_steps, seed=ddpg_seed, net_arch=net, learning_rate=ddpg_lr,
+                          noise_sigma=ddpg_noise_sigma, batch_size=ddpg_batch, gamma=ddpg_gamma)
+        ddpg.check()
+        levels = [float(v) for v in parse_levels(noise)]
+        config = CompareConfig(task=task, ddpg=ddpg, levels=levels, noise_runs=noise_runs, seed=seed, threads=threads,
+                               retrain_ddpg=retrain_ddpg)
+        from tqdm import tqdm
+
+        bar = None
+
+        def progress(entry):
+            nonlocal bar
+            if quiet:
+                return
+            if bar is None:
+                total = ddpg_seconds if ddpg_seconds is not None else None
+                bar = tqdm(desc="DDPG", total=total, unit="s", file=sys.stderr, dynamic_ncols=True, mininterval=0.5,
+                           bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s{postfix}" if total else None)
+            bar.set_postfix_str(f"{entry['steps']} steps, episode cost {entry['cost']:.4g}", refresh=False)
+            done = min(entry["seconds"], bar.total) if bar.total else entry["seconds"]
+            bar.update(done - bar.n)
+
+        try:
+            rec = compare(config, out, log=lambda m: typer.echo(m, err=True), progress=progress)
+        finally:
+            if bar is not None:
+                bar.close()
+        d, g = rec["d2c"], rec["ddpg"]
+        typer.echo(
+            f"{rec['task']}: D2C {d['train_seconds']:.3g} s, terminal error {d['terminal_error']:.3g}; "
+            f"DDPG {g['train_seconds']:.4g} s ({g['env_steps']} env steps), terminal error {g['terminal_error']:.3g} -> {out}"
+        )
+        typer.echo((out / "table.md").read_text().rstrip())
+
+    _run(body)
+
+
+@app.command("render")
+def render_cmd(
+    run_dir: Path = typer.Argument(..., help="A run directory written by 'd2c train' (or a 'd2c compare' directory)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Video file to write: FILE.gif or FILE.mp4."),
+    noise: float = typer.Option(0.0, help="Process noise level (fraction of max |ubar|), as in 'd2c evaluate'."),
+    seed: int = typer.Option(0, help="Seed of the noise."),
+    camera: Optional[str] = typer.Option(None, help="Model camera name, or 'free' (default: 'fixed' if the model has it, else free)."),
+    width: int = typer.Option(480, help="Frame width in pixels."),
+    height: int = typer.Option(360, help="Frame height in pixels."),
+    nominal: Optional[bool] = typer.Option(None, "--nominal/--no-nominal", help="Draw the nominal trajectory as a ghost (default: when noise > 0)."),
+) -> None:
+    """Render the policy's closed-loop rollout headless (MUJOCO_GL=egl) to a GIF or MP4."""
+
+    def body():
+        import mujoco
+
+        from d2c.policy import MODEL_FILE, TASK_FILE, Policy, read_json
+        from d2c.render import FORMATS, render_run
+
+        if out.suffix.lower() not in FORMATS:
+            raise ValueError(f"--out {out}: give a .gif or .mp4 file name")
+        src = run_dir
+        if not (run_dir / "policy.npz").is_file() and (run_dir / "d2c" / "policy.npz").is_file():
+            src = run_dir / "d2c"
+        policy = Policy.load(src)
+        info = read_json(src / TASK_FILE)
+        t = _task_from_run(src, info, mujoco.MjSpec.from_file(str(src / MODEL_FILE)))
+        res = render_run(t, policy, out, noise=noise, seed=seed, camera=camera, width=width, height=height,
+                         nominal=nominal)
+        typer.echo(f"{res['frames']} frames at {res['fps']:.3g} fps ({res['seconds']:.2f} s) -> {out}")
+
+    _run(body)
 
 
 # Typer (0.29) vendors its own click; find its UsageError through a public subclass.

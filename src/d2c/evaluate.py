@@ -64,17 +64,30 @@ def simulate(
 
 
 def evaluate(
-    system: MujocoSystem, policy: Policy, cost: Cost, x0: np.ndarray, levels: np.ndarray, runs: int, seed: int = 0
+    system: MujocoSystem, policy: Policy, cost: Cost, x0: np.ndarray, levels: np.ndarray, runs: int, seed: int = 0,
+    u_max: float | None = None, loops: tuple[str, ...] = ("closed_loop", "open_loop"),
 ) -> dict:
-    """Terminal error statistics per noise level, closed and open loop."""
+    """Terminal error statistics per noise level, closed and open loop.
+
+    ``policy`` is anything with ``horizon``, ``control_low``, ``control_high`` and
+    ``act(t, x, noise)`` (and ``u_nominal`` for the open loop), e.g. a DDPG actor
+    (:class:`d2c.baselines.ddpg.ActorPolicy`). ``u_max`` (default max |ubar|)
+    sets the noise scale, so curves of different policies can share a D2C
+    nominal's; ``loops`` picks "closed_loop" and/or "open_loop". The same seed
+    draws the same noise for every policy.
+    """
     rng = np.random.default_rng(seed)
-    horizon, nu = policy.u_nominal.shape
-    u_max = float(np.max(np.abs(policy.u_nominal)))
+    horizon, nu = policy.horizon, len(policy.control_low)
+    if u_max is None:
+        u_max = float(np.max(np.abs(policy.u_nominal)))
+    u_max = float(u_max)
     w = rng.standard_normal((len(levels), runs, horizon, nu))
     noise = (levels[:, None, None, None] * u_max * w).reshape(-1, horizon, nu)
     result = {"u_max": u_max, "runs": runs, "seed": seed, "levels": []}
     stats = {}
     for name, fb in (("closed_loop", True), ("open_loop", False)):
+        if name not in loops:
+            continue
         xs, sens, div = simulate(system, policy, x0, noise, feedback=fb)
         err = cost.terminal_error(xs[:, -1], sens).reshape(len(levels), runs)
         stats[name] = (err, div.reshape(len(levels), runs))

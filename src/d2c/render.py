@@ -1,0 +1,242 @@
+"""Headless video of a policy's rollout (``d2c render``): GIF or MP4.
+
+The rollout is :func:`d2c.evaluate.simulate` (the same noise model as the
+evaluation: eps * u_max * w added to every control before clipping), so a
+rendered run is one of the Monte-Carlo runs of ``d2c evaluate`` at that level
+with that seed. Its controls are replayed physics step by physics step to draw
+every (or every k-th) physics step, so the video is smooth and in real time.
+
+The nominal trajectory (the noiseless open loop the feedback tracks) is drawn
+as a translucent orange "ghost" when it helps, i.e. when there is noise (by
+default; ``nominal=True/False`` forces it).
+
+Rendering is offscreen with OpenGL through EGL (``MUJOCO_GL=egl``, which d2c
+sets on Linux unless MUJOCO_GL is already set). On Debian/Ubuntu EGL needs
+``libegl1`` and a driver, e.g. ``libegl-mesa0 libgl1-mesa-dri`` (software
+rendering works). MP4 needs ``imageio-ffmpeg`` (a core dependency).
+
+Camera: by default a free camera that frames the whole motion (every moving
+geom along the run and the nominal, and the cost targets): from the side, or
+from above for tasks with position targets (the swimmers); or a model camera
+by name.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from d2c import fileio
+from d2c.evaluate import simulate
+from d2c.policy import Policy
+from d2c.system import FULL
+from d2c.task import Task
+
+FORMATS = (".gif", ".mp4")
+GHOST_RGBA = (1.0, 0.35, 0.05, 0.45)
+
+
+class RenderError(RuntimeError):
+    """Rendering is not possible here; the message says what to install or set."""
+
+
+def _free_camera(task: Task, states: np.ndarray) -> mujoco.MjvCamera:
+    """A free camera framing every moving geom over ``states`` (and the cost targets)."""
+    m = task.model
+    d = mujoco.MjData(m)
+    moving = [g for g in range(m.ngeom) if m.geom_bodyid[g] != 0 and m.body_weldid[m.geom_bodyid[g]] != 0]
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for x in states:
+        d.qpos[:] = x[: m.nq]
+        mujoco.mj_kinematics(m, d)
+        for g in moving:
+            r = min(float(m.geom_rbound[g]), 1.0) if m.geom_rbound[g] > 0 else 0.05
+            lo = np.minimum(lo, d.geom_xpos[g] - r)
+            hi = np.maximum(hi, d.geom_xpos[g] + r)
+    for p in task.cost.positions:
+        tgt = np.array(list(p.target) + [0.0] * (3 - p.dims))
+        lo, hi = np.minimum(lo, tgt - 0.05), np.maximum(hi, tgt + 0.05)
+    if not np.all(np.isfinite(lo)):
+        lo, hi = m.stat.center - m.stat.extent, m.stat.center + m.stat.extent
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+    cam.lookat[:] = 0.5 * (lo + hi)
+    top_down = bool(task.cost.positions)  # position targets: planar navigation, seen from above
+    half = 0.5 * (hi - lo)
+    # Half-extent to fit: the larger of the two visible axes (x-y from above, x-z from the side).
+    fit = max(half[0], half[1] if top_down else half[2], 0.1)
+    fovy = np.deg2rad(float(m.vis.global_.fovy))
+    cam.distance = 1.1 * fit / np.tan(fovy / 2.0) + (half[2] if top_down else half[1])
+    cam.elevation, cam.azimuth = (-89.0, 90.0) if top_down else (-10.0, 90.0)
+    return cam
+
+
+def _camera(task: Task, states: np.ndarray, name: str | None):
+    m = task.model
+    names = [m.camera(i).name for i in range(m.ncam)]
+    if name is None or name == "free":
+        return _free_camera(task, states)
+    if name not in names:
+        raise ValueError(f"--camera {name!r}: the model has cameras {', '.join(map(repr, names)) or 'none'}, or use 'free'")
+    return name
+
+
+def rollout_controls(task: Task, policy: Policy, noise: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """One run at noise level ``noise``: controls (T, nu) and control-step states (T+1, nq+nv)."""
+    rng = np.random.default_rng(seed)
+    u_max = float(np.max(np.abs(policy.u_nominal)))
+    w = rng.standard_normal((1, policy.horizon, task.nu))
+    scaled = noise * u_max * w
+    with task.system(nthread=1) as system:
+        xs, _, diverged = simulate(system, policy, task.x0, scaled, feedback=True)
+    if diverged[0]:
+        raise ValueError(f"the rollout at noise {noise:g} diverged; try a lower --noise or another --seed")
+    u = np.stack([policy.act(t, xs[:, t], scaled[:, t])[0] for t in range(policy.horizon)])
+    return u, xs[0]
+
+
+def render_frames(task: Task, policy: Policy, noise: float = 0.0, seed: int = 0, camera: str | None = None,
+                  width: int = 480, height: int = 360, max_fps: float = 50.0, nominal: bool | None = None,
+                  caption: bool = True) -> tuple[list[np.ndarray], float]:
+    """Frames (H, W, 3 uint8) of one closed-loop run and the frame rate."""
+    if width < 16 or height < 16 or width > 4096 or height > 4096:
+        raise ValueError(f"frame size {width}x{height} must be between 16 and 4096 pixels per side")
+    if not np.isfinite(noise) or noise < 0:
+        raise ValueError(f"--noise must be a finite number >= 0, got {noise}")
+    m = task.model
+    show_nominal = noise > 0 if nominal is None else bool(nominal)
+    u, xs = rollout_controls(task, policy, noise, seed)
+    dt = float(m.opt.timestep)
+    stride = max(1, int(np.ceil((1.0 / dt) / max_fps)))
+    fps = 1.0 / (dt * stride)
+
+    m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), width)
+    m.vis.global_.offheight = max(int(m.vis.global_.offheight), height)
+    system = task.system(nthread=1)
+    d, dn = mujoco.MjData(m), mujoco.MjData(m)
+    for data in (d, dn):
+        mujoco.mj_setState(m, data, system.full_state(task.x0), FULL)
+        mujoco.mj_forward(m, data)
+    cam = _camera(task, np.concatenate([xs, policy.x_nominal]), camera)
+    try:
+        renderer = mujoco.Renderer(m, height=height, width=width)
+    except Exception as exc:
+        raise RenderError(
+            f"cannot create an offscreen OpenGL context ({exc}); set MUJOCO_GL=egl and install EGL "
+            "(Debian: apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri)".replace("\n", " ")
+        ) from None
+    opt, pert = mujoco.MjvOption(), mujoco.MjvPerturb()
+    frames: list[np.ndarray] = []
+
+    def draw(t_sec: float) -> None:
+        renderer.update_scene(d, camera=cam)
+        scene = renderer.scene
+        scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0  # a plain background: clearer, and GIFs compress
+        scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        if show_nominal:
+            start = scene.ngeom
+            mujoco.mjv_addGeoms(m, dn, opt, pert, int(mujoco.mjtCatBit.mjCAT_DYNAMIC), scene)
+            for i in range(start, scene.ngeom):
+                scene.geoms[i].rgba[:] = GHOST_RGBA
+        img = renderer.render().copy()
+        if caption:
+            img = _caption(img, f"t = {t_sec:.2f} s   noise {100 * noise:g} %" + ("   ghost: nominal" if show_nominal else ""))
+        frames.append(img)
+
+    try:
+        k = 0
+        draw(0.0)
+        for t in range(policy.horizon):
+            d.ctrl[:] = u[t]
+            dn.ctrl[:] = policy.u_nominal[t]
+            for _ in range(task.substeps):
+                mujoco.mj_step(m, d)
+                mujoco.mj_step(m, dn)
+                k += 1
+                if k % stride == 0:
+                    draw(k * dt)
+        if k % stride:
+            draw(k * dt)
+    finally:
+        renderer.close()
+        system.close()
+    return frames, fps
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _caption(img: np.ndarray, text: str) -> np.ndarray:
+    from PIL import Image, ImageDraw
+
+    im = Image.fromarray(img)
+    draw = ImageDraw.Draw(im)
+    draw.rectangle([0, 0, im.width, 14], fill=(0, 0, 0))
+    draw.text((4, 2), text, fill=(255, 255, 255))
+    return np.asarray(im)
+
+
+def write_video(frames: list[np.ndarray], fps: float, out: str | Path) -> Path:
+    """Write frames to a .gif or .mp4 file atomically."""
+    out = Path(out)
+    suffix = out.suffix.lower()
+    if suffix not in FORMATS:
+        raise ValueError(f"--out {out}: give a .gif or .mp4 file name")
+    if not frames:
+        raise ValueError("no frames to write")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if suffix == ".gif":
+        from PIL import Image
+
+        # One shared palette without dithering keeps the file small.
+        palette = Image.fromarray(np.concatenate([frames[0], frames[len(frames) // 2], frames[-1]], axis=0)).quantize(
+            colors=128, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
+        images = [Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE) for f in frames]
+        buf = io.BytesIO()
+        images[0].save(buf, format="GIF", save_all=True, append_images=images[1:],
+                       duration=max(20, int(round(1000.0 / fps))), loop=0, optimize=False)
+        fileio.write_bytes(out, buf.getvalue())
+        return out
+    try:
+        import imageio.v2 as imageio
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError:
+        raise RenderError("MP4 needs imageio and imageio-ffmpeg: pip install imageio imageio-ffmpeg (or write a .gif)") from None
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".mp4", dir=out.parent)
+    os.close(fd)
+    try:
+        # yuv420p needs even frame sizes; imageio resizes odd ones (macro_block_size=2).
+        os.chmod(tmp, 0o666 & ~_umask())
+        writer = imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264", quality=7,
+                                    pixelformat="yuv420p", macro_block_size=2, ffmpeg_log_level="error")
+        try:
+            for f in frames:
+                writer.append_data(f)
+        finally:
+            writer.close()
+        os.replace(tmp, out)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return out
+
+
+def render_run(task: Task, policy: Policy, out: str | Path, noise: float = 0.0, seed: int = 0,
+               camera: str | None = None, width: int = 480, height: int = 360, nominal: bool | None = None) -> dict:
+    """Render one run of ``policy`` on ``task`` to ``out`` (.gif or .mp4)."""
+    out = Path(out)
+    if out.suffix.lower() not in FORMATS:
+        raise ValueError(f"--out {out}: give a .gif or .mp4 file name")
+    max_fps = 25.0 if out.suffix.lower() == ".gif" else 50.0
+    frames, fps = render_frames(task, policy, noise, seed, camera, width, height, max_fps=max_fps, nominal=nominal)
+    write_video(frames, fps, out)
+    return {"frames": len(frames), "fps": fps, "seconds": len(frames) / fps, "out": str(out)}
