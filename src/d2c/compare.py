@@ -16,10 +16,13 @@ Writes to the output directory DIR:
 - ``table.md``: the paper's Table I for this task, and terminal errors at a few noise levels.
 
 Definitions. *Episodic cost fraction* (paper, Section V-A): the cost of an
-episode during training divided by the converged cost, i.e. the method's final
-cost. For D2C an "episode" is an open-loop iteration (its cost after the
-update); for DDPG a training episode, run with exploration noise. The
-converged cost of DDPG is the cost of its final noiseless policy. *Noise*: at
+episode during training divided by the converged episodic cost. For D2C an
+"episode" is an open-loop iteration (its cost after the update) and the
+converged cost is the final one. For DDPG an episode is a training episode, run
+with exploration noise, and the converged cost is the median episode cost over
+the last 10 % of training (DDPG's episode costs keep jumping, so its last one
+is no plateau); ``final_cost`` is separately the cost of DDPG's final policy
+without noise, the policy that the noise curve and the table evaluate. *Noise*: at
 level eps every control gets eps * u_max * w, w ~ N(0, I), before clipping, with
 u_max = max |ubar| of the D2C nominal for all three curves and the same draws
 (:func:`d2c.evaluate.evaluate`). *Terminal error*: the task's terminal error
@@ -109,6 +112,14 @@ def _versions() -> dict:
     return v
 
 
+def converged_cost(costs: list[float]) -> float | None:
+    """DDPG's converged episodic cost: the median over the last 10 % of its training episodes."""
+    if not costs:
+        return None
+    tail = costs[-max(1, len(costs) // 10):]
+    return float(np.median(tail))
+
+
 # ------------------------------------------------------------------- D2C side
 def run_d2c(task: Task, config: CompareConfig, out: Path, log: Callable[[str], Any]) -> dict:
     """Train D2C (default method), write DIR/d2c, evaluate its noise curves."""
@@ -147,6 +158,7 @@ def run_d2c(task: Task, config: CompareConfig, out: Path, log: Callable[[str], A
         "physics_steps": s["physics_steps"],
         "initial_cost": s["initial_cost"],
         "final_cost": final,
+        "converged_cost": final,
         "terminal_error": s["terminal_error"],
         "run_dir": "d2c",
         "training": {
@@ -220,6 +232,7 @@ def run_ddpg(task: Task, config: CompareConfig, out: Path, u_max: float, log: Ca
         fileio.write_json(ddir / "noise.json", noise)
     final = float(summary["final_cost"])
     eps = training_log["episodes"]
+    converged = converged_cost([e["cost"] for e in eps])
     return {
         "train_seconds": summary["train_seconds"],
         "env_steps": summary["env_steps"],
@@ -230,6 +243,7 @@ def run_ddpg(task: Task, config: CompareConfig, out: Path, u_max: float, log: Ca
         "steps_per_second": summary.get("steps_per_second"),
         "reward_scale": summary.get("reward_scale"),
         "stop_reason": summary.get("stop_reason"),
+        "converged_cost": converged,
         "reused": reused,
         "config": summary["settings"]["ddpg"],
         "run_dir": "ddpg",
@@ -237,7 +251,7 @@ def run_ddpg(task: Task, config: CompareConfig, out: Path, u_max: float, log: Ca
             "seconds": [e["seconds"] for e in eps],
             "steps": [e["steps"] for e in eps],
             "cost": [e["cost"] for e in eps],
-            "fraction": [e["cost"] / final if final > 0 else None for e in eps],
+            "fraction": [e["cost"] / converged if converged and converged > 0 else None for e in eps],
         },
         "greedy": training_log["evaluations"],
         "_evaluation": noise["evaluation"],
@@ -273,6 +287,16 @@ def table_markdown(task: Task, d2c: dict, ddpg: dict, noise: dict) -> str:
     if paper:
         lines.append(f"| {name} (paper, Table I) | {task.horizon} | {task.control_dt:g} | {_fmt(paper['open_loop'])} "
                      f"| {_fmt(paper['closed_loop'])} | {_fmt(paper['ddpg'])} | – | – | – |")
+    greedy = [e for e in ddpg.get("greedy", []) if not e.get("diverged")]
+    best = min(greedy, key=lambda e: e["cost"]) if greedy else None
+    lines += [
+        "",
+        f"Costs: D2C {_fmt(d2c['final_cost'], 5)} after {d2c['iterations']} iterations; DDPG's final policy (no "
+        f"exploration noise) {_fmt(ddpg['final_cost'], 5)}"
+        + (f", its best noiseless evaluation during training {_fmt(best['cost'], 5)} (terminal error "
+           f"{_fmt(best['terminal_error'], 3)}) at {best['seconds']:.0f} s" if best else "")
+        + f". DDPG ran {_fmt(ddpg.get('steps_per_second'), 3)} env steps/s.",
+    ]
     levels = noise["levels"]
     picks = [i for i, eps in enumerate(levels) if any(abs(eps - p) < 1e-9 for p in (0.0, 0.1, 0.25, 0.5, 1.0))]
     if picks:
@@ -281,8 +305,9 @@ def table_markdown(task: Task, d2c: dict, ddpg: dict, noise: dict) -> str:
         for i in picks:
             cells = []
             for key in LOOPS:
-                m, s = noise[key]["mean"][i], noise[key]["std"][i]
-                cells.append("diverged" if m is None else f"{m:.3g} ± {s:.2g}")
+                m, sd = noise[key]["mean"][i], noise[key]["std"][i]
+                sd = 0.0 if sd is not None and sd <= 1e-12 * max(1.0, abs(m or 0.0)) else sd
+                cells.append("diverged" if m is None else f"{m:.3g} ± {sd:.2g}")
             lines.append(f"| {100 * levels[i]:g} % | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -102,10 +102,19 @@ def plot_training(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: str | 
     positive = True
     for name, (t, frac) in curves.items():
         t, frac = np.asarray(t, dtype=float), np.asarray(frac, dtype=float)
-        keep = t > 0
+        keep = (t > 0) & np.isfinite(frac)
+        t, frac = t[keep], frac[keep]
         c = COLORS.get(name)
-        ax.plot(t[keep], frac[keep], marker="." if keep.sum() <= 200 else None, ms=3, lw=1, label=name, color=c)
-        positive &= bool(np.all(frac[keep] > 0))
+        if t.size > 100:
+            # Many noisy episodes: faint raw curve, bold centred running median over 2 % of them.
+            w = max(5, t.size // 50)
+            h = w // 2
+            med = np.array([np.median(frac[max(0, i - h): i + h + 1]) for i in range(t.size)])
+            ax.plot(t, frac, lw=0.6, alpha=0.3, color=c)
+            ax.plot(t, med, lw=1.5, color=c, label=f"{name} (running median of {w} episodes)")
+        else:
+            ax.plot(t, frac, marker=".", ms=3, lw=1, label=name, color=c)
+        positive &= bool(np.all(frac > 0))
         if ends and name in ends and ends[name] > 0:
             ax.axvline(ends[name], color=c, ls=":", lw=1)
     ax.axhline(1.0, color="k", lw=0.8, alpha=0.5)
