@@ -1,7 +1,7 @@
 <mujoco model="cart-pole">
   <compiler angle="radian"/>
 
-  <option timestep="0.02" integrator="RK4">
+  <option timestep="0.05" integrator="RK4">
     <flag contact="disable" energy="enable"/>
   </option>
 
