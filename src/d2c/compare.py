@@ -376,7 +376,7 @@ def compare(config: CompareConfig, out: str | Path, log: Callable[[str], Any] = 
         "DDPG": (np.asarray(ddpg["training"]["seconds"]), np.array([np.nan if f is None else f for f in ddpg["training"]["fraction"]])),
     }
     plot_training(train_curves, out / "fig1_training.png", title=f"{task.name}: episodic cost fraction during training",
-                  ends={"D2C": d2c["train_seconds"], "DDPG": ddpg["train_seconds"]})
+                  ends={"D2C": d2c["train_seconds"], "DDPG": ddpg["train_seconds"]}, smooth=("DDPG",))
     fileio.write_text(out / "table.md", table_markdown(task, d2c, ddpg, noise))
     fileio.write_json(out / "comparison.json", record)
     return record

@@ -89,12 +89,13 @@ def plot_noise(curves: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], pat
 
 
 def plot_training(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path, title: str = "",
-                  ends: dict[str, float] | None = None) -> Path:
+                  ends: dict[str, float] | None = None, smooth: Sequence[str] = ()) -> Path:
     """Episodic cost fraction (cost / converged cost) vs training time, log time axis.
 
     Args:
         curves: name -> (seconds, fraction); points at t <= 0 cannot show on a log axis and are left out.
         ends: name -> total training seconds, drawn as a dotted vertical line.
+        smooth: names of noisy curves (DDPG's exploring episodes) drawn faint with a bold running median.
     """
     if not curves:
         raise ValueError("no training curves to plot")
@@ -105,7 +106,7 @@ def plot_training(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: str | 
         keep = (t > 0) & np.isfinite(frac)
         t, frac = t[keep], frac[keep]
         c = COLORS.get(name)
-        if t.size > 100:
+        if name in smooth and t.size > 100:
             # Many noisy episodes: faint raw curve, bold centred running median over 2 % of them.
             w = max(5, t.size // 50)
             h = w // 2
