@@ -63,7 +63,7 @@ def test_ddpg_time_budget():
 def test_compare_writes_everything_and_reuses_ddpg(tmp_path):
     out = tmp_path / "cmp"
     config = CompareConfig(task="pendulum", ddpg=DDPGConfig(steps=120, learning_starts=30), levels=[0.0, 0.5, 1.0],
-                           noise_runs=6)
+                           noise_runs=6, d2c_max_iterations=40)
     logs = []
     rec = compare(config, out, log=logs.append)
     saved = json.loads((out / "comparison.json").read_text())
@@ -115,6 +115,8 @@ runner = CliRunner()
         (["compare", "pendulum", "--ddpg-seconds", "5", "--noise-runs", "0", "--out", "{out}"], "--noise-runs"),
         (["compare", "pendulum", "--ddpg-seconds", "5", "--ddpg-net", "400,x", "--out", "{out}"], "--ddpg-net"),
         (["compare", "pendulum", "--ddpg-seconds", "5", "--noise", "1:0:0.1", "--out", "{out}"], "--noise"),
+        (["compare", "pendulum", "--ddpg-seconds", "5", "--max-iterations", "0", "--out", "{out}"], "--max-iterations"),
+        (["compare", "{out}/nosuch.toml", "--ddpg-seconds", "5", "--out", "{out}"], "nosuch.toml"),
     ],
 )
 def test_compare_bad_input_is_one_line_and_writes_nothing(tmp_path, args, message):
@@ -129,7 +131,8 @@ def test_compare_bad_input_is_one_line_and_writes_nothing(tmp_path, args, messag
 def test_compare_cli_small(tmp_path):
     out = tmp_path / "c"
     result = runner.invoke(app, ["compare", "pendulum", "--ddpg-steps", "90", "--ddpg-seconds", "60",
-                                 "--noise", "0,1", "--noise-runs", "3", "--out", str(out), "--quiet"])
+                                 "--noise", "0,1", "--noise-runs", "3", "--max-iterations", "20", "--out", str(out),
+                                 "--quiet"])
     assert result.exit_code == 0, result.stderr
     assert "DDPG" in result.stdout and "| inverted pendulum (measured) |" in result.stdout
     rec = json.loads((out / "comparison.json").read_text())

@@ -242,7 +242,7 @@ def _task_from_run(run_dir: Path, info: dict, spec):
 
 @app.command("compare")
 def compare_cmd(
-    task: str = typer.Argument(..., help="Built-in task name (see 'd2c tasks')."),
+    task: str = typer.Argument(..., help="Built-in task name (see 'd2c tasks') or path to a .toml task file."),
     out: Path = typer.Option(..., "--out", "-o", help="Directory for the comparison (created; DDPG's training is kept there)."),
     ddpg_seconds: Optional[float] = typer.Option(None, help="DDPG wall-clock training budget in seconds."),
     ddpg_steps: Optional[int] = typer.Option(None, help="DDPG env-step budget (with --ddpg-seconds: whichever comes first)."),
@@ -256,6 +256,7 @@ def compare_cmd(
     ddpg_batch: int = typer.Option(256, help="DDPG minibatch size."),
     ddpg_gamma: float = typer.Option(0.99, help="DDPG discount factor."),
     threads: Optional[int] = typer.Option(None, help="Rollout threads for D2C and the noise runs (default: all cores)."),
+    max_iterations: Optional[int] = typer.Option(None, help="D2C open-loop iteration cap (default: the method's own)."),
     retrain_ddpg: bool = typer.Option(False, "--retrain-ddpg", help="Train DDPG again even if DIR holds a finished training of the same settings."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
@@ -280,7 +281,7 @@ def compare_cmd(
         ddpg.check()
         levels = [float(v) for v in parse_levels(noise)]
         config = CompareConfig(task=task, ddpg=ddpg, levels=levels, noise_runs=noise_runs, seed=seed, threads=threads,
-                               retrain_ddpg=retrain_ddpg)
+                               retrain_ddpg=retrain_ddpg, d2c_max_iterations=max_iterations)
         from tqdm import tqdm
 
         bar = None

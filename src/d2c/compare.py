@@ -63,7 +63,9 @@ LOOPS = {"d2c_closed_loop": "D2C closed loop", "d2c_open_loop": "D2C open loop",
 class CompareConfig:
     """One comparison; see the module docstring.
 
+    task: a built-in task name or the path of a TOML task file.
     seed: seed of D2C's training and of the noise draws (DDPG has its own, ddpg.seed).
+    d2c_max_iterations: D2C's open-loop iteration cap (default: the method's own).
     threads: rollout threads for D2C and the noise evaluations (DDPG: ddpg.threads).
     """
 
@@ -74,6 +76,7 @@ class CompareConfig:
     seed: int = 0
     threads: int | None = None
     retrain_ddpg: bool = False
+    d2c_max_iterations: int | None = None
 
 
 def task_digest(task: Task) -> str:
@@ -127,7 +130,8 @@ def run_d2c(task: Task, config: CompareConfig, out: Path, log: Callable[[str], A
     from d2c.plots import plot_cost_history
     from d2c.train import TrainConfig, train, write_run
 
-    train_config = TrainConfig(task=config.task, seed=config.seed, threads=config.threads)
+    train_config = TrainConfig(task=config.task, seed=config.seed, threads=config.threads,
+                               max_iterations=config.d2c_max_iterations)
     stamps: list[tuple[int, float, float]] = []
     t_start = time.perf_counter()
 
@@ -315,7 +319,7 @@ def table_markdown(task: Task, d2c: dict, ddpg: dict, noise: dict) -> str:
 def compare(config: CompareConfig, out: str | Path, log: Callable[[str], Any] = print,
             progress: Callable[[dict], Any] | None = None) -> dict:
     """Run the comparison and write DIR; returns the comparison.json record."""
-    from d2c import tasks
+    from d2c import taskfile, tasks
     from d2c.baselines.ddpg import require_baselines
     from d2c.plots import plot_noise, plot_training
 
@@ -328,7 +332,9 @@ def compare(config: CompareConfig, out: str | Path, log: Callable[[str], Any] = 
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a directory")
-    task = tasks.load(config.task)
+    if config.d2c_max_iterations is not None and config.d2c_max_iterations < 1:
+        raise ValueError(f"--max-iterations must be >= 1, got {config.d2c_max_iterations}")
+    task = taskfile.load(config.task) if taskfile.looks_like_path(config.task) else tasks.load(config.task)
     out.mkdir(parents=True, exist_ok=True)
 
     d2c = run_d2c(task, config, out, log)
