@@ -104,3 +104,20 @@ def test_render_bad_input(run_dir, tmp_path, args, message):
 def test_render_not_a_run(tmp_path):
     result = runner.invoke(app, ["render", str(tmp_path), "--out", str(tmp_path / "v.gif")])
     assert result.exit_code == 2 and "policy.npz" in result.stderr
+
+
+def test_compare_without_the_extra_says_what_to_install(tmp_path):
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "for m in ('torch', 'stable_baselines3', 'gymnasium'): sys.modules[m] = None\n"
+        "from d2c.cli import main\n"
+        f"main(['compare', 'pendulum', '--ddpg-seconds', '5', '--out', {str(tmp_path / 'c')!r}])\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    err = r.stderr.strip()
+    assert err.startswith("d2c: error: DDPG needs torch") and "pip install torch==2.13.0" in err and "\n" not in err
+    assert not (tmp_path / "c").exists()

@@ -33,8 +33,11 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from d2c.system import SimulationDiverged
     from d2c.task import TaskError
     from d2c.train import TrainError
+    from d2c.baselines.ddpg import MissingBaselines
+    from d2c.render import RenderError
 
-    return (TaskError, RunDirError, TrainError, SimulationDiverged, ValueError, FileNotFoundError, PermissionError)
+    return (TaskError, RunDirError, TrainError, SimulationDiverged, ValueError, FileNotFoundError, PermissionError,
+            MissingBaselines, RenderError)
 
 
 def _run(fn, *args, **kwargs):

@@ -36,8 +36,12 @@ if TYPE_CHECKING:  # gymnasium is optional: d2c.envs is imported where it is use
     from d2c.envs import D2CEnv
 
 
+class MissingBaselines(ImportError):
+    """The optional DDPG dependencies (torch, stable-baselines3, gymnasium) are not installed."""
+
+
 def require_baselines() -> None:
-    """Raise a one-line ImportError if the optional DDPG dependencies are missing."""
+    """Raise MissingBaselines (one line: what to install) if the optional DDPG dependencies are missing."""
     missing = []
     for mod in ("torch", "stable_baselines3", "gymnasium"):
         try:
@@ -45,7 +49,7 @@ def require_baselines() -> None:
         except ImportError:
             missing.append(mod)
     if missing:
-        raise ImportError(
+        raise MissingBaselines(
             f"DDPG needs {', '.join(missing)}: pip install torch==2.13.0 (the CPU build, first), "
             "then pip install 'd2c[baselines]'"
         )
