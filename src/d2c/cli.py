@@ -322,7 +322,7 @@ def render_cmd(
     out: Path = typer.Option(..., "--out", "-o", help="Video file to write: FILE.gif or FILE.mp4."),
     noise: float = typer.Option(0.0, help="Process noise level (fraction of max |ubar|), as in 'd2c evaluate'."),
     seed: int = typer.Option(0, help="Seed of the noise."),
-    camera: Optional[str] = typer.Option(None, help="Model camera name, or 'free' (default: 'fixed' if the model has it, else free)."),
+    camera: Optional[str] = typer.Option(None, help="Model camera name (default 'free': a free camera framing the whole motion, from above for position targets)."),
     width: int = typer.Option(480, help="Frame width in pixels."),
     height: int = typer.Option(360, help="Frame height in pixels."),
     nominal: Optional[bool] = typer.Option(None, "--nominal/--no-nominal", help="Draw the nominal trajectory as a ghost (default: when noise > 0)."),
