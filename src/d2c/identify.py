@@ -64,29 +64,46 @@ def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray) -> tuple[n
     return AB[:, :, :nx].copy(), AB[:, :, nx:].copy()
 
 
-def perturbation_directions(rng: np.random.Generator, n: int, dim: int, kind: str = "orthogonal") -> np.ndarray:
-    """(n, dim) unit-RMS perturbation directions.
+def perturbation_directions(
+    rng: np.random.Generator, n: int, dim: int, kind: str = "orthogonal", groups: int | None = None
+) -> np.ndarray:
+    """(n, dim) unit-RMS perturbation directions, or (groups, n, dim) independent sets.
 
     ``orthogonal``: blocks of a random orthogonal basis (times sqrt(dim)), so
     that with n = dim the regressors are exactly orthogonal and the least
-    squares is perfectly conditioned. ``gaussian``: i.i.d. standard normal, as in
-    the paper.
+    squares is perfectly conditioned. With ``groups`` (e.g. one per time step),
+    every group gets its own blocks, so each group's n directions are orthogonal
+    by themselves; the blocks of all groups come from one batched QR.
+    ``gaussian``: i.i.d. standard normal, as in the paper.
     """
-    if kind == "gaussian":
-        return rng.standard_normal((n, dim))
-    if kind != "orthogonal":
+    if kind not in ("orthogonal", "gaussian"):
         raise ValueError(f"unknown perturbation kind {kind!r}; use 'orthogonal' or 'gaussian'")
+    if groups is None:
+        if kind == "gaussian":
+            return rng.standard_normal((n, dim))
+        blocks = []
+        remaining = n
+        while remaining > 0:
+            k = min(remaining, dim)
+            # Reduced QR of a (dim, k) Gaussian: k orthonormal columns, uniformly
+            # distributed, at O(dim k^2) cost instead of a full dim x dim basis.
+            q, r = np.linalg.qr(rng.standard_normal((dim, k)))
+            q = q * np.sign(np.diag(r))
+            blocks.append(q.T)
+            remaining -= k
+        return np.concatenate(blocks, axis=0) * np.sqrt(dim)
+    g = int(groups)
+    if kind == "gaussian":
+        return rng.standard_normal((g, n, dim))
     blocks = []
     remaining = n
     while remaining > 0:
         k = min(remaining, dim)
-        # Reduced QR of a (dim, k) Gaussian: k orthonormal columns, uniformly
-        # distributed, at O(dim k^2) cost instead of a full dim x dim basis.
-        q, r = np.linalg.qr(rng.standard_normal((dim, k)))
-        q = q * np.sign(np.diag(r))
-        blocks.append(q.T)
+        q, r = np.linalg.qr(rng.standard_normal((g, dim, k)))  # batched over the groups
+        q = q * np.sign(np.diagonal(r, axis1=1, axis2=2))[:, None, :]
+        blocks.append(q.transpose(0, 2, 1))
         remaining -= k
-    return np.concatenate(blocks, axis=0) * np.sqrt(dim)
+    return np.concatenate(blocks, axis=1) * np.sqrt(dim)
 
 
 def collect_perturbations(
@@ -101,17 +118,23 @@ def collect_perturbations(
     control_low: np.ndarray | None = None,
     control_high: np.ndarray | None = None,
     kind: str = "orthogonal",
+    central: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Perturbation data around a nominal trajectory, with central differences.
+    """Perturbation data around a nominal trajectory, by central or forward differences.
 
-    For every sample n and step t, the simulator is started at xbar_t (+) dx and
-    at xbar_t (-) dx, driven for one control step with ubar_t + du and
-    ubar_t - du, and dx_{t+1} is half the difference of the two end states.
-    Central differences cancel the second-order terms, so the only error left is
-    O(sigma^2) curvature, except where the physics is not smooth: the swimmers'
-    quadratic fluid drag |v| v at rest gives an O(sigma) error. sigma = 1e-6 was
-    the most accurate size against ``mjd_transitionFD`` on the built-in tasks
-    (max error 5e-6 in A_t on swimmer3 at rest, 1e-4: 7e-4, 1e-7: 4e-5 from rounding). Near a control limit the perturbation centre is moved
+    Central (default): for every sample n and step t, the simulator is started at
+    xbar_t (+) dx and at xbar_t (-) dx, driven for one control step with
+    ubar_t + du and ubar_t - du, and dx_{t+1} is half the difference of the two
+    end states. Central differences cancel the second-order terms, so the only
+    error left is O(sigma^2) curvature, except where the physics is not smooth:
+    the swimmers' quadratic fluid drag |v| v at rest gives an O(sigma) error.
+    sigma = 1e-6 was the most accurate size against ``mjd_transitionFD`` on the
+    built-in tasks (max error 5e-6 in A_t on swimmer3 at rest, 1e-4: 7e-4, 1e-7:
+    4e-5 from rounding). Forward (``central=False``): one unperturbed rollout per
+    step and one per sample, dx_{t+1} the difference; N + 1 instead of 2 N
+    rollouts, with an O(sigma) curvature error that a smaller sigma makes
+    negligible for smooth dynamics (see ``d2c.optimize.ilqr.ILQROptions`` for
+    the measurements). Near a control limit the perturbation centre is moved
     inside the box by 4 sigma (and du clipped to 4 sigma), so MuJoCo's control
     clamping never halves the identified B_t.
 
@@ -124,16 +147,19 @@ def collect_perturbations(
         sigma_x, sigma_u: perturbation sizes (scalars or per-component).
         control_low, control_high: the box the controls must stay in.
         kind: ``orthogonal`` or ``gaussian`` directions (see perturbation_directions).
+        central: central (True) or forward (False) differences.
 
     Returns:
         dX (N, T, nx), dU (N, T, nu), dX_next (N, T, nx) for :func:`identify_ltv`.
-        Uses 2 N T one-step rollouts (2 N trajectories' worth of physics steps).
+        Uses 2 N T (central) or (N + 1) T (forward) one-step rollouts, each of
+        ``substeps`` physics steps (no sensors are evaluated).
     """
     horizon, nu = u_nominal.shape
     nx = system.nx
     n = samples or nx + nu
     sig = np.concatenate([np.broadcast_to(np.asarray(sigma_x, float), (nx,)), np.broadcast_to(np.asarray(sigma_u, float), (nu,))])
-    Z = perturbation_directions(rng, n * horizon, nx + nu, kind).reshape(n, horizon, nx + nu)
+    # Directions drawn per time step, so the n samples of each step are orthogonal.
+    Z = perturbation_directions(rng, n, nx + nu, kind, groups=horizon).transpose(1, 0, 2)  # (n, T, nx+nu)
     if kind == "gaussian":
         Z = np.clip(Z, -4.0, 4.0)
     Z = Z * sig
@@ -144,9 +170,20 @@ def collect_perturbations(
         u_centre = np.clip(u_centre, control_low + margin, control_high - margin)
     x_nominal = system.state_of(full_nominal[:horizon])  # (T, nq+nv)
     # Initial full states: the nominal's (time, act, mocap...) with x replaced.
-    starts = np.stack([system.with_x(full_nominal[:horizon], system.add(x_nominal[None], sign * dX)) for sign in (1.0, -1.0)])
-    controls = np.stack([u_centre[None] + dU, u_centre[None] - dU])  # (2, n, T, nu)
-    out = system.rollout_full(starts.reshape(-1, system.nstate), controls.reshape(-1, 1, nu))
-    x_end = out.x[:, 1].reshape(2, n, horizon, -1)
-    dX_next = 0.5 * system.diff(x_end[0], x_end[1])
+    if central:
+        signs = (1.0, -1.0)
+    else:  # the unperturbed step, then the perturbed ones
+        signs = (0.0, 1.0)
+    starts = np.stack([system.with_x(full_nominal[:horizon], system.add(x_nominal[None], sign * dX)) for sign in signs])
+    controls = np.stack([u_centre[None] + sign * dU for sign in signs])  # (2, n, T, nu)
+    if not central:
+        # the unperturbed step is the same for every sample: roll it out once
+        starts, controls = np.concatenate([starts[0, :1], starts[1]]), np.concatenate([controls[0, :1], controls[1]])
+    out = system.rollout_full(starts.reshape(-1, system.nstate), controls.reshape(-1, 1, nu), sensors=False)
+    if central:
+        x_end = out.x[:, 1].reshape(2, n, horizon, -1)
+        dX_next = 0.5 * system.diff(x_end[0], x_end[1])
+    else:
+        x_end = out.x[:, 1].reshape(n + 1, horizon, -1)
+        dX_next = system.diff(x_end[1:], x_end[:1])
     return dX, dU, dX_next

@@ -1,4 +1,5 @@
-"""Time-varying LQR by the backward Riccati recursion (paper Sec. IV-C).
+"""Backward Riccati recursions: time-varying LQR (paper Sec. IV-C) and the iLQR
+backward pass with box control limits (below).
 
 Problem: minimise sum_{t=0}^{T-1} (dx_t' Q_t dx_t + du_t' R_t du_t) + dx_T' Q_T dx_T
 subject to dx_{t+1} = A_t dx_t + B_t du_t.
@@ -10,7 +11,10 @@ Shapes: A (T, nx, nx), B (T, nx, nu), K (T, nu, nx), P (T+1, nx, nx).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
+from scipy.linalg.lapack import dposv as _posv
 
 
 def _per_step(M: np.ndarray, horizon: int, n: int, name: str) -> np.ndarray:
@@ -66,3 +70,225 @@ def tvlqr(
         Pt = Qs[t] + Acl.T @ Pn @ Acl + K[t].T @ Rs[t] @ K[t]
         P[t] = 0.5 * (Pt + Pt.T)
     return K, P
+
+
+# ---------------------------------------------------------------------------
+# iLQR backward pass with box control limits (Tassa, Mansard, Todorov 2014)
+#
+# Pure functions, arrays in and arrays out. Shapes: T steps, nx state-difference
+# dimension, nu controls; A (T, nx, nx), B (T, nx, nu), cost derivatives
+# lx (T+1, nx), lxx (T+1, nx, nx), lu (T, nu), luu (T, nu, nu), lux (T, nu, nx),
+# index T of lx/lxx being the terminal cost. Outputs: feedforward k (T, nu),
+# feedback K (T, nu, nx), with du_t = alpha k_t + K_t dx_t (the same sign
+# convention as tvlqr).
+# ---------------------------------------------------------------------------
+
+
+@dataclass
+class BoxQPResult:
+    """Solution of min 0.5 x'Hx + g'x s.t. lower <= x <= upper.
+
+    x: (n,) minimiser; free: (n,) bool, the components not held at a bound;
+    chol: Cholesky factor of H restricted to the free set (None if none free);
+    ok: False if H restricted to the free set is not positive definite.
+    """
+
+    x: np.ndarray
+    free: np.ndarray
+    chol: np.ndarray | None
+    ok: bool
+
+
+def box_qp(
+    H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray, x0: np.ndarray | None = None,
+    max_iterations: int = 100, tol: float = 1e-10,
+) -> BoxQPResult:
+    """Projected-Newton solver for a small box-constrained QP (Tassa et al. 2014, Alg. 3).
+
+    Each iteration fixes the components at a bound whose gradient pushes
+    outward (the clamped set), takes the Newton step on the others, and does an
+    Armijo line search along the projection onto the box. Converges in a few
+    iterations from a warm start; terminates after ``max_iterations`` at most.
+
+    Args:
+        H: (n, n) symmetric Hessian; g: (n,) gradient at 0.
+        lower, upper: (n,) bounds with lower <= 0 <= upper not required.
+        x0: warm start (clamped into the box); default 0 clamped.
+        max_iterations: iteration cap; tol: stop when the free gradient norm
+            or the relative improvement is below it.
+    """
+    n = g.shape[0]
+    x = np.clip(np.zeros(n) if x0 is None else x0, lower, upper)
+    value = x @ g + 0.5 * x @ H @ x
+    free = np.ones(n, dtype=bool)
+    chol = None
+    ok = True
+    previous_free = None
+    for _ in range(max_iterations):
+        grad = g + H @ x
+        clamped = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
+        free = ~clamped
+        if not free.any():
+            chol = None
+            break
+        if previous_free is None or np.any(free != previous_free):
+            try:
+                chol = np.linalg.cholesky(H[np.ix_(free, free)])
+            except np.linalg.LinAlgError:
+                return BoxQPResult(x=x, free=free, chol=None, ok=False)
+            previous_free = free
+        if np.linalg.norm(grad[free]) < tol:
+            break
+        # Newton step on the free set, with the clamped components held.
+        grad_held = g[free] + H[np.ix_(free, clamped)] @ x[clamped]
+        search = np.zeros(n)
+        y = np.linalg.solve(chol, -grad_held)
+        search[free] = np.linalg.solve(chol.T, y) - x[free]
+        slope = search @ grad
+        if slope >= 0:  # no descent left (rounding level)
+            break
+        step = 1.0
+        while True:
+            candidate = np.clip(x + step * search, lower, upper)
+            cand_value = candidate @ g + 0.5 * candidate @ H @ candidate
+            if cand_value - value <= 0.1 * step * slope or step < 1e-12:
+                break
+            step *= 0.6
+        if step < 1e-12:
+            break
+        improvement = value - cand_value
+        x, value = candidate, cand_value
+        if improvement < tol * (1.0 + abs(value)):
+            # recompute the free set and its factor at the final point
+            grad = g + H @ x
+            clamped = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
+            free = ~clamped
+            if free.any() and np.any(free != previous_free):
+                try:
+                    chol = np.linalg.cholesky(H[np.ix_(free, free)])
+                except np.linalg.LinAlgError:
+                    return BoxQPResult(x=x, free=free, chol=None, ok=False)
+            elif not free.any():
+                chol = None
+            break
+    return BoxQPResult(x=x, free=free, chol=chol, ok=ok)
+
+
+@dataclass
+class BackwardPass:
+    """Result of :func:`ilqr_backward`.
+
+    k (T, nu), K (T, nu, nx): the step du_t = alpha k_t + K_t dx_t.
+    expected: (2,) terms of the predicted cost change for a step alpha,
+        dJ(alpha) = alpha expected[0] + alpha^2 expected[1] (negative: a decrease).
+    failed_at: -1, or the step t where the regularised Q_uu was not positive
+        definite (the caller raises the regularisation and retries).
+    clamped: number of (t, control) pairs held at a limit.
+    """
+
+    k: np.ndarray
+    K: np.ndarray
+    expected: np.ndarray
+    failed_at: int = -1
+    clamped: int = 0
+
+
+def ilqr_backward(
+    A: np.ndarray, B: np.ndarray,
+    lx: np.ndarray, lxx: np.ndarray, lu: np.ndarray, luu: np.ndarray, lux: np.ndarray | None,
+    mu: float, du_low: np.ndarray, du_high: np.ndarray, k_warm: np.ndarray | None = None,
+    regularization: str = "state",
+) -> BackwardPass:
+    """One iLQR backward pass with box limits on the control steps.
+
+    The Q function of step t (Gauss-Newton: the dynamics' second derivatives are
+    dropped) is built from the cost-to-go (Vx, Vxx) of t+1; Levenberg-Marquardt
+    regularisation is on the *state* of the next step, Vxx + mu I, as in Tassa,
+    Erez, Todorov 2012: it keeps the step close to the nominal in state space and
+    is what the regularised Q_uu, Q_ux below use. The feedforward step solves
+    the box-QP min_du 0.5 du'Quu du + Qu'du s.t. du_low_t <= du <= du_high_t
+    (projected Newton, warm-started from k_warm); the feedback gains are those
+    of the free controls (zero rows for controls held at a limit), so a
+    feedback correction never pushes a clamped control through its limit. The
+    value update uses the unregularised Q blocks (Tassa 2012, eq. 11).
+
+    Args:
+        A, B, lx, lxx, lu, luu, lux: see the section comment (lux None: zero).
+        mu: regularisation, >= 0.
+        du_low, du_high: (T, nu) limits of du_t (low - ubar_t, high - ubar_t).
+        k_warm: (T, nu) warm start of the box-QPs (the previous k).
+        regularization: ``state`` (Vxx + mu I, the default) or ``control``
+            (Quu + mu I, the classic Levenberg-Marquardt form).
+
+    Returns:
+        BackwardPass (``failed_at`` >= 0 when mu was too small).
+    """
+    horizon, nx, _ = A.shape
+    nu = B.shape[2]
+    m = nx + nu
+    F = np.concatenate([A, B], axis=2)  # (T, nx, m)
+    # Stage Hessians [[lxx, lux'], [lux, luu]] and gradients [lx; lu], all t at once.
+    L = np.zeros((horizon, m, m))
+    L[:, :nx, :nx] = lxx[:horizon]
+    L[:, nx:, nx:] = luu
+    if lux is not None:
+        L[:, nx:, :nx] = lux
+        L[:, :nx, nx:] = lux.transpose(0, 2, 1)
+    ell = np.concatenate([lx[:horizon], lu], axis=1)  # (T, m)
+    if regularization == "state":
+        R_reg = B.transpose(0, 2, 1) @ F  # (T, nu, m): [B'A | B'B], the regulariser's u rows
+    elif regularization == "control":
+        R_reg = np.broadcast_to(np.concatenate([np.zeros((nu, nx)), np.eye(nu)], axis=1), (horizon, nu, m))
+    else:
+        raise ValueError(f"regularization must be 'state' or 'control', got {regularization!r}")
+    Ft = F.transpose(0, 2, 1).copy()
+    k = np.zeros((horizon, nu))
+    K = np.zeros((horizon, nu, nx))
+    expected = np.zeros(2)
+    clamped_total = 0
+    Vx = lx[horizon].copy()
+    Vxx = lxx[horizon].copy()
+    M = np.zeros((m, nx))
+    M[:nx] = np.eye(nx)
+    rhs = np.empty((nu, nx + 1))
+    regularised = bool(mu)
+    for t in range(horizon - 1, -1, -1):
+        Ftt = Ft[t]
+        Q = L[t] + Ftt @ (Vxx @ F[t])  # (m, m), symmetric: L and Vxx are
+        q = ell[t] + Ftt @ Vx  # (m,)
+        Qu = q[nx:]
+        Qreg = Q[nx:] + mu * R_reg[t] if regularised else Q[nx:]  # (nu, m): [Qux_reg | Quu_reg]
+        Quu_reg = Qreg[:, nx:]
+        lo, hi = du_low[t], du_high[t]
+        # Fast path: the unconstrained minimiser, when it lies inside the box.
+        # One LAPACK call factors Quu (the positive-definiteness test) and
+        # solves for k and K together.
+        rhs[:, 0] = Qu
+        rhs[:, 1:] = Qreg[:, :nx]
+        _, sol, info = _posv(Quu_reg, rhs, lower=False, overwrite_a=False, overwrite_b=False)
+        if info != 0:
+            return BackwardPass(k=k, K=K, expected=expected, failed_at=t, clamped=clamped_total)
+        kt = -sol[:, 0]
+        if (kt >= lo).all() and (kt <= hi).all():
+            Kt = -sol[:, 1:]
+        else:
+            res = box_qp(Quu_reg, Qu, lo, hi, None if k_warm is None else k_warm[t])
+            if not res.ok:
+                return BackwardPass(k=k, K=K, expected=expected, failed_at=t, clamped=clamped_total)
+            kt = res.x
+            Kt = np.zeros((nu, nx))
+            if res.chol is not None:
+                free = res.free
+                Kt[free] = -np.linalg.solve(res.chol.T, np.linalg.solve(res.chol, Qreg[free, :nx]))
+            clamped_total += int(nu - res.free.sum())
+        k[t] = kt
+        K[t] = Kt
+        Qk = Q[:, nx:] @ kt  # (m,): [Qxu k; Quu k]
+        expected[0] += kt @ Qu
+        expected[1] += 0.5 * (kt @ Qk[nx:])
+        # [I; K]' Q [I; K] and [I; K]' (q + Q[:, u] k): the unregularised value update.
+        M[nx:] = Kt
+        Vxx = M.T @ (Q @ M)
+        Vxx = 0.5 * (Vxx + Vxx.T)  # rounding would otherwise break the symmetry over T steps
+        Vx = M.T @ (q + Qk)
+    return BackwardPass(k=k, K=K, expected=expected, failed_at=-1, clamped=clamped_total)

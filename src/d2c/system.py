@@ -13,12 +13,14 @@ Notation used throughout d2c
   ``(N, T, nu)``, sensor data ``(N, T+1, nsensordata)``.
 
 The D2C algorithms touch the simulator only through :meth:`MujocoSystem.rollout`
-(and :meth:`MujocoSystem.step_batch` for feedback rollouts): no analytic
-derivatives of the dynamics are used anywhere except in ``--method ilqr-model``.
+(and :meth:`MujocoSystem.stepper` for feedback rollouts, which must be stepped
+one control step at a time): no analytic derivatives of the dynamics are used
+anywhere except in ``--method ilqr-model``.
 """
 
 from __future__ import annotations
 
+import copy
 import os
 from dataclasses import dataclass
 
@@ -87,6 +89,11 @@ class MujocoSystem:
         )
         self._data = mujoco.MjData(model)
         self._thread_data = [mujoco.MjData(model) for _ in range(self.nthread)]
+        # A copy with sensors switched off, for rollouts that only need states
+        # (identification): the suite models evaluate dozens of sensors per step.
+        self._model_nosensor = copy.copy(model)
+        self._model_nosensor.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+        self._nosensor_data = [mujoco.MjData(self._model_nosensor) for _ in range(self.nthread)]
         self._pool: mujoco.rollout.Rollout | None = None
         mujoco.mj_resetData(model, self._data)
         self._template = np.empty(self.nstate)
@@ -179,7 +186,9 @@ class MujocoSystem:
         return np.concatenate([q.reshape(dx.shape[:-1] + (nq,)), vel], axis=-1)
 
     # -------------------------------------------------------------- rollouts
-    def rollout_full(self, initial_full: np.ndarray, controls: np.ndarray, check: bool = True) -> Rollouts:
+    def rollout_full(
+        self, initial_full: np.ndarray, controls: np.ndarray, check: bool = True, sensors: bool = True
+    ) -> Rollouts:
         """Open-loop rollouts from full physics states.
 
         Args:
@@ -187,6 +196,10 @@ class MujocoSystem:
             controls: (N, T, nu) or (T, nu) controls, one per control step.
             check: raise if any rollout diverged; with False, callers read
                 ``Rollouts.diverged`` and decide (e.g. reject a line-search step).
+            sensors: with False, sensors are not evaluated and the extra physics
+                step that yields the sensors at x_T is skipped; ``sensordata``
+                then has 0 columns. Rollouts that need only states (one-step
+                identification rollouts: half the physics) use this.
 
         Returns:
             Rollouts with x, sensordata and full of shape (N, T+1, ...).
@@ -207,20 +220,21 @@ class MujocoSystem:
         s = self.substeps
         # One extra physics step at the end: sensors are computed before each
         # step's integration, so that step's sensor data is the one *at* x_T.
-        ctrl = np.empty((n, horizon * s + 1, self.nu))
+        extra = 1 if sensors else 0
+        ctrl = np.empty((n, horizon * s + extra, self.nu))
         ctrl[:, : horizon * s] = np.repeat(controls, s, axis=1)
-        ctrl[:, -1] = controls[:, -1] if horizon else 0.0
-        state, sensordata = self._rollout_pool().rollout(
-            self.model, self._thread_data, initial_full, ctrl, skip_checks=False
-        )
+        if extra:
+            ctrl[:, -1] = controls[:, -1] if horizon else 0.0
+        model, data = (self.model, self._thread_data) if sensors else (self._model_nosensor, self._nosensor_data)
+        state, sensordata = self._rollout_pool().rollout(model, data, initial_full, ctrl, skip_checks=False)
         full = np.empty((n, horizon + 1, self.nstate))
         full[:, 0] = initial_full
         full[:, 1:] = state[:, s - 1 : horizon * s : s]
-        sens = sensordata[:, 0 : horizon * s + 1 : s]
+        sens = sensordata[:, 0 : horizon * s + 1 : s] if sensors else np.empty((n, horizon + 1, 0))
         # MuJoCo resets an unstable simulation to qpos0 with time 0 and carries
         # on, so a clock that does not advance by exactly one step flags it.
         times = state[:, :, 0]
-        expected = initial_full[:, :1] + self.model.opt.timestep * np.arange(1, horizon * s + 2)
+        expected = initial_full[:, :1] + self.model.opt.timestep * np.arange(1, horizon * s + 1 + extra)
         diverged = ~np.all(np.isfinite(full), axis=(1, 2)) | ~np.all(np.isfinite(sens), axis=(1, 2))
         diverged |= np.any(np.abs(times - expected) > 1e-6 * (1.0 + np.abs(expected)), axis=1)
         if check and diverged.any():
@@ -229,6 +243,10 @@ class MujocoSystem:
                 "reduce the timestep, the control limits or the initial controls"
             )
         return Rollouts(x=self.state_of(full), sensordata=sens, full=full, diverged=diverged)
+
+    def stepper(self, n: int) -> "Stepper":
+        """A stepper for feedback rollouts of n trajectories (see :class:`Stepper`)."""
+        return Stepper(self, n)
 
     def rollout(self, x0: np.ndarray, controls: np.ndarray, check: bool = True) -> Rollouts:
         """Open-loop rollouts from states x0 ((N or 1, nq+nv)) at time 0."""
@@ -245,3 +263,50 @@ class MujocoSystem:
             mujoco.mj_forward(self.model, d)
             out[i] = d.sensordata
         return out.reshape(x.shape[:-1] + (self.nsensordata,))
+
+
+class Stepper:
+    """Steps a batch of n trajectories one control step at a time (feedback rollouts).
+
+    A feedback law needs the state before choosing each control, so such a
+    rollout cannot be one open-loop ``mujoco.rollout`` call. Each
+    :meth:`step` is one ``mujoco.rollout`` call of ``substeps`` physics steps on
+    the *calling* thread, with preallocated buffers and no argument checks: for
+    the small batches of a line search, waking a thread pool every control step
+    costs more than the physics (measured: 2-3x slower on 2 threads).
+
+    After ``step(full, u)``: :attr:`sensordata` holds the sensors *at* ``full``
+    (MuJoCo evaluates them before integrating), and the return value is the
+    full state one control step later. The sensors at the final state need one
+    more :meth:`step` (with any control), exactly as :meth:`MujocoSystem.rollout_full`
+    spends one extra physics step for them. Results are identical to
+    ``rollout_full`` driven with the same controls.
+    """
+
+    def __init__(self, system: MujocoSystem, n: int) -> None:
+        self.system = system
+        self.n = int(n)
+        self._pool = mujoco.rollout.Rollout(nthread=0)
+        self._models = [system.model] * self.n
+        self._data = [mujoco.MjData(system.model)]
+        s = system.substeps
+        self._ctrl = np.empty((self.n, s, system.nu))
+        self._state = np.empty((self.n, s, system.nstate))
+        self._sens = np.empty((self.n, s, system.nsensordata))
+
+    @property
+    def sensordata(self) -> np.ndarray:
+        """(n, nsensordata) sensors at the states passed to the last :meth:`step`."""
+        return self._sens[:, 0]
+
+    def step(self, full: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Full states (n, nstate) after one control step with controls u (n, nu) from full (n, nstate)."""
+        self._ctrl[:] = u[:, None, :]
+        self._pool.rollout(
+            self._models, self._data, np.ascontiguousarray(full), self._ctrl,
+            skip_checks=True, nstep=self.system.substeps, state=self._state, sensordata=self._sens,
+        )
+        return self._state[:, -1].copy()
+
+    def close(self) -> None:
+        self._pool.close()

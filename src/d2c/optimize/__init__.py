@@ -15,6 +15,9 @@ that touches the simulator only through rollouts. The contract every optimiser k
 - Candidates whose rollout diverges (``Rollouts.diverged``) are rejected like a
   cost increase, never accepted, and no NaN/Inf ever reaches the result.
 
+- :mod:`d2c.optimize.ilqr`: iLQR with box limits; A_t, B_t identified from
+  perturbed rollouts every iteration (``ilqr``, the default) or from MuJoCo's
+  finite-difference derivatives (``ilqr-model``, the model-based reference).
 - :mod:`d2c.optimize.gd`: the paper's gradient descent with a perturbation
   (zeroth-order) gradient estimate, Sec. IV-A.
 """
@@ -70,7 +73,7 @@ class RolloutCounter:
         self.physics_steps = 0
         self.diverged = 0  # rollouts flagged by Rollouts.diverged (and rejected)
 
-    def add(self, n: int, control_steps: int) -> None:
-        """n rollouts of control_steps control steps each (+1 sensor step)."""
+    def add(self, n: int, control_steps: int, sensors: bool = True) -> None:
+        """n rollouts of control_steps control steps each (+1 sensor step unless sensors=False)."""
         self.rollouts += n
-        self.physics_steps += n * (control_steps * self.substeps + 1)
+        self.physics_steps += n * (control_steps * self.substeps + (1 if sensors else 0))

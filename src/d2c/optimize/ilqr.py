@@ -1,0 +1,296 @@
+"""iLQR with box control limits, model-free or with model derivatives.
+
+One iteration around the nominal (xbar, ubar), cost J:
+
+1. linearise: A_t, B_t for every t at once. ``derivatives="rollouts"`` (the
+   ``ilqr`` method, model-free): :func:`d2c.identify.collect_perturbations`
+   (one-control-step central-difference rollouts at every t in one batched
+   call) and the least squares of :func:`d2c.identify.identify_ltv`.
+   ``derivatives="model"`` (``ilqr-model``): :mod:`d2c.model_derivatives`
+   (MuJoCo's ``mjd_transitionFD``; own finite differences for RK4).
+2. cost derivatives: analytic (Gauss-Newton), :meth:`d2c.cost.Cost.derivatives`.
+3. backward pass: :func:`d2c.lqr.ilqr_backward` (box-QP for the limits,
+   Levenberg-Marquardt regularisation mu on Vxx).
+4. forward pass / line search: closed-loop rollouts
+   u_t = clip(ubar_t + alpha k_t + K_t (x_t (-) xbar_t)) for a batch of step
+   sizes alpha at once, stepped one control step at a time (the feedback needs
+   x_t). A candidate is accepted only if its cost is lower than J, it did not
+   diverge, and the actual decrease is at least ``accept_ratio`` times the
+   decrease predicted for *its own* alpha, alpha e0 + alpha^2 e1. The
+   lowest-cost accepted candidate wins. If no step size of the schedule is
+   accepted, mu grows and steps 3-4 repeat on the same linearisation. mu
+   shrinks after every accepted step (Tassa et al. 2012's schedule).
+
+Termination (every loop is bounded): converged when, right after a fresh
+linearisation, the predicted decrease of a full step, or the decrease achieved
+by the previous step, is below ``tol`` times J. The A_t, B_t of that
+linearisation are then those of the final nominal and are returned for the
+closed loop. Otherwise the optimiser stops at ``max_iterations``, at mu >
+``mu_max`` (no descent found), or when the callback asks.
+
+The optimiser contract (callback, checkpoint/resume, divergence) is that of
+:mod:`d2c.optimize`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from d2c.identify import collect_perturbations, identify_ltv
+from d2c.lqr import ilqr_backward
+from d2c.model_derivatives import transition_jacobians
+from d2c.optimize import Callback, OpenLoopResult, RolloutCounter
+from d2c.system import MujocoSystem
+from d2c.task import Task
+
+DERIVATIVES = ("rollouts", "model")
+
+
+@dataclass
+class ILQROptions:
+    """Settings of the iLQR optimiser.
+
+    derivatives: ``rollouts`` (model-free identification) or ``model``.
+    max_iterations: iteration cap (an iteration = one linearisation).
+    id_samples: perturbations per time step (default nx + nu, the fewest that
+        determine A_t, B_t; orthogonal directions make that exact).
+    id_sigma: perturbation size (states; controls: times the half-range).
+    id_central: central (True) or forward differences. Measured against
+        centred ``mjd_transitionFD`` (eps 1e-6) on random nominals, max relative
+        error of A / B: forward differences at sigma 1e-7 gave 7e-8 / 1e-8
+        (pendulum), 7e-8 / 1e-7 (cart-pole), 1.2e-4 / 6e-6 (swimmer3, the A
+        floor is the reference's own error at a joint limit), 2e-6 / 8e-6
+        (swimmer6): as accurate as central differences at 1e-6 for half the
+        rollouts (N + 1 instead of 2 N per step). Larger sigmas see curvature
+        (forward at 1e-4: up to 2e-2 on the swimmers).
+    mu_init, mu_min, mu_max, mu_factor: the regularisation schedule.
+    alphas: candidate step sizes, largest first.
+    line_search_batch: step sizes rolled out together; the next batch is tried
+        only if none of a batch is accepted.
+    accept_ratio: minimum ratio of actual to predicted decrease.
+    tol: relative decrease below which the optimiser has converged.
+    """
+
+    derivatives: str = "rollouts"
+    max_iterations: int = 200
+    id_samples: int | None = None
+    id_sigma: float = 1e-7
+    id_central: bool = False
+    mu_init: float = 1e-3
+    mu_min: float = 1e-6
+    mu_max: float = 1e10
+    mu_factor: float = 2.0
+    alphas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 0.003, 0.001)
+    regularization: str = "state"
+    alpha_trusted: float = 0.5
+    alpha_distrusted: float = 0.2
+    line_search_batch: int = 2
+    accept_ratio: float = 0.1
+    tol: float = 1e-3
+
+
+class _ForwardPass:
+    """Closed-loop rollouts of the iLQR step for a batch of step sizes."""
+
+    def __init__(self, task: Task, system: MujocoSystem, counter: RolloutCounter) -> None:
+        self.task, self.system, self.counter = task, system, counter
+        self._steppers: dict[int, object] = {}
+        sl = slice(system._qpos_at, system._qpos_at + system.nq + system.nv)
+        # qpos and qvel are adjacent in a full state, so x is a view of it.
+        self._x_slice = sl if system._qvel_at == system._qpos_at + system.nq else None
+
+    def close(self) -> None:
+        for s in self._steppers.values():
+            s.close()
+        self._steppers.clear()
+
+    def __call__(self, full0: np.ndarray, x_nom: np.ndarray, u_nom: np.ndarray, k: np.ndarray, K: np.ndarray,
+                 alphas: np.ndarray):
+        system, task = self.system, self.task
+        n = alphas.shape[0]
+        horizon, nu = u_nom.shape
+        stepper = self._steppers.get(n)
+        if stepper is None:
+            stepper = self._steppers[n] = system.stepper(n)
+        low, high = task.control_low, task.control_high
+        base = u_nom[None] + alphas[:, None, None] * k[None]  # (n, T, nu)
+        KT = K.transpose(0, 2, 1)  # (T, nx, nu)
+        nstate = system.nstate
+        fulls = np.empty((n, horizon + 1, nstate))
+        U = np.empty((n, horizon, nu))
+        S = np.empty((n, horizon + 1, system.nsensordata))
+        full = np.repeat(full0[None], n, axis=0)
+        fulls[:, 0] = full
+        plain = self._x_slice is not None and not system.has_quaternions
+        for t in range(horizon):
+            if plain:
+                dx = full[:, self._x_slice] - x_nom[t]
+            else:
+                dx = system.diff(system.state_of(full), x_nom[t])
+            u = np.minimum(np.maximum(base[:, t] + dx @ KT[t], low), high)
+            U[:, t] = u
+            full = stepper.step(full, u)
+            S[:, t] = stepper.sensordata
+            fulls[:, t + 1] = full
+        stepper.step(full, U[:, -1])  # sensors at x_T, as rollout_full computes them
+        S[:, horizon] = stepper.sensordata
+        self.counter.add(n, horizon)
+        # MuJoCo resets an unstable simulation (time restarts at 0): the clock flags it.
+        expected_time = full0[0] + system.model.opt.timestep * system.substeps * horizon
+        diverged = ~np.all(np.isfinite(fulls), axis=(1, 2)) | ~np.all(np.isfinite(S), axis=(1, 2))
+        diverged |= np.abs(fulls[:, -1, 0] - expected_time) > 1e-6 * (1.0 + abs(expected_time))
+        X = system.state_of(fulls)
+        with np.errstate(invalid="ignore", over="ignore"):
+            J = task.cost.total(X, U, S)
+        J[diverged | ~np.isfinite(J)] = np.inf
+        return J, X, fulls, U, S
+
+
+def optimize(
+    task: Task,
+    system: MujocoSystem,
+    u_init: np.ndarray,
+    options: ILQROptions,
+    rng: np.random.Generator,
+    callback: Callback | None = None,
+    checkpoint=None,
+    resume: dict | None = None,
+) -> OpenLoopResult:
+    if options.derivatives not in DERIVATIVES:
+        raise ValueError(f"unknown derivatives {options.derivatives!r}; use one of {DERIVATIVES}")
+    horizon, nu = u_init.shape
+    half = 0.5 * (task.control_high - task.control_low)
+    counter = RolloutCounter(system.substeps)
+    cost_fn = task.cost
+    forward = _ForwardPass(task, system, counter)
+    alphas_all = np.asarray(options.alphas, dtype=float)
+    batch = max(1, int(options.line_search_batch))
+    samples = options.id_samples or system.nx + nu
+
+    def linearise(full, u):
+        if options.derivatives == "model":
+            # counted as physics steps: the centred differences step every
+            # state and control coordinate both ways, plus the nominal
+            counter.physics_steps += horizon * system.substeps * (2 * (system.nx + nu) + 1)
+            return transition_jacobians(system, full, u)
+        dX, dU, dXn = collect_perturbations(
+            system, full, u, rng=rng, samples=samples, sigma_x=options.id_sigma, sigma_u=options.id_sigma * half,
+            control_low=task.control_low, control_high=task.control_high, central=options.id_central,
+        )
+        n_roll = (2 * samples if options.id_central else samples + 1) * horizon
+        counter.add(n_roll, 1, sensors=False)
+        return identify_ltv(dX, dU, dXn)
+
+    if resume is None:
+        u = task.clip(u_init)
+        out = system.rollout_full(system.full_state(task.x0), u[None], check=False)
+        counter.add(1, horizon)
+        if out.diverged[0]:
+            raise ValueError("the initial controls make the simulation diverge; lower init_noise or the control limits")
+        x, full, sens = out.x[0], out.full[0], out.sensordata[0]
+        cost = float(cost_fn.total(x, u, sens))
+        mu, delta = options.mu_init, 1.0
+        k_warm = np.zeros((horizon, nu))
+        history = [cost]
+        last_decrease, last_alpha = np.inf, 0.0
+        start = 1
+    else:
+        u, x, full, sens = (np.array(resume[key], dtype=float) for key in ("u", "x", "full", "sensordata"))
+        cost = float(resume["cost"])
+        mu, delta = float(resume["mu"]), float(resume["mu_delta"])
+        k_warm = np.array(resume["k_warm"], dtype=float)
+        history = [float(h) for h in resume["history"]]
+        last_decrease, last_alpha = float(resume["last_decrease"]), float(resume["last_alpha"])
+        counter.rollouts, counter.physics_steps = int(resume["rollouts"]), int(resume["physics_steps"])
+        rng.bit_generator.state = resume["rng"]
+        start = int(resume["iteration"]) + 1
+
+    def increase(mu, delta):
+        delta = max(options.mu_factor, delta * options.mu_factor)
+        return max(options.mu_min, mu * delta), delta
+
+    def decrease(mu, delta):
+        delta = min(1.0 / options.mu_factor, delta / options.mu_factor)
+        mu = mu * delta
+        return (mu if mu >= options.mu_min else 0.0), delta
+
+    A = B = None
+    A_current = False  # whether A, B are the linearisation of the current nominal
+    converged = False
+    message = "iteration cap reached"
+    try:
+        for it in range(start, options.max_iterations + 1):
+            A, B = linearise(full, u)
+            A_current = True
+            lx, lxx, lu, luu = cost_fn.derivatives(x, u, sens)
+            du_low, du_high = task.control_low - u, task.control_high - u
+            if last_decrease < options.tol * abs(cost) and last_alpha == 1.0:
+                converged, message = True, f"relative cost decrease below {options.tol:g}"
+                break
+            step = None
+            predicted = 0.0
+            while step is None:  # bounded: mu grows every pass until mu_max
+                bp = ilqr_backward(A, B, lx, lxx, lu, luu, None, mu, du_low, du_high, k_warm, options.regularization)
+                if bp.failed_at >= 0:
+                    mu, delta = increase(mu, delta)
+                    if mu > options.mu_max:
+                        break
+                    continue
+                predicted = -float(bp.expected.sum())
+                if predicted < options.tol * abs(cost):
+                    break
+                for b0 in range(0, alphas_all.size, batch):
+                    alphas = alphas_all[b0 : b0 + batch]
+                    J, X, F, U, S = forward(full[0], x, u, bp.k, bp.K, alphas)
+                    wanted = -(alphas * bp.expected[0] + alphas**2 * bp.expected[1])
+                    ok = (J < cost) & (cost - J >= options.accept_ratio * wanted)
+                    if ok.any():
+                        j = int(np.argmin(np.where(ok, J, np.inf)))
+                        step = (float(alphas[j]), float(J[j]), X[j], F[j], U[j], S[j])
+                        break
+                if step is None:
+                    mu, delta = increase(mu, delta)
+                    if mu > options.mu_max:
+                        break
+            if step is None:
+                if bp.failed_at < 0 and predicted < options.tol * abs(cost):
+                    converged, message = True, f"predicted decrease below {options.tol:g} of the cost"
+                else:
+                    message = f"no descent step found with regularisation up to {options.mu_max:g}"
+                break
+            alpha, new_cost, x, full, u, sens = step
+            last_decrease, last_alpha = cost - new_cost, alpha
+            cost = new_cost
+            A_current = False
+            k_warm = bp.k
+            # Levenberg-Marquardt on the step actually taken: a full step means the
+            # quadratic model is trustworthy (less regularisation); needing a short
+            # one means it is trustworthy only closer to the nominal (more).
+            if alpha >= options.alpha_trusted:
+                mu, delta = decrease(mu, delta)
+            elif alpha < options.alpha_distrusted:
+                mu, delta = increase(mu, delta)
+            history.append(cost)
+            if checkpoint is not None:
+                checkpoint({
+                    "method": "ilqr" if options.derivatives == "rollouts" else "ilqr-model",
+                    "iteration": it, "u": u, "x": x, "full": full, "sensordata": sens, "cost": cost,
+                    "mu": mu, "mu_delta": delta, "k_warm": k_warm, "history": list(history),
+                    "last_decrease": last_decrease, "last_alpha": last_alpha, "rollouts": counter.rollouts,
+                    "physics_steps": counter.physics_steps, "rng": rng.bit_generator.state,
+                })
+            info = {"alpha": alpha, "mu": mu, "predicted": predicted, "clamped": bp.clamped,
+                    "terminal_error": float(cost_fn.terminal_error(x[-1], sens[-1]))}
+            if callback is not None and callback(it, cost, info):
+                message = "stopped by callback"
+                break
+    finally:
+        forward.close()
+    return OpenLoopResult(
+        u=u, x=x, full=full, sensordata=sens, cost=cost, iterations=len(history) - 1,
+        rollouts=counter.rollouts, physics_steps=counter.physics_steps, converged=converged,
+        history=history, message=message,
+        A=A if A_current else None, B=B if A_current else None,
+    )
