@@ -125,12 +125,18 @@ def train_cmd(
     out: Path = typer.Option(..., "--out", "-o", help="Run directory to write."),
     resume: bool = typer.Option(False, "--resume", help="Continue the interrupted run in --out from its checkpoint."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a finished (or unfinished) run in --out."),
-    method: str = typer.Option("gd", help="Open-loop optimiser: gd (the paper's gradient descent)."),
+    method: str = typer.Option(
+        "ilqr",
+        help="Open-loop optimiser: ilqr (model-free iLQR, A_t, B_t from rollouts), "
+        "ilqr-model (iLQR on MuJoCo's finite-difference derivatives), gd (the paper's gradient descent).",
+    ),
     seed: int = typer.Option(0, help="Seed of every random number the run draws."),
     threads: Optional[int] = typer.Option(None, help="Rollout threads (default: all cores)."),
     max_iterations: Optional[int] = typer.Option(None, help="Open-loop iteration cap (default: the method's own)."),
     id_samples: Optional[int] = typer.Option(None, help="Perturbations per step for identification (default nx + nu)."),
-    id_sigma: float = typer.Option(1e-6, help="Identification perturbation size."),
+    id_sigma: Optional[float] = typer.Option(
+        None, help="Identification perturbation size (default: the method's own; see d2c.train.TrainConfig)."
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     plot: bool = typer.Option(False, "--plot", help="Also draw the cost per iteration to DIR/cost.png."),
 ) -> None:

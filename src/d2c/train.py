@@ -1,8 +1,15 @@
 """The D2C pipeline (the paper's Algorithm 1) and the run directory it writes.
 
 1. open loop: optimise ubar for the noiseless system (``d2c.optimize``);
-2. identification: fit A_t, B_t around the nominal (``d2c.identify``);
+2. identification: fit A_t, B_t around the nominal (``d2c.identify``). The
+   iLQR methods linearise around every nominal they visit; when they return the
+   linearisation of the final nominal, it *is* this step's data (the paper's
+   Sec. IV-B around the final nominal) and is reused instead of repeated;
 3. closed loop: time-varying LQR gains K_t on (A_t, B_t) (``d2c.lqr``).
+
+BLAS is limited to one thread for the whole pipeline: the numerics are many
+small batched solves, and idle OpenBLAS threads spinning on the two cores the
+rollout threads use would slow the rollouts down (oversubscription).
 """
 
 from __future__ import annotations
@@ -19,11 +26,16 @@ import numpy as np
 from d2c import fileio
 from d2c.identify import collect_perturbations, identify_ltv
 from d2c.lqr import tvlqr
-from d2c.optimize import OpenLoopResult, gd
+from threadpoolctl import threadpool_limits
+
+from d2c.optimize import OpenLoopResult, gd, ilqr
 from d2c.policy import MODEL_FILE, POLICY_FILE, SUMMARY_FILE, TASK_FILE, Policy
 from d2c.task import Task
 
-METHODS = ("gd",)
+METHODS = ("ilqr", "ilqr-model", "gd")
+# Central-difference perturbation size of a separate final identification (see
+# d2c.identify.collect_perturbations for the measurements behind it).
+DEFAULT_ID_SIGMA = 1e-6
 
 
 class TrainError(RuntimeError):
@@ -35,23 +47,26 @@ class TrainConfig:
     """One training run; every field is a ``d2c train`` option of the same name.
 
     task: built-in task name or path to a task file.
-    method: open-loop optimiser.
+    method: open-loop optimiser: ``ilqr`` (model-free iLQR, default),
+        ``ilqr-model`` (iLQR on MuJoCo's derivatives), ``gd`` (the paper's).
     seed: seed of every random number the run draws.
     threads: rollout threads (default: all cores).
     max_iterations: open-loop iteration cap (default: the method's own).
     id_samples: perturbations per time step for the final identification
         (default nx + nu).
     id_sigma: perturbation size for the identification (states, and controls
-        as a fraction of the half-range).
+        as a fraction of the half-range); default: the method's own (iLQR:
+        forward differences at 1e-7, a separate final identification: central
+        differences at 1e-6).
     """
 
     task: str
-    method: str = "gd"
+    method: str = "ilqr"
     seed: int = 0
     threads: int | None = None
     max_iterations: int | None = None
     id_samples: int | None = None
-    id_sigma: float = 1e-6
+    id_sigma: float | None = None
 
 
 @dataclass
@@ -100,19 +115,36 @@ def train(
     rng = np.random.default_rng(config.seed)
     # Separate streams, so changing one stage's sample count leaves the others alone.
     rng_init, rng_open, rng_id = (np.random.default_rng(s) for s in rng.bit_generator.seed_seq.spawn(3))
-    with task.system(config.threads) as system:
+    with task.system(config.threads) as system, threadpool_limits(limits=1, user_api="blas"):
         u0 = initial_controls(task, rng_init)
         t0 = time.perf_counter()
-        opts = gd.GDOptions()
-        if config.max_iterations is not None:
-            opts.max_iterations = config.max_iterations
-        result = gd.optimize(task, system, u0, opts, rng_open, callback, checkpoint=checkpoint, resume=resume)
+        if config.method == "gd":
+            opts = gd.GDOptions()
+            if config.max_iterations is not None:
+                opts.max_iterations = config.max_iterations
+            result = gd.optimize(task, system, u0, opts, rng_open, callback, checkpoint=checkpoint, resume=resume)
+        else:
+            opts = ilqr.ILQROptions(derivatives="model" if config.method == "ilqr-model" else "rollouts")
+            if config.max_iterations is not None:
+                opts.max_iterations = config.max_iterations
+            if config.id_samples is not None:
+                opts.id_samples = config.id_samples
+            if config.id_sigma is not None:
+                opts.id_sigma = config.id_sigma
+            result = ilqr.optimize(task, system, u0, opts, rng_open, callback, checkpoint=checkpoint, resume=resume)
         t1 = time.perf_counter()
-        A, B = identify_around(task, system, result.full, result.u, rng_id, config.id_samples, config.id_sigma)
+        if result.A is not None and result.B is not None:
+            # The optimiser's linearisation of the final nominal: no second identification.
+            A, B = result.A, result.B
+            id_rollouts = id_steps = 0
+        else:
+            sigma = config.id_sigma if config.id_sigma is not None else DEFAULT_ID_SIGMA
+            A, B = identify_around(task, system, result.full, result.u, rng_id, config.id_samples, sigma)
+            samples = config.id_samples or task.nx + task.nu
+            id_rollouts = 2 * samples * task.horizon
+            id_steps = id_rollouts * task.substeps
         K, _ = tvlqr(A, B, task.Q, task.R, task.QT)
         t2 = time.perf_counter()
-        samples = config.id_samples or task.nx + task.nu
-        id_rollouts = 2 * samples * task.horizon
     policy = Policy(
         u_nominal=result.u, x_nominal=result.x, K=K, A=A, B=B,
         control_low=task.control_low, control_high=task.control_high, substeps=task.substeps, model=task.model,
@@ -131,7 +163,8 @@ def train(
         "open_loop_rollouts": result.rollouts,
         "diverged_rollouts": result.diverged_rollouts,
         "identification_rollouts": id_rollouts,
-        "physics_steps": result.physics_steps + id_rollouts * task.substeps,
+        "physics_steps": result.physics_steps + id_steps,
+        "identification_reused": id_rollouts == 0,
         "initial_cost": result.history[0],
         "final_cost": result.cost,
         "terminal_error": terminal_error,
