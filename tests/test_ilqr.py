@@ -1,0 +1,195 @@
+"""iLQR: the box-QP, the linear-quadratic limit, line search, limits, model-free vs
+model-based, determinism and checkpoint/resume, on the real simulator."""
+
+import copy
+import itertools
+
+import mujoco
+import numpy as np
+import pytest
+
+from d2c import tasks
+from d2c.lqr import box_qp, ilqr_backward, tvlqr
+from d2c.model_derivatives import transition_jacobians
+from d2c.optimize import ilqr
+from d2c.task import build_task
+from d2c.train import initial_controls
+
+# A point mass on a slide joint driven by a motor: no gravity along the rail, no
+# damping, no limits, semi-implicit Euler. Its dynamics are exactly linear:
+# v' = v + dt u / m, q' = q + dt v'.
+POINT_MASS = """
+<mujoco>
+  <option timestep="0.05" integrator="Euler" gravity="0 0 0"/>
+  <worldbody>
+    <body name="mass">
+      <joint name="slider" type="slide" axis="1 0 0"/>
+      <geom type="sphere" size="0.1" mass="2"/>
+    </body>
+  </worldbody>
+  <actuator><motor joint="slider" gear="1" ctrllimited="true" ctrlrange="-1000 1000"/></actuator>
+</mujoco>
+"""
+MASS, DT, HORIZON = 2.0, 0.05, 40
+W_POS, W_VEL, W_POS_T, W_VEL_T, R_U = 1.0, 0.1, 100.0, 10.0, 0.01
+
+
+def point_mass_task():
+    spec = mujoco.MjSpec.from_string(POINT_MASS)
+    config = {
+        "name": "point-mass",
+        "horizon": HORIZON,
+        "initial": {"qpos": [1.0], "qvel": [0.5]},
+        "cost": {
+            "control": R_U,
+            "term": [{"kind": "joint", "name": "slider", "target": 0.0, "running": W_POS, "terminal": W_POS_T,
+                      "velocity_running": W_VEL, "velocity_terminal": W_VEL_T}],
+        },
+    }
+    return build_task(spec, config)
+
+
+def run(task, options, seed=0, **kwargs):
+    rng = np.random.default_rng(seed)
+    rng_init, rng_open = (np.random.default_rng(s) for s in rng.bit_generator.seed_seq.spawn(2))
+    with task.system(2) as system:
+        return ilqr.optimize(task, system, initial_controls(task, rng_init), options, rng_open, **kwargs)
+
+
+# ------------------------------------------------------------------ pure math
+def test_box_qp_matches_brute_force_over_active_sets():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        n = int(rng.integers(1, 5))
+        M = rng.standard_normal((n, n))
+        H = M @ M.T + 0.1 * np.eye(n)
+        g = 3 * rng.standard_normal(n)
+        lo, hi = -rng.uniform(0.1, 1.0, n), rng.uniform(0.1, 1.0, n)
+        res = box_qp(H, g, lo, hi, x0=rng.uniform(lo, hi))
+        assert res.ok and np.all(res.x >= lo) and np.all(res.x <= hi)
+        # The exact minimiser: every assignment of each component to low, high or free.
+        best = np.inf
+        for assign in itertools.product((0, 1, 2), repeat=n):
+            x = np.where(np.array(assign) == 0, lo, hi).astype(float)
+            free = np.array(assign) == 2
+            if free.any():
+                x[free] = np.linalg.solve(H[np.ix_(free, free)], -(g[free] + H[np.ix_(free, ~free)] @ x[~free]))
+            if np.all(x >= lo - 1e-12) and np.all(x <= hi + 1e-12):
+                best = min(best, 0.5 * x @ H @ x + g @ x)
+        assert 0.5 * res.x @ H @ res.x + g @ res.x <= best + 1e-9 * (1 + abs(best))
+
+
+def test_backward_pass_without_limits_is_tvlqr():
+    # On an LQ problem around the zero nominal the iLQR gains are the LQR gains.
+    rng = np.random.default_rng(1)
+    T, nx, nu = 12, 3, 2
+    A = np.eye(nx) + 0.1 * rng.standard_normal((T, nx, nx))
+    B = rng.standard_normal((T, nx, nu))
+    Q, R, QT = np.diag([1.0, 2.0, 0.5]), np.diag([0.3, 0.7]), np.diag([5.0, 1.0, 2.0])
+    lxx = np.concatenate([np.tile(2 * Q, (T, 1, 1)), 2 * QT[None]])
+    luu = np.tile(2 * R, (T, 1, 1))
+    big = np.full((T, nu), 1e9)
+    bp = ilqr_backward(A, B, np.zeros((T + 1, nx)), lxx, np.zeros((T, nu)), luu, None, 0.0, -big, big)
+    K, _ = tvlqr(A, B, Q, R, QT)
+    assert bp.failed_at == -1
+    np.testing.assert_allclose(bp.K, K, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(bp.k, 0.0)
+
+
+# ------------------------------------------------------- on the real simulator
+def test_linear_quadratic_problem_converges_in_one_iteration_to_lqr():
+    task = point_mass_task()
+    # mu starts at 0: the first step is then the unregularised Gauss-Newton step,
+    # which on an LQ problem is the exact optimum.
+    result = run(task, ilqr.ILQROptions(mu_init=0.0))
+    # The exact LQ solution from the hand-derived linear dynamics.
+    A = np.array([[1.0, DT], [0.0, 1.0]])
+    B = np.array([[DT * DT / MASS], [DT / MASS]])
+    K, _ = tvlqr(np.tile(A, (HORIZON, 1, 1)), np.tile(B, (HORIZON, 1, 1)),
+                 np.diag([W_POS, W_VEL]), np.array([[R_U]]), np.diag([W_POS_T, W_VEL_T]))
+    x, u_lqr = task.x0.copy(), []
+    for t in range(HORIZON):
+        u_lqr.append(K[t] @ x)
+        x = A @ x + B @ u_lqr[-1]
+    assert result.converged
+    assert result.iterations == 1, result.history
+    np.testing.assert_allclose(result.u, np.array(u_lqr), rtol=1e-6, atol=1e-6)
+    # The identification of the final nominal is the true linear model.
+    np.testing.assert_allclose(result.A, np.tile(A, (HORIZON, 1, 1)), atol=1e-6)
+    np.testing.assert_allclose(result.B, np.tile(B, (HORIZON, 1, 1)), atol=1e-7)
+
+
+def test_line_search_never_accepts_a_cost_increase_and_limits_hold():
+    task = tasks.load("cartpole")
+    costs = []
+    result = run(task, ilqr.ILQROptions(max_iterations=25), callback=lambda it, c, info: costs.append(c))
+    history = np.array(result.history)
+    assert np.all(np.diff(history) < 0), history
+    np.testing.assert_array_equal(history[1:], costs)
+    # The limits are active (the swing-up saturates) and never exceeded.
+    assert np.all(result.u >= task.control_low) and np.all(result.u <= task.control_high)
+    assert np.any(np.isclose(np.abs(result.u), task.control_high))
+    # The reported cost is the cost of the reported trajectory, re-simulated.
+    with task.system(2) as system:
+        out = system.rollout(task.x0, result.u)
+    np.testing.assert_allclose(out.x[0], result.x, rtol=1e-9, atol=1e-9)
+    assert task.cost.total(out.x[0], result.u, out.sensordata[0]) == pytest.approx(result.cost, rel=1e-9)
+
+
+def test_model_free_and_model_based_agree_on_pendulum():
+    task = tasks.load("pendulum")
+    free = run(task, ilqr.ILQROptions())
+    model = run(task, ilqr.ILQROptions(derivatives="model"))
+    assert free.converged and model.converged
+    assert free.cost == pytest.approx(model.cost, rel=1e-2)
+    assert task.cost.terminal_error(free.x[-1], free.sensordata[-1]) < 0.1
+    assert np.all(np.abs(free.u) <= task.control_high)
+    # The identified linearisation of the final nominal matches MuJoCo's.
+    with task.system(2) as system:
+        A, B = transition_jacobians(system, free.full, free.u)
+    np.testing.assert_allclose(free.A, A, atol=1e-5 * np.abs(A).max())
+    np.testing.assert_allclose(free.B, B, atol=1e-5 * np.abs(B).max())
+
+
+def test_rk4_model_derivatives_match_identification():
+    # cart-pole integrates with RK4, which mjd_transitionFD refuses: the own
+    # finite differences must agree with the model-free identification.
+    task = tasks.load("cartpole")
+    rng = np.random.default_rng(3)
+    u = task.clip(1.0 * rng.standard_normal((task.horizon, task.nu)))
+    with task.system(2) as system:
+        out = system.rollout(task.x0, u)
+        # away from the rail's end stops, where the dynamics are not smooth
+        assert np.all(np.abs(out.x[0, :, 0]) < 0.5 * task.model.jnt_range[0, 1])
+        A, B = transition_jacobians(system, out.full[0], u)
+        from d2c.identify import collect_perturbations, identify_ltv
+
+        Ai, Bi = identify_ltv(*collect_perturbations(system, out.full[0], u, rng=rng, sigma_x=1e-6, sigma_u=1e-5))
+    np.testing.assert_allclose(Ai, A, atol=1e-5 * np.abs(A).max())
+    np.testing.assert_allclose(Bi, B, atol=1e-5 * np.abs(B).max())
+
+
+def test_same_seed_gives_identical_arrays():
+    task = tasks.load("cartpole")
+    a = run(task, ilqr.ILQROptions(max_iterations=8), seed=5)
+    b = run(task, ilqr.ILQROptions(max_iterations=8), seed=5)
+    for name in ("u", "x", "full", "sensordata"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert a.history == b.history
+
+
+def test_checkpoint_resume_is_bit_identical():
+    task = tasks.load("cartpole")
+    options = ilqr.ILQROptions(max_iterations=10)
+    states = []
+    whole = run(task, options, checkpoint=lambda s: states.append(copy.deepcopy(s)))
+    assert [s["iteration"] for s in states] == list(range(1, len(states) + 1))
+    mid = states[3]
+    # Resume in a fresh generator whose state is the checkpoint's (as after a restart).
+    with task.system(2) as system:
+        resumed = ilqr.optimize(task, system, np.zeros((task.horizon, task.nu)), options, np.random.default_rng(123),
+                                resume=mid)
+    for name in ("u", "x", "full", "sensordata"):
+        np.testing.assert_array_equal(getattr(resumed, name), getattr(whole, name))
+    assert resumed.history == whole.history
+    assert (resumed.rollouts, resumed.physics_steps) == (whole.rollouts, whole.physics_steps)
