@@ -225,70 +225,83 @@ def ilqr_backward(
     """
     horizon, nx, _ = A.shape
     nu = B.shape[2]
-    m = nx + nu
-    F = np.concatenate([A, B], axis=2)  # (T, nx, m)
-    # Stage Hessians [[lxx, lux'], [lux, luu]] and gradients [lx; lu], all t at once.
+    # Augmented coordinates z = [dx; 1; du]: the gradients become the last
+    # column of the augmented Hessians, so the whole step t is a handful of
+    # small matrix products (the loop over t is sequential and runs in Python,
+    # so the number of numpy calls per step is what costs time).
+    # The quadratic model of step t is 0.5 z' Q z with Q = L_t + F_t' V F_t.
+    na = nx + 1  # augmented state [dx; 1]
+    m = na + nu
+    F = np.zeros((horizon, na, m))
+    F[:, :nx, :nx] = A
+    F[:, :nx, na:] = B
+    F[:, nx, nx] = 1.0
     L = np.zeros((horizon, m, m))
     L[:, :nx, :nx] = lxx[:horizon]
-    L[:, nx:, nx:] = luu
+    L[:, na:, na:] = luu
+    L[:, :nx, nx] = L[:, nx, :nx] = lx[:horizon]
+    L[:, na:, nx] = L[:, nx, na:] = lu
     if lux is not None:
-        L[:, nx:, :nx] = lux
-        L[:, :nx, nx:] = lux.transpose(0, 2, 1)
-    ell = np.concatenate([lx[:horizon], lu], axis=1)  # (T, m)
-    if regularization == "state":
-        R_reg = B.transpose(0, 2, 1) @ F  # (T, nu, m): [B'A | B'B], the regulariser's u rows
-    elif regularization == "control":
-        R_reg = np.broadcast_to(np.concatenate([np.zeros((nu, nx)), np.eye(nu)], axis=1), (horizon, nu, m))
-    else:
-        raise ValueError(f"regularization must be 'state' or 'control', got {regularization!r}")
+        L[:, na:, :nx] = lux
+        L[:, :nx, na:] = lux.transpose(0, 2, 1)
     Ft = F.transpose(0, 2, 1).copy()
-    k = np.zeros((horizon, nu))
-    K = np.zeros((horizon, nu, nx))
-    expected = np.zeros(2)
+    if not mu:
+        Lreg = None
+    elif regularization == "state":
+        # mu on Vxx: mu F' [I 0; 0 0] F, whose u rows are mu [B'A, 0, B'B].
+        Lreg = np.zeros((horizon, nu, m))
+        Lreg[:, :, :nx] = B.transpose(0, 2, 1) @ A
+        Lreg[:, :, na:] = B.transpose(0, 2, 1) @ B
+        Lreg *= mu
+    elif regularization == "control":
+        Lreg = np.zeros((horizon, nu, m))
+        Lreg[:, :, na:] = mu * np.eye(nu)
+    if regularization not in ("state", "control"):
+        raise ValueError(f"regularization must be 'state' or 'control', got {regularization!r}")
+    KK = np.zeros((horizon, nu, na))  # [K_t | k_t]
+    Qu_rows = np.empty((horizon, nu, m))  # unregularised u rows of Q, for the predicted decrease
     clamped_total = 0
-    Vx = lx[horizon].copy()
-    Vxx = lxx[horizon].copy()
-    M = np.zeros((m, nx))
-    M[:nx] = np.eye(nx)
-    rhs = np.empty((nu, nx + 1))
-    regularised = bool(mu)
+    V = np.zeros((na, na))
+    V[:nx, :nx] = lxx[horizon]
+    V[:nx, nx] = V[nx, :nx] = lx[horizon]
+    Mt = np.zeros((m, na))  # [I; K k]
+    Mt[:na] = np.eye(na)
     for t in range(horizon - 1, -1, -1):
-        Ftt = Ft[t]
-        Q = L[t] + Ftt @ (Vxx @ F[t])  # (m, m), symmetric: L and Vxx are
-        q = ell[t] + Ftt @ Vx  # (m,)
-        Qu = q[nx:]
-        Qreg = Q[nx:] + mu * R_reg[t] if regularised else Q[nx:]  # (nu, m): [Qux_reg | Quu_reg]
-        Quu_reg = Qreg[:, nx:]
-        lo, hi = du_low[t], du_high[t]
-        # Fast path: the unconstrained minimiser, when it lies inside the box.
-        # One LAPACK call factors Quu (the positive-definiteness test) and
-        # solves for k and K together.
-        rhs[:, 0] = Qu
-        rhs[:, 1:] = Qreg[:, :nx]
-        _, sol, info = _posv(Quu_reg, rhs, lower=False, overwrite_a=False, overwrite_b=False)
+        Q = L[t] + Ft[t] @ (V @ F[t])
+        Qu = Q[na:]  # (nu, m): [Qux | Qu | Quu]
+        Qu_rows[t] = Qu
+        Qreg = Qu + Lreg[t] if Lreg is not None else Qu
+        Quu_reg = Qreg[:, na:]
+        # Fast path: factor Quu (the positive-definiteness test) and solve for
+        # [K | k] in one LAPACK call; keep it if k stays inside the box.
+        _, sol, info = _posv(Quu_reg, Qreg[:, :na])
         if info != 0:
-            return BackwardPass(k=k, K=K, expected=expected, failed_at=t, clamped=clamped_total)
-        kt = -sol[:, 0]
+            return _failed(KK, nx, t, clamped_total)
+        kt = -sol[:, nx]
+        lo, hi = du_low[t], du_high[t]
         if (kt >= lo).all() and (kt <= hi).all():
-            Kt = -sol[:, 1:]
+            Mt[na:] = -sol
         else:
-            res = box_qp(Quu_reg, Qu, lo, hi, None if k_warm is None else k_warm[t])
+            res = box_qp(Quu_reg, Qu[:, nx], lo, hi, None if k_warm is None else k_warm[t])
             if not res.ok:
-                return BackwardPass(k=k, K=K, expected=expected, failed_at=t, clamped=clamped_total)
-            kt = res.x
-            Kt = np.zeros((nu, nx))
+                return _failed(KK, nx, t, clamped_total)
+            Mt[na:] = 0.0
+            Mt[na:, nx] = res.x
             if res.chol is not None:
                 free = res.free
-                Kt[free] = -np.linalg.solve(res.chol.T, np.linalg.solve(res.chol, Qreg[free, :nx]))
+                Mt[na:, :nx][free] = -np.linalg.solve(res.chol.T, np.linalg.solve(res.chol, Qreg[free, :nx]))
             clamped_total += int(nu - res.free.sum())
-        k[t] = kt
-        K[t] = Kt
-        Qk = Q[:, nx:] @ kt  # (m,): [Qxu k; Quu k]
-        expected[0] += kt @ Qu
-        expected[1] += 0.5 * (kt @ Qk[nx:])
-        # [I; K]' Q [I; K] and [I; K]' (q + Q[:, u] k): the unregularised value update.
-        M[nx:] = Kt
-        Vxx = M.T @ (Q @ M)
-        Vxx = 0.5 * (Vxx + Vxx.T)  # rounding would otherwise break the symmetry over T steps
-        Vx = M.T @ (q + Qk)
+        KK[t] = Mt[na:]
+        # V = [I; K k]' Q [I; K k] (unregularised): Vxx, Vx and the constant at once.
+        V = Mt.T @ (Q @ Mt)
+        V = 0.5 * (V + V.T)  # rounding would otherwise break the symmetry over T steps
+    k = KK[:, :, nx].copy()
+    K = KK[:, :, :nx].copy()
+    Qu_vec = Qu_rows[:, :, nx]
+    Quu = Qu_rows[:, :, na:]
+    expected = np.array([np.einsum("ti,ti->", k, Qu_vec), 0.5 * np.einsum("ti,tij,tj->", k, Quu, k)])
     return BackwardPass(k=k, K=K, expected=expected, failed_at=-1, clamped=clamped_total)
+
+
+def _failed(KK: np.ndarray, nx: int, t: int, clamped: int) -> BackwardPass:
+    return BackwardPass(k=KK[:, :, nx].copy(), K=KK[:, :, :nx].copy(), expected=np.zeros(2), failed_at=t, clamped=clamped)

@@ -29,6 +29,7 @@ import mujoco.rollout
 import numpy as np
 
 FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS
+_CTRL_SPEC = int(mujoco.mjtState.mjSTATE_CTRL)
 
 
 class SimulationDiverged(RuntimeError):
@@ -278,7 +279,7 @@ class Stepper:
     After ``step(full, u)``: :attr:`sensordata` holds the sensors *at* ``full``
     (MuJoCo evaluates them before integrating), and the return value is the
     full state one control step later. The sensors at the final state need one
-    more :meth:`step` (with any control), exactly as :meth:`MujocoSystem.rollout_full`
+    :meth:`sensors` call, one physics step, exactly as :meth:`MujocoSystem.rollout_full`
     spends one extra physics step for them. Results are identical to
     ``rollout_full`` driven with the same controls.
     """
@@ -299,14 +300,44 @@ class Stepper:
         """(n, nsensordata) sensors at the states passed to the last :meth:`step`."""
         return self._sens[:, 0]
 
-    def step(self, full: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Full states (n, nstate) after one control step with controls u (n, nu) from full (n, nstate)."""
+    def step(self, full: np.ndarray, u: np.ndarray, out_full: np.ndarray | None = None,
+             out_sensordata: np.ndarray | None = None) -> np.ndarray:
+        """Full states (n, nstate) after one control step with controls u (n, nu) from full (n, nstate).
+
+        With one physics step per control step, ``out_full`` (n, nstate) and
+        ``out_sensordata`` (n, nsensordata), C-contiguous, receive the new states
+        and the sensors at ``full`` directly (no copies); otherwise they are
+        filled from the internal buffers.
+        """
+        s = self.system.substeps
         self._ctrl[:] = u[:, None, :]
-        self._pool.rollout(
-            self._models, self._data, np.ascontiguousarray(full), self._ctrl,
-            skip_checks=True, nstep=self.system.substeps, state=self._state, sensordata=self._sens,
-        )
+        direct = s == 1 and out_full is not None and out_sensordata is not None
+        state = out_full[:, None, :] if direct else self._state
+        sens = out_sensordata[:, None, :] if direct else self._sens
+        # The C++ call itself: the Python wrapper's checks cost as much as the physics here.
+        self._pool.rollout_.rollout(self._models, self._data, s, _CTRL_SPEC, np.ascontiguousarray(full), None,
+                                    self._ctrl, state, sens, None)
+        if direct:
+            return out_full
+        if out_sensordata is not None:
+            out_sensordata[:] = self._sens[:, 0]
+        if out_full is not None:
+            out_full[:] = self._state[:, -1]
+            return out_full
         return self._state[:, -1].copy()
+
+    def sensors(self, full: np.ndarray, u: np.ndarray, out_sensordata: np.ndarray) -> None:
+        """Sensors (n, nsensordata) at full states (n, nstate), into ``out_sensordata``.
+
+        One physics step with controls u, as the extra step of
+        :meth:`MujocoSystem.rollout_full` (MuJoCo evaluates sensors before integrating).
+        """
+        ctrl = np.ascontiguousarray(u[:, None, :], dtype=float)
+        state = np.empty((self.n, 1, self.system.nstate))
+        sens = np.empty((self.n, 1, self.system.nsensordata))
+        self._pool.rollout_.rollout(self._models, self._data, 1, _CTRL_SPEC, np.ascontiguousarray(full), None,
+                                    ctrl, state, sens, None)
+        out_sensordata[:] = sens[:, 0]
 
     def close(self) -> None:
         self._pool.close()

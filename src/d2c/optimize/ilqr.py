@@ -115,28 +115,25 @@ class _ForwardPass:
         if stepper is None:
             stepper = self._steppers[n] = system.stepper(n)
         low, high = task.control_low, task.control_high
-        base = u_nom[None] + alphas[:, None, None] * k[None]  # (n, T, nu)
+        # Time-major buffers: every step reads and writes contiguous (n, ...) slabs.
+        base = u_nom[:, None] + alphas[None, :, None] * k[:, None]  # (T, n, nu)
         KT = K.transpose(0, 2, 1)  # (T, nx, nu)
-        nstate = system.nstate
-        fulls = np.empty((n, horizon + 1, nstate))
-        U = np.empty((n, horizon, nu))
-        S = np.empty((n, horizon + 1, system.nsensordata))
-        full = np.repeat(full0[None], n, axis=0)
-        fulls[:, 0] = full
+        fulls = np.empty((horizon + 1, n, system.nstate))
+        U = np.empty((horizon, n, nu))
+        S = np.empty((horizon + 1, n, system.nsensordata))
+        fulls[0] = full0
         plain = self._x_slice is not None and not system.has_quaternions
+        xs = self._x_slice
         for t in range(horizon):
-            if plain:
-                dx = full[:, self._x_slice] - x_nom[t]
-            else:
-                dx = system.diff(system.state_of(full), x_nom[t])
-            u = np.minimum(np.maximum(base[:, t] + dx @ KT[t], low), high)
-            U[:, t] = u
-            full = stepper.step(full, u)
-            S[:, t] = stepper.sensordata
-            fulls[:, t + 1] = full
-        stepper.step(full, U[:, -1])  # sensors at x_T, as rollout_full computes them
-        S[:, horizon] = stepper.sensordata
+            full = fulls[t]
+            dx = full[:, xs] - x_nom[t] if plain else system.diff(system.state_of(full), x_nom[t])
+            u = np.minimum(np.maximum(base[t] + dx @ KT[t], low), high)
+            U[t] = u
+            stepper.step(full, u, fulls[t + 1], S[t])
+        # sensors at x_T, as rollout_full computes them (one more physics step)
+        stepper.sensors(fulls[horizon], U[-1], S[horizon])
         self.counter.add(n, horizon)
+        fulls, U, S = fulls.transpose(1, 0, 2), U.transpose(1, 0, 2), S.transpose(1, 0, 2)
         # MuJoCo resets an unstable simulation (time restarts at 0): the clock flags it.
         expected_time = full0[0] + system.model.opt.timestep * system.substeps * horizon
         diverged = ~np.all(np.isfinite(fulls), axis=(1, 2)) | ~np.all(np.isfinite(S), axis=(1, 2))
@@ -248,7 +245,7 @@ def optimize(
                     ok = (J < cost) & (cost - J >= options.accept_ratio * wanted)
                     if ok.any():
                         j = int(np.argmin(np.where(ok, J, np.inf)))
-                        step = (float(alphas[j]), float(J[j]), X[j], F[j], U[j], S[j])
+                        step = (float(alphas[j]), float(J[j]), *(np.ascontiguousarray(a[j]) for a in (X, F, U, S)))
                         break
                 if step is None:
                     mu, delta = increase(mu, delta)
