@@ -166,20 +166,25 @@ class Cost:
         if self.positions:
             d = self._data
             jac = np.zeros((3, nv))
-            for t in range(horizon + 1):
-                terms = [(p, p.terminal if t == horizon else p.running) for p in self.positions]
-                terms = [(p, w) for p, w in terms if w != 0.0]
-                if not terms:
-                    continue
+            weights = np.array([[p.running] * horizon + [p.terminal] for p in self.positions])  # (P, T+1)
+            times = np.flatnonzero(np.any(weights != 0.0, axis=0))
+            # MuJoCo's kinematic Jacobians need one forward-kinematics pass per
+            # time step; only those calls stay in the loop, the algebra is batched.
+            jacs = np.zeros((len(self.positions), times.size, 3, nv))
+            for i, t in enumerate(times):
                 d.qpos[:] = x[t, :nq]
                 mujoco.mj_kinematics(m, d)
                 mujoco.mj_comPos(m, d)
-                for p, w in terms:
-                    _jacobian(m, d, p, jac)
-                    J = jac[: p.dims]
-                    e = p.error(sensordata[t])
-                    lx[t, :nv] += 2.0 * w * (J.T @ e)
-                    lxx[t, :nv, :nv] += 2.0 * w * (J.T @ J)
+                for k, p in enumerate(self.positions):
+                    if weights[k, t] != 0.0:
+                        _jacobian(m, d, p, jac)
+                        jacs[k, i] = jac
+            for k, p in enumerate(self.positions):
+                J = jacs[k, :, : p.dims]  # (n, dims, nv)
+                e = p.error(sensordata[times])  # (n, dims)
+                w = weights[k, times][:, None]
+                lx[times, :nv] += 2.0 * w * np.einsum("tdv,td->tv", J, e)
+                lxx[times, :nv, :nv] += 2.0 * w[:, :, None] * np.einsum("tdv,tdw->tvw", J, J)
         return lx, lxx, lu, luu
 
 
