@@ -4,8 +4,9 @@ One iteration around the nominal (xbar, ubar), cost J:
 
 1. linearise: A_t, B_t for every t at once. ``derivatives="rollouts"`` (the
    ``ilqr`` method, model-free): :func:`d2c.identify.collect_perturbations`
-   (one-control-step central-difference rollouts at every t in one batched
-   call) and the least squares of :func:`d2c.identify.identify_ltv`.
+   (one-control-step rollouts at every t in one batched call, forward
+   differences by default, see :class:`ILQROptions`) and the least squares of
+   :func:`d2c.identify.identify_ltv`.
    ``derivatives="model"`` (``ilqr-model``): :mod:`d2c.model_derivatives`
    (MuJoCo's ``mjd_transitionFD``; own finite differences for RK4).
 2. cost derivatives: analytic (Gauss-Newton), :meth:`d2c.cost.Cost.derivatives`.
@@ -18,8 +19,14 @@ One iteration around the nominal (xbar, ubar), cost J:
    diverge, and the actual decrease is at least ``accept_ratio`` times the
    decrease predicted for *its own* alpha, alpha e0 + alpha^2 e1. The
    lowest-cost accepted candidate wins. If no step size of the schedule is
-   accepted, mu grows and steps 3-4 repeat on the same linearisation. mu
-   shrinks after every accepted step (Tassa et al. 2012's schedule).
+   accepted, mu grows and steps 3-4 repeat on the same linearisation. After
+   an accepted step mu shrinks if the step was long (alpha >= alpha_trusted)
+   and grows if it was short (alpha < alpha_distrusted): the step the line
+   search had to take says how far the quadratic model can be trusted. The
+   growth/shrink factors follow Tassa et al. 2012. On the swimmers, shrinking
+   after every accepted step (the textbook rule) left mu at 0 while the line
+   search kept needing alpha = 0.01-0.03; the rule above reached the same
+   cost in about half the iterations.
 
 Termination (every loop is bounded): converged when, right after a fresh
 linearisation, the predicted decrease of a full step, or the decrease achieved
@@ -221,11 +228,13 @@ def optimize(
         for it in range(start, options.max_iterations + 1):
             A, B = linearise(full, u)
             A_current = True
-            lx, lxx, lu, luu = cost_fn.derivatives(x, u, sens)
-            du_low, du_high = task.control_low - u, task.control_high - u
+            # A full step that gained less than tol: converged (checked after the
+            # linearisation, so that A, B are those of the final nominal).
             if last_decrease < options.tol * abs(cost) and last_alpha == 1.0:
                 converged, message = True, f"relative cost decrease below {options.tol:g}"
                 break
+            lx, lxx, lu, luu = cost_fn.derivatives(x, u, sens)
+            du_low, du_high = task.control_low - u, task.control_high - u
             step = None
             predicted = 0.0
             while step is None:  # bounded: mu grows every pass until mu_max
