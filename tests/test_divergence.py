@@ -53,7 +53,7 @@ def test_the_model_really_diverges_for_large_controls(blowup: Path) -> None:
 
 
 def test_diverging_candidates_are_rejected_and_training_carries_on(blowup: Path) -> None:
-    r = d2c("train", "blowup.toml", "--out", "run", "--max-iterations", "30", cwd=blowup)
+    r = d2c("train", "blowup.toml", "--out", "run", "--max-iterations", "30", "--method", "gd", cwd=blowup)
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr
     # MuJoCo's per-rollout warnings are counted, not printed; one note line says what happened.
@@ -68,6 +68,22 @@ def test_diverging_candidates_are_rejected_and_training_carries_on(blowup: Path)
         for k in z.files:
             assert np.all(np.isfinite(z[k])), k
         assert np.max(np.abs(z["u_nominal"])) < 0.5  # the nominal stays where the model is stable
+
+
+def test_ilqr_rejects_diverging_candidates_and_their_linearisations(blowup: Path) -> None:
+    # iLQR drives the late controls to the stability edge |u| = 0.5; closed-loop
+    # candidates and identification rollouts beyond it diverge and are rejected.
+    r = d2c("train", "blowup.toml", "--out", "run", "--max-iterations", "30", cwd=blowup)
+    assert r.returncode == 0, r.stderr
+    assert "Traceback" not in r.stderr and "WARNING" not in r.stderr + r.stdout
+    s = json.loads((blowup / "run" / "summary.json").read_text())
+    assert s["method"] == "ilqr" and s["diverged_rollouts"] > 0
+    assert s["final_cost"] < 0.5 * s["initial_cost"]
+    assert all(b < a for a, b in zip(s["cost_history"], s["cost_history"][1:]))
+    with np.load(blowup / "run" / "policy.npz") as z:
+        for k in z.files:
+            assert np.all(np.isfinite(z[k])), k
+        assert np.max(np.abs(z["u_nominal"])) < 0.5
 
 
 def test_checkpoints_hold_no_nan(blowup: Path) -> None:

@@ -33,7 +33,14 @@ _CTRL_SPEC = int(mujoco.mjtState.mjSTATE_CTRL)
 
 
 class SimulationDiverged(RuntimeError):
-    """A rollout produced NaN/Inf or triggered a MuJoCo instability warning."""
+    """A rollout produced NaN/Inf or triggered a MuJoCo instability warning.
+
+    ``count``: how many rollouts of the batch diverged.
+    """
+
+    def __init__(self, message: str, count: int = 0) -> None:
+        super().__init__(message)
+        self.count = count
 
 
 def _state_offset(model: mujoco.MjModel, component: mujoco.mjtState) -> int:
@@ -241,7 +248,8 @@ class MujocoSystem:
         if check and diverged.any():
             raise SimulationDiverged(
                 f"simulation diverged in {int(diverged.sum())} of {n} rollouts (NaN/Inf or MuJoCo instability); "
-                "reduce the timestep, the control limits or the initial controls"
+                "reduce the timestep, the control limits or the initial controls",
+                count=int(diverged.sum()),
             )
         return Rollouts(x=self.state_of(full), sensordata=sens, full=full, diverged=diverged)
 

@@ -28,11 +28,15 @@ One iteration around the nominal (xbar, ubar), cost J:
    search kept needing alpha = 0.01-0.03; the rule above reached the same
    cost in about half the iterations.
 
-Termination (every loop is bounded): converged when, right after a fresh
-linearisation, the predicted decrease of a full step, or the decrease achieved
-by the previous step, is below ``tol`` times J. The A_t, B_t of that
-linearisation are then those of the final nominal and are returned for the
-closed loop. Otherwise the optimiser stops at ``max_iterations``, at mu >
+A candidate is accepted only once it is linearised too (its perturbed
+rollouts may diverge near a stability edge; then the next best is tried), so
+the A_t, B_t at hand are always those of the current nominal: the closed loop
+reuses the final ones. Checkpoints carry them.
+
+Termination (every loop is bounded): converged when the predicted decrease of
+a full step without regularisation (mu = 0; a small prediction with mu > 0
+first lowers mu), or the decrease achieved by a previous full step, is below
+``tol`` times J. Otherwise the optimiser stops at ``max_iterations``, at mu >
 ``mu_max`` (no descent found), or when the callback asks.
 
 The optimiser contract (callback, checkpoint/resume, divergence) is that of
@@ -48,11 +52,14 @@ import numpy as np
 from d2c.identify import collect_perturbations, identify_ltv
 from d2c.lqr import ilqr_backward
 from d2c.model_derivatives import transition_jacobians
-from d2c.optimize import Callback, OpenLoopResult, RolloutCounter
-from d2c.system import MujocoSystem
+from d2c.optimize import Callback, Checkpoint, OpenLoopResult, RolloutCounter
+from d2c.system import MujocoSystem, SimulationDiverged
 from d2c.task import Task
 
 DERIVATIVES = ("rollouts", "model")
+# Regularisation decreases allowed per iteration when the predicted decrease is
+# small (each halves mu or more; from 1e10 to 0 takes fewer than 20).
+_MAX_RELAXATIONS = 30
 
 
 @dataclass
@@ -145,6 +152,7 @@ class _ForwardPass:
         expected_time = full0[0] + system.model.opt.timestep * system.substeps * horizon
         diverged = ~np.all(np.isfinite(fulls), axis=(1, 2)) | ~np.all(np.isfinite(S), axis=(1, 2))
         diverged |= np.abs(fulls[:, -1, 0] - expected_time) > 1e-6 * (1.0 + abs(expected_time))
+        self.counter.diverged += int(diverged.sum())
         X = system.state_of(fulls)
         with np.errstate(invalid="ignore", over="ignore"):
             J = task.cost.total(X, U, S)
@@ -159,9 +167,10 @@ def optimize(
     options: ILQROptions,
     rng: np.random.Generator,
     callback: Callback | None = None,
-    checkpoint=None,
+    checkpoint: Checkpoint | None = None,
     resume: dict | None = None,
 ) -> OpenLoopResult:
+    """iLQR from ``u_init`` (or from a checkpointed ``resume`` state); see the module docstring."""
     if options.derivatives not in DERIVATIVES:
         raise ValueError(f"unknown derivatives {options.derivatives!r}; use one of {DERIVATIVES}")
     horizon, nu = u_init.shape
@@ -200,6 +209,7 @@ def optimize(
         history = [cost]
         last_decrease, last_alpha = np.inf, 0.0
         start = 1
+        A, B = linearise(full, u)
     else:
         u, x, full, sens = (np.array(resume[key], dtype=float) for key in ("u", "x", "full", "sensordata"))
         cost = float(resume["cost"])
@@ -208,8 +218,10 @@ def optimize(
         history = [float(h) for h in resume["history"]]
         last_decrease, last_alpha = float(resume["last_decrease"]), float(resume["last_alpha"])
         counter.rollouts, counter.physics_steps = int(resume["rollouts"]), int(resume["physics_steps"])
+        counter.diverged = int(resume["diverged"])
         rng.bit_generator.state = resume["rng"]
         start = int(resume["iteration"]) + 1
+        A, B = np.array(resume["A"], dtype=float), np.array(resume["B"], dtype=float)
 
     def increase(mu, delta):
         delta = max(options.mu_factor, delta * options.mu_factor)
@@ -220,16 +232,12 @@ def optimize(
         mu = mu * delta
         return (mu if mu >= options.mu_min else 0.0), delta
 
-    A = B = None
-    A_current = False  # whether A, B are the linearisation of the current nominal
     converged = False
     message = "iteration cap reached"
     try:
         for it in range(start, options.max_iterations + 1):
-            A, B = linearise(full, u)
-            A_current = True
-            # A full step that gained less than tol: converged (checked after the
-            # linearisation, so that A, B are those of the final nominal).
+            # A, B: the linearisation of the current nominal (made when it was accepted).
+            # A full step that gained less than tol: converged.
             if last_decrease < options.tol * abs(cost) and last_alpha == 1.0:
                 converged, message = True, f"relative cost decrease below {options.tol:g}"
                 break
@@ -237,7 +245,10 @@ def optimize(
             du_low, du_high = task.control_low - u, task.control_high - u
             step = None
             predicted = 0.0
-            while step is None:  # bounded: mu grows every pass until mu_max
+            relaxations = 0
+            # Bounded: every pass either grows mu (until mu_max) or, at most
+            # _MAX_RELAXATIONS times, shrinks it (geometrically, to 0).
+            while step is None:
                 bp = ilqr_backward(A, B, lx, lxx, lu, luu, None, mu, du_low, du_high, k_warm, options.regularization)
                 if bp.failed_at >= 0:
                     mu, delta = increase(mu, delta)
@@ -246,15 +257,33 @@ def optimize(
                     continue
                 predicted = -float(bp.expected.sum())
                 if predicted < options.tol * abs(cost):
+                    # A small predicted decrease is convergence only without
+                    # regularisation: mu (B'B) can dwarf the cost curvature and
+                    # shrink the step to nothing (e.g. a motor with a huge gear).
+                    if mu > 0 and relaxations < _MAX_RELAXATIONS:
+                        relaxations += 1
+                        mu, delta = decrease(mu, delta)
+                        continue
                     break
                 for b0 in range(0, alphas_all.size, batch):
                     alphas = alphas_all[b0 : b0 + batch]
                     J, X, F, U, S = forward(full[0], x, u, bp.k, bp.K, alphas)
                     wanted = -(alphas * bp.expected[0] + alphas**2 * bp.expected[1])
                     ok = (J < cost) & (cost - J >= options.accept_ratio * wanted)
-                    if ok.any():
-                        j = int(np.argmin(np.where(ok, J, np.inf)))
-                        step = (float(alphas[j]), float(J[j]), *(np.ascontiguousarray(a[j]) for a in (X, F, U, S)))
+                    # Best first; a candidate is taken only if it can also be
+                    # linearised: near a stability edge the perturbed rollouts
+                    # around it may diverge even though it did not.
+                    for j in np.argsort(np.where(ok, J, np.inf))[: int(ok.sum())]:
+                        F_j, U_j = np.ascontiguousarray(F[j]), np.ascontiguousarray(U[j])
+                        try:
+                            A_j, B_j = linearise(F_j, U_j)
+                        except SimulationDiverged as exc:
+                            counter.diverged += exc.count
+                            continue
+                        step = (float(alphas[j]), float(J[j]), np.ascontiguousarray(X[j]), F_j, U_j,
+                                np.ascontiguousarray(S[j]), A_j, B_j)
+                        break
+                    if step is not None:
                         break
                 if step is None:
                     mu, delta = increase(mu, delta)
@@ -266,10 +295,9 @@ def optimize(
                 else:
                     message = f"no descent step found with regularisation up to {options.mu_max:g}"
                 break
-            alpha, new_cost, x, full, u, sens = step
+            alpha, new_cost, x, full, u, sens, A, B = step
             last_decrease, last_alpha = cost - new_cost, alpha
             cost = new_cost
-            A_current = False
             k_warm = bp.k
             # Levenberg-Marquardt on the step actually taken: a full step means the
             # quadratic model is trustworthy (less regularisation); needing a short
@@ -285,7 +313,8 @@ def optimize(
                     "iteration": it, "u": u, "x": x, "full": full, "sensordata": sens, "cost": cost,
                     "mu": mu, "mu_delta": delta, "k_warm": k_warm, "history": list(history),
                     "last_decrease": last_decrease, "last_alpha": last_alpha, "rollouts": counter.rollouts,
-                    "physics_steps": counter.physics_steps, "rng": rng.bit_generator.state,
+                    "physics_steps": counter.physics_steps, "diverged": counter.diverged, "A": A, "B": B,
+                    "rng": rng.bit_generator.state,
                 })
             info = {"alpha": alpha, "mu": mu, "predicted": predicted, "clamped": bp.clamped,
                     "terminal_error": float(cost_fn.terminal_error(x[-1], sens[-1]))}
@@ -297,6 +326,6 @@ def optimize(
     return OpenLoopResult(
         u=u, x=x, full=full, sensordata=sens, cost=cost, iterations=len(history) - 1,
         rollouts=counter.rollouts, physics_steps=counter.physics_steps, converged=converged,
-        history=history, message=message,
-        A=A if A_current else None, B=B if A_current else None,
+        history=history, message=message, diverged_rollouts=counter.diverged,
+        A=A, B=B,
     )
