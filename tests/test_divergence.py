@@ -53,7 +53,9 @@ def test_the_model_really_diverges_for_large_controls(blowup: Path) -> None:
 
 
 def test_diverging_candidates_are_rejected_and_training_carries_on(blowup: Path) -> None:
-    r = d2c("train", "blowup.toml", "--out", "run", "--max-iterations", "30", "--method", "gd", cwd=blowup)
+    # gd's default rate creeps up to the edge without crossing it; a large one jumps over.
+    r = d2c("train", "blowup.toml", "--out", "run", "--max-iterations", "30", "--method", "gd",
+            "--learning-rate", "0.6", cwd=blowup)
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr
     # MuJoCo's per-rollout warnings are counted, not printed; one note line says what happened.

@@ -133,6 +133,7 @@ def train_cmd(
     seed: int = typer.Option(0, help="Seed of every random number the run draws."),
     threads: Optional[int] = typer.Option(None, help="Rollout threads (default: all cores)."),
     max_iterations: Optional[int] = typer.Option(None, help="Open-loop iteration cap (default: the method's own)."),
+    learning_rate: Optional[float] = typer.Option(None, help="gd only: Adam step, fraction of the control half-range (default 0.03)."),
     id_samples: Optional[int] = typer.Option(None, help="Perturbations per step for identification (default nx + nu)."),
     id_sigma: Optional[float] = typer.Option(
         None, help="Identification perturbation size (default: the method's own; see d2c.train.TrainConfig)."
@@ -150,7 +151,11 @@ def train_cmd(
             raise ValueError(f"--threads must be >= 1, got {threads}")
         if max_iterations is not None and max_iterations < 1:
             raise ValueError(f"--max-iterations must be >= 1, got {max_iterations}")
-        config = TrainConfig(task=task, method=method, seed=seed, threads=threads, max_iterations=max_iterations,
+        if learning_rate is not None and not 0 < learning_rate <= 1:
+            raise ValueError(f"--learning-rate must be in (0, 1], got {learning_rate}")
+        if learning_rate is not None and method != "gd":
+            raise ValueError(f"--learning-rate is a gd option; add --method gd or drop it (method is {method})")
+        config = TrainConfig(task=task, method=method, seed=seed, threads=threads, max_iterations=max_iterations, learning_rate=learning_rate,
                              id_samples=id_samples, id_sigma=id_sigma)
         t = load_task(task)
         from tqdm import tqdm

@@ -52,6 +52,8 @@ class TrainConfig:
     seed: seed of every random number the run draws.
     threads: rollout threads (default: all cores).
     max_iterations: open-loop iteration cap (default: the method's own).
+    learning_rate: gd's Adam step as a fraction of the control half-range
+        (default 0.03); ignored by the iLQR methods.
     id_samples: perturbations per time step for the final identification
         (default nx + nu).
     id_sigma: perturbation size for the identification (states, and controls
@@ -67,6 +69,7 @@ class TrainConfig:
     max_iterations: int | None = None
     id_samples: int | None = None
     id_sigma: float | None = None
+    learning_rate: float | None = None
 
 
 @dataclass
@@ -122,6 +125,8 @@ def train(
             opts = gd.GDOptions()
             if config.max_iterations is not None:
                 opts.max_iterations = config.max_iterations
+            if config.learning_rate is not None:
+                opts.learning_rate = config.learning_rate
             result = gd.optimize(task, system, u0, opts, rng_open, callback, checkpoint=checkpoint, resume=resume)
         else:
             opts = ilqr.ILQROptions(derivatives="model" if config.method == "ilqr-model" else "rollouts")
