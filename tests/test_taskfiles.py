@@ -141,7 +141,7 @@ def test_identified_free_body_dynamics_match_mujocos_finite_differences(tmp_path
 
 
 def test_free_body_example_trains_toward_its_goal() -> None:
-    """The shipped example, capped at 80 iterations (the full run: see docs/your-own-model.md)."""
+    """The shipped example, capped at 80 iterations (the full run: see the README, "Your own model")."""
     task = taskfile.load(EXAMPLES / "free_body.toml")
     result = train(task, TrainConfig(task="free_body", max_iterations=80))
     policy, s = result.policy, result.summary
