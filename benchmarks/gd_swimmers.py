@@ -30,8 +30,9 @@ MILESTONES = (0.3, 0.2, 0.15, 0.1)
 
 def run(name: str, cap: float, goal: float, threads: int, seed: int) -> dict:
     task = tasks.load(name)
-    rng = np.random.default_rng(seed)
-    u0 = initial_controls(task, np.random.default_rng(rng.bit_generator.seed_seq.spawn(1)[0]))
+    # The same random streams as `d2c train NAME --method gd --seed SEED` (d2c.train.train).
+    rng_init, rng, _ = (np.random.default_rng(s) for s in np.random.default_rng(seed).bit_generator.seed_seq.spawn(3))
+    u0 = initial_controls(task, rng_init)
     reached: dict[str, dict] = {}
     t0 = time.perf_counter()
     last = {}

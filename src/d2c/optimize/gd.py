@@ -18,8 +18,11 @@ in 10 of 12 starts (terminal error 0.17-1.9); fixed-step Adam carries momentum
 through them and solved 12 of 12 (terminal error 0.047-0.067 at lr 0.03, measured
 from zero and random starts, seeds 0-2). The best iterate is kept; a step whose
 rollout diverges is undone and the learning rate halved. Stops when the best cost
-has not improved by a relative ``tol`` for ``patience`` iterations, or at
-``max_iterations``.
+has not improved by a relative ``tol`` for ``patience`` iterations the rate is
+halved and the run goes on from the best point (``patience // 4`` iterations per
+later plateau); it stops after ``halvings`` such plateaus, or at ``max_iterations``.
+A fixed rate plateaued at 0.14 m from the swimmer6 target (the 64-direction
+gradient estimate of its 4500 controls is noisy); a smaller rate goes on.
 """
 
 from __future__ import annotations
@@ -43,7 +46,9 @@ class GDOptions:
     sigma: perturbation size as a fraction of the control half-range.
     learning_rate: Adam step size, as a fraction of the control half-range.
     tol: relative decrease of the best cost that counts as progress.
-    patience: iterations without progress before stopping.
+    patience: iterations without progress before the first halving of the
+        rate (later plateaus: patience // 4).
+    halvings: plateaus (rate halvings) before stopping.
     """
 
     max_iterations: int = 2000
@@ -52,6 +57,7 @@ class GDOptions:
     learning_rate: float = 0.03
     tol: float = 1e-4
     patience: int = 200
+    halvings: int = 6
 
 
 def optimize(
@@ -162,9 +168,14 @@ def optimize(
                     cost = float(Jn[0])
                     best_u, best_x, best_full, best_sens = u, outn.x[0], outn.full[0], outn.sensordata[0]
             history.append(cost)
-            if it - last_progress >= options.patience:
-                converged, done = True, True
-                message = f"best cost improved less than {options.tol:g} (relative) in {options.patience} iterations"
+            plateaus = round(np.log2(options.learning_rate / lr)) if lr < options.learning_rate else 0
+            if it - last_progress >= (options.patience if plateaus == 0 else max(1, options.patience // 4)):
+                if plateaus >= options.halvings:
+                    converged, done = True, True
+                    message = f"best cost improved less than {options.tol:g} (relative) at {plateaus} rate halvings"
+                else:
+                    u, lr, last_progress = best_u, 0.5 * lr, it
+                    mom[:] = 0.0
         # Checkpoint before the callback, so a stop requested by the callback
         # (e.g. Ctrl-C) leaves a state that resumes as if nothing had happened.
         if checkpoint is not None:
