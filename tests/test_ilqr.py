@@ -136,6 +136,29 @@ def test_line_search_never_accepts_a_cost_increase_and_limits_hold():
     assert task.cost.total(out.x[0], result.u, out.sensordata[0]) == pytest.approx(result.cost, rel=1e-9)
 
 
+def test_bracketing_line_search_finds_the_better_cartpole_basin():
+    # Taking the first acceptable long step (no bracketing) ends in the swing-up
+    # that costs about 6850; bracketing reaches about 5460, below the paper's
+    # gradient descent (5476 after 2000 Adam iterations).
+    task = tasks.load("cartpole")
+    greedy = run(task, ilqr.ILQROptions(line_search_bracket=False, alpha_trusted=0.5))
+    bracketed = run(task, ilqr.ILQROptions())
+    assert greedy.cost > 6500
+    assert bracketed.cost < 5476
+    assert bracketed.converged
+
+
+def test_stall_window_stops_a_slow_creep_and_is_a_convergence():
+    task = tasks.load("cartpole")
+    # tol 0.1 with a window of one step: the swing-up stalls (a step gaining
+    # less than 10 %) before its predicted decrease falls below 10 %.
+    result = run(task, ilqr.ILQROptions(stall_window=1, tol=0.1))
+    assert result.converged and "over 1 iterations" in result.message
+    h = result.history
+    assert h[-2] - h[-1] < 0.1 * abs(h[-1])
+    assert all(a - b >= 0.1 * abs(b) for a, b in zip(h[:-2], h[1:-1]))
+
+
 def test_model_free_and_model_based_agree_on_pendulum():
     task = tasks.load("pendulum")
     free = run(task, ilqr.ILQROptions())

@@ -18,7 +18,10 @@ One iteration around the nominal (xbar, ubar), cost J:
    x_t). A candidate is accepted only if its cost is lower than J, it did not
    diverge, and the actual decrease is at least ``accept_ratio`` times the
    decrease predicted for *its own* alpha, alpha e0 + alpha^2 e1. The
-   lowest-cost accepted candidate wins. If no step size of the schedule is
+   lowest-cost accepted candidate wins; when it is the shortest step of its
+   batch, the next batch is rolled out too before choosing (the cost may fall
+   further at shorter steps: bracketing instead of the first acceptable
+   step). If no step size of the schedule is
    accepted, mu grows and steps 3-4 repeat on the same linearisation. After
    an accepted step mu shrinks if the step was long (alpha >= alpha_trusted)
    and grows if it was short (alpha < alpha_distrusted): the step the line
@@ -26,7 +29,11 @@ One iteration around the nominal (xbar, ubar), cost J:
    growth/shrink factors follow Tassa et al. 2012. On the swimmers, shrinking
    after every accepted step (the textbook rule) left mu at 0 while the line
    search kept needing alpha = 0.01-0.03; the rule above reached the same
-   cost in about half the iterations.
+   cost in about half the iterations. With bracketing the line search often
+   picks alpha = 0.25; with alpha_trusted = 0.5 that left mu frozen (neither
+   rule fired) while the 6-link swimmer crept on at alpha = 0.25 for 99
+   iterations; alpha_trusted = 0.25 (no step size of the schedule between the
+   two thresholds) converged in 67.
 
 A candidate is accepted only once it is linearised too (its perturbed
 rollouts may diverge near a stability edge; then the next best is tried), so
@@ -35,9 +42,11 @@ reuses the final ones. Checkpoints carry them.
 
 Termination (every loop is bounded): converged when the predicted decrease of
 a full step without regularisation (mu = 0; a small prediction with mu > 0
-first lowers mu), or the decrease achieved by a previous full step, is below
-``tol`` times J. Otherwise the optimiser stops at ``max_iterations``, at mu >
-``mu_max`` (no descent found), or when the callback asks.
+first lowers mu), or the decrease achieved by a previous full step taken at
+mu = 0, is below ``tol`` times J, or when J fell by less than ``tol`` per
+iteration on average over the last ``stall_window`` iterations. Otherwise the
+optimiser stops at ``max_iterations``, at mu > ``mu_max`` (no descent found),
+or when the callback asks.
 
 The optimiser contract (callback, checkpoint/resume, divergence) is that of
 :mod:`d2c.optimize`.
@@ -82,9 +91,13 @@ class ILQROptions:
     mu_init, mu_min, mu_max, mu_factor: the regularisation schedule.
     alphas: candidate step sizes, largest first.
     line_search_batch: step sizes rolled out together; the next batch is tried
-        only if none of a batch is accepted.
+        only if none of a batch is accepted (or, with ``line_search_bracket``,
+        if the best accepted one is the batch's shortest).
+    line_search_bracket: see the module docstring, step 4.
     accept_ratio: minimum ratio of actual to predicted decrease.
     tol: relative decrease below which the optimiser has converged.
+    stall_window: iterations over which an average relative decrease below
+        ``tol`` also counts as converged (0: off).
     """
 
     derivatives: str = "rollouts"
@@ -98,11 +111,13 @@ class ILQROptions:
     mu_factor: float = 2.0
     alphas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 0.003, 0.001)
     regularization: str = "state"
-    alpha_trusted: float = 0.5
+    alpha_trusted: float = 0.25
     alpha_distrusted: float = 0.2
     line_search_batch: int = 2
+    line_search_bracket: bool = True
     accept_ratio: float = 0.1
     tol: float = 1e-3
+    stall_window: int = 10
 
 
 class _ForwardPass:
@@ -207,7 +222,7 @@ def optimize(
         mu, delta = options.mu_init, 1.0
         k_warm = np.zeros((horizon, nu))
         history = [cost]
-        last_decrease, last_alpha = np.inf, 0.0
+        last_decrease, last_alpha, last_mu = np.inf, 0.0, 0.0
         start = 1
         A, B = linearise(full, u)
     else:
@@ -217,6 +232,7 @@ def optimize(
         k_warm = np.array(resume["k_warm"], dtype=float)
         history = [float(h) for h in resume["history"]]
         last_decrease, last_alpha = float(resume["last_decrease"]), float(resume["last_alpha"])
+        last_mu = float(resume.get("last_mu", 0.0))
         counter.rollouts, counter.physics_steps = int(resume["rollouts"]), int(resume["physics_steps"])
         counter.diverged = int(resume["diverged"])
         rng.bit_generator.state = resume["rng"]
@@ -237,9 +253,21 @@ def optimize(
     try:
         for it in range(start, options.max_iterations + 1):
             # A, B: the linearisation of the current nominal (made when it was accepted).
-            # A full step that gained less than tol: converged.
-            if last_decrease < options.tol * abs(cost) and last_alpha == 1.0:
+            # A full, unregularised step that gained less than tol: converged.
+            # With mu > 0 a small gain only says the regularisation shortened
+            # the step (swimmer3 stopped at +10 % of ilqr-model's cost that way,
+            # its last full step taken at mu = 1); the predicted-decrease test
+            # below then lowers mu before it declares convergence.
+            if last_decrease < options.tol * abs(cost) and last_alpha == 1.0 and last_mu == 0.0:
                 converged, message = True, f"relative cost decrease below {options.tol:g}"
+                break
+            # Stalled: the cost fell by less than tol per iteration on average
+            # over the last ``stall_window`` steps. Without it a long-horizon task
+            # creeps on for hundreds of short regularised steps (swimmer3: about
+            # 0.1 % each from iteration 80 to 200, 392 -> 341).
+            w = options.stall_window
+            if w and len(history) > w and history[-1 - w] - cost < w * options.tol * abs(cost):
+                converged, message = True, f"cost decrease below {options.tol:g} per iteration over {w} iterations"
                 break
             lx, lxx, lu, luu = cost_fn.derivatives(x, u, sens)
             du_low, du_high = task.control_low - u, task.control_high - u
@@ -265,11 +293,23 @@ def optimize(
                         mu, delta = decrease(mu, delta)
                         continue
                     break
+                seen = []  # (alphas, J, X, F, U, S, ok) of the batches rolled out so far
                 for b0 in range(0, alphas_all.size, batch):
                     alphas = alphas_all[b0 : b0 + batch]
                     J, X, F, U, S = forward(full[0], x, u, bp.k, bp.K, alphas)
                     wanted = -(alphas * bp.expected[0] + alphas**2 * bp.expected[1])
                     ok = (J < cost) & (cost - J >= options.accept_ratio * wanted)
+                    seen.append((alphas, J, X, F, U, S, ok))
+                    # Bracketing: if the cost still falls at the batch's shortest
+                    # step, the minimum along the step lies at a shorter one, so
+                    # the next batch is rolled out before choosing. Taking the
+                    # first acceptable long step instead sent cart-pole into a
+                    # worse basin (6854 instead of 5462).
+                    if (options.line_search_bracket and ok.any() and b0 + batch < alphas_all.size
+                            and np.argmin(np.where(ok, J, np.inf)) == alphas.size - 1):
+                        continue
+                    if len(seen) > 1:
+                        alphas, J, X, F, U, S, ok = (np.concatenate(z) for z in zip(*seen))
                     # Best first; a candidate is taken only if it can also be
                     # linearised: near a stability edge the perturbed rollouts
                     # around it may diverge even though it did not.
@@ -285,6 +325,7 @@ def optimize(
                         break
                     if step is not None:
                         break
+                    seen.clear()  # every acceptable candidate so far failed to linearise
                 if step is None:
                     mu, delta = increase(mu, delta)
                     if mu > options.mu_max:
@@ -296,7 +337,7 @@ def optimize(
                     message = f"no descent step found with regularisation up to {options.mu_max:g}"
                 break
             alpha, new_cost, x, full, u, sens, A, B = step
-            last_decrease, last_alpha = cost - new_cost, alpha
+            last_decrease, last_alpha, last_mu = cost - new_cost, alpha, mu
             cost = new_cost
             k_warm = bp.k
             # Levenberg-Marquardt on the step actually taken: a full step means the
@@ -312,7 +353,7 @@ def optimize(
                     "method": "ilqr" if options.derivatives == "rollouts" else "ilqr-model",
                     "iteration": it, "u": u, "x": x, "full": full, "sensordata": sens, "cost": cost,
                     "mu": mu, "mu_delta": delta, "k_warm": k_warm, "history": list(history),
-                    "last_decrease": last_decrease, "last_alpha": last_alpha, "rollouts": counter.rollouts,
+                    "last_decrease": last_decrease, "last_alpha": last_alpha, "last_mu": last_mu, "rollouts": counter.rollouts,
                     "physics_steps": counter.physics_steps, "diverged": counter.diverged, "A": A, "B": B,
                     "rng": rng.bit_generator.state,
                 })
