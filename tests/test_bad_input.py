@@ -165,3 +165,14 @@ def test_evaluate_works_on_a_finished_run(finished_run: Path) -> None:
     assert Policy.load(finished_run).K.shape == (30, 1, 2)
     ev = json.loads((finished_run / "evaluation.json").read_text())
     assert len(ev["levels"]) == 2 and np.isfinite(ev["levels"][1]["closed_loop"]["mean"])
+
+
+@pytest.mark.parametrize("folder", ["missing", "empty"])
+def test_render_on_a_folder_without_a_policy(folder: str, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    if folder != "missing":
+        run.mkdir()
+    r = d2c("render", run, "--out", tmp_path / "video.gif")
+    line = assert_one_line_error(r, str(run))
+    assert ("not a directory" in line) if folder == "missing" else ("holds no policy.npz" in line and "d2c train" in line)
+    assert not (tmp_path / "video.gif").exists()
