@@ -19,6 +19,25 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 
+def png_size(path: Path) -> tuple[int, int]:
+    """Decode a PNG fully (PIL) and return (width, height); fails for anything that is not a
+    real, non-blank image."""
+    import struct
+
+    import numpy as np
+    from PIL import Image
+
+    data = Path(path).read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    width, height = struct.unpack(">II", data[16:24])
+    with Image.open(path) as im:
+        im.load()
+        arr = np.asarray(im)
+    assert arr.shape[:2] == (height, width)
+    assert arr.std() > 1.0  # not a blank canvas
+    return width, height
+
+
 def cli_env() -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(SRC) + os.pathsep + env.get("PYTHONPATH", "")

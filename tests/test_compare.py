@@ -1,10 +1,10 @@
 """DDPG with Stable-Baselines3 and 'd2c compare', with tiny budgets on the real simulator."""
 
 import json
-import struct
 
 import numpy as np
 import pytest
+from conftest import png_size
 
 pytest.importorskip("torch")
 pytest.importorskip("stable_baselines3")
@@ -16,21 +16,6 @@ from d2c.baselines.ddpg import ActorPolicy, DDPGConfig, train_ddpg  # noqa: E402
 from d2c.cli import app  # noqa: E402
 from d2c.compare import CompareConfig, compare  # noqa: E402
 from d2c.evaluate import evaluate  # noqa: E402
-
-
-def png_size(path):
-    """Decode a PNG fully (PIL) and return its size; fails for anything that is not a real image."""
-    from PIL import Image
-
-    data = path.read_bytes()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    width, height = struct.unpack(">II", data[16:24])
-    with Image.open(path) as im:
-        im.load()
-        assert im.size == (width, height)
-        arr = np.asarray(im)
-    assert arr.std() > 1.0  # not a blank canvas
-    return width, height
 
 
 def test_ddpg_step_budget_and_noise_curve():

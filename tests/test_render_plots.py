@@ -1,9 +1,9 @@
 """Figures and videos are real image files; the --plot flags and 'd2c render' on a real run."""
 
-import struct
 
 import numpy as np
 import pytest
+from conftest import png_size
 from PIL import Image
 from typer.testing import CliRunner
 
@@ -24,24 +24,13 @@ def run_dir(tmp_path_factory):
     return out
 
 
-def decoded_png(path):
-    data = path.read_bytes()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    w, h = struct.unpack(">II", data[16:24])
-    with Image.open(path) as im:
-        im.load()
-        arr = np.asarray(im)
-    assert arr.shape[:2] == (h, w) and arr.std() > 1.0
-    return w, h
-
-
 def test_plot_functions_write_png(tmp_path):
     lv = np.linspace(0, 1, 5)
     plot_cost_history([100.0, 10.0, 1.0], tmp_path / "a.png")
     plot_noise({"D2C closed loop": (lv, lv, 0.1 * lv), "DDPG": (lv, 2 * lv, np.full(5, np.nan))}, tmp_path / "b.png", runs=3)
     plot_training({"D2C": (np.array([0.0, 0.1, 1.0]), np.array([100.0, 10.0, 1.0]))}, tmp_path / "c.png", ends={"D2C": 1.0})
     for name in "abc":
-        w, h = decoded_png(tmp_path / f"{name}.png")
+        w, h = png_size(tmp_path / f"{name}.png")
         assert (w, h) == (768, 528)
     with pytest.raises(ValueError):
         plot_cost_history([], tmp_path / "d.png")
@@ -52,10 +41,10 @@ def test_train_and_evaluate_plot_flags(tmp_path):
     out = tmp_path / "r"
     result = runner.invoke(app, ["train", "pendulum", "--out", str(out), "--max-iterations", "5", "--plot", "-q"])
     assert result.exit_code == 0, result.stderr
-    decoded_png(out / "cost.png")
+    png_size(out / "cost.png")
     result = runner.invoke(app, ["evaluate", str(out), "--noise", "0,0.5", "--runs", "3", "--plot"])
     assert result.exit_code == 0, result.stderr
-    decoded_png(out / "noise.png")
+    png_size(out / "noise.png")
 
 
 def test_render_gif_has_frames(run_dir, tmp_path):
