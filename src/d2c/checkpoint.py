@@ -19,7 +19,6 @@ checkpointed and the CLI prints how to resume (a second Ctrl-C aborts at once).
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import signal
 import sys

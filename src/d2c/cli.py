@@ -207,22 +207,17 @@ def evaluate_cmd(
     """Terminal error vs process noise, closed loop and open loop; writes DIR/evaluation.json."""
 
     def body():
-        import mujoco
         import numpy as np
 
         from d2c import fileio
         from d2c.evaluate import evaluate, parse_levels
-        from d2c.policy import TASK_FILE, Policy, read_json
-        from d2c.task import build_task
+        from d2c.policy import Policy
 
         if runs < 1:
             raise ValueError(f"--runs must be >= 1, got {runs}")
         levels = parse_levels(noise)
         policy = Policy.load(run_dir)
-        info = read_json(run_dir / TASK_FILE)
-        spec = mujoco.MjSpec.from_file(str(run_dir / "model.xml"))
-        # The saved model already has the cost sensors; rebuild the cost on it without adding more.
-        task = _task_from_run(run_dir, info, spec)
+        task, info = _task_from_run(run_dir)
         from d2c.system import MujocoSystem
 
         with MujocoSystem(policy.model, policy.substeps, nthread=threads) as system:
@@ -245,13 +240,17 @@ def evaluate_cmd(
     _run(body)
 
 
-def _task_from_run(run_dir: Path, info: dict, spec):
-    """Rebuild the Task of a run from its task.json and model.xml."""
+def _task_from_run(run_dir: Path):
+    """The Task of a finished run, rebuilt from its task.json and model.xml, and the task.json."""
+    import mujoco
+
+    from d2c.policy import MODEL_FILE, TASK_FILE, read_json
     from d2c.task import build_task
 
-    config = dict(info["config"])
+    info = read_json(run_dir / TASK_FILE)
+    spec = mujoco.MjSpec.from_file(str(run_dir / MODEL_FILE))
     # The cost sensors already in model.xml are stripped by build_task, which adds them once.
-    return build_task(spec, config, where=str(run_dir / "task.json"))
+    return build_task(spec, dict(info["config"]), where=str(run_dir / TASK_FILE)), info
 
 
 @app.command("compare")
@@ -341,9 +340,8 @@ def render_cmd(
     """Render the policy's closed-loop rollout headless (MUJOCO_GL=egl) to a GIF or MP4."""
 
     def body():
-        import mujoco
 
-        from d2c.policy import MODEL_FILE, TASK_FILE, Policy, read_json
+        from d2c.policy import Policy
         from d2c.render import FORMATS, render_run
 
         if out.suffix.lower() not in FORMATS:
@@ -352,8 +350,7 @@ def render_cmd(
         if not (run_dir / "policy.npz").is_file() and (run_dir / "d2c" / "policy.npz").is_file():
             src = run_dir / "d2c"
         policy = Policy.load(src)
-        info = read_json(src / TASK_FILE)
-        t = _task_from_run(src, info, mujoco.MjSpec.from_file(str(src / MODEL_FILE)))
+        t, _ = _task_from_run(src)
         res = render_run(t, policy, out, noise=noise, seed=seed, camera=camera, width=width, height=height,
                          nominal=nominal)
         typer.echo(f"{res['frames']} frames at {res['fps']:.3g} fps ({res['seconds']:.2f} s) -> {out}")
