@@ -1,10 +1,12 @@
 """MujocoSystem against plain MuJoCo stepping."""
 
+from pathlib import Path
+
 import mujoco
 import numpy as np
 import pytest
 
-from d2c import tasks
+from d2c import taskfile, tasks
 from d2c.system import MujocoSystem, SimulationDiverged
 
 
@@ -72,3 +74,59 @@ def test_control_shape_is_checked():
     task = tasks.load("pendulum")
     with task.system(nthread=1) as system, pytest.raises(ValueError, match=r"\(N, T, 1\)"):
         system.rollout(task.x0, np.zeros((2, 5, 3)))
+
+
+# ------------------------------------------------------------ closed loop
+def _python_closed_loop(system, task, full0, u_ff, K, x_ref):
+    """Reference: u_t computed in Python, one plain mj_step loop per trajectory."""
+    m = system.model
+    xs = []
+    for i in range(u_ff.shape[0]):
+        d = mujoco.MjData(m)
+        mujoco.mj_setState(m, d, full0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        x = [np.concatenate([d.qpos, d.qvel])]
+        for t in range(u_ff.shape[1]):
+            dx = system.diff(x[-1], x_ref[t])
+            d.ctrl[:] = np.clip(u_ff[i, t] + K[t] @ dx, task.control_low, task.control_high)
+            for _ in range(system.substeps):
+                mujoco.mj_step(m, d)
+            x.append(np.concatenate([d.qpos, d.qvel]))
+        xs.append(x)
+    return np.array(xs)
+
+
+def _free_body_task():
+    return taskfile.load(Path(__file__).parent.parent / "examples" / "free_body.toml")
+
+
+@pytest.mark.parametrize("name", ["pendulum", "cartpole", "swimmer3", "free_body"])
+def test_closed_loop_equals_python_feedback_loop(name):
+    # Quaternion joints (free body) take the tangent-space difference; the
+    # swimmers' joint limits make the result depend on the constraint warmstart.
+    task = _free_body_task() if name == "free_body" else tasks.load(name)
+    rng = np.random.default_rng(1)
+    T = min(task.horizon, 200)
+    with task.system(nthread=2) as system:
+        full0 = system.full_state(task.x0)
+        u_nom = task.clip(0.3 * task.control_high * rng.standard_normal((T, task.nu)))
+        x_ref = system.rollout_full(full0, u_nom[None]).x[0, :T]
+        K = 0.3 * rng.standard_normal((T, task.nu, system.nx))
+        u_ff = u_nom[None] + 0.2 * task.control_high * rng.standard_normal((3, T, task.nu))
+        out, U = system.closed_loop(full0, u_ff, K, x_ref, task.control_low, task.control_high)
+        assert not out.diverged.any()
+        assert np.all(U >= task.control_low) and np.all(U <= task.control_high)
+        np.testing.assert_allclose(out.x, _python_closed_loop(system, task, full0, u_ff, K, x_ref), rtol=0, atol=1e-9)
+        # Driven open loop with the controls it applied, the same simulation results bit for bit.
+        np.testing.assert_array_equal(system.rollout_full(full0, U).full, out.full)
+
+
+def test_closed_loop_flags_divergence_per_trajectory():
+    xml = """<mujoco><option timestep="0.5"/><worldbody><body><joint name="j" type="hinge" stiffness="1e6"/>
+    <geom size="0.1" mass="0.01"/></body></worldbody>
+    <actuator><motor joint="j" ctrllimited="true" ctrlrange="-1e9 1e9"/></actuator></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    with MujocoSystem(model, 1, nthread=2) as system:
+        u_ff = np.zeros((3, 40, 1))
+        u_ff[1] = 1e8
+        out, _ = system.closed_loop(system.full_state(np.zeros(2)), u_ff, None, np.zeros((40, 2)), [-1e9], [1e9])
+        assert out.diverged.tolist() == [False, True, False]

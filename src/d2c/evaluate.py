@@ -2,8 +2,8 @@
 
 At noise level eps every control gets i.i.d. noise before clipping:
 u_t = clip(ubar_t + K_t dx_t + eps * u_max * w_t), w_t ~ N(0, I), u_max = max |ubar|.
-The open loop is the same with K = 0. All runs of all levels step together, one
-batched rollout per control step.
+The open loop is the same with K = 0. All runs of all levels run together, in
+one compiled batch (see :meth:`d2c.system.MujocoSystem.closed_loop`).
 """
 
 from __future__ import annotations
@@ -34,9 +34,13 @@ def parse_levels(spec: str) -> np.ndarray:
 
 
 def simulate(
-    system: MujocoSystem, policy: Policy, x0: np.ndarray, noise: np.ndarray, feedback: bool = True
+    system: MujocoSystem, policy, x0: np.ndarray, noise: np.ndarray, feedback: bool = True
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closed-loop (or open-loop) rollouts with given scaled noise.
+
+    A D2C :class:`Policy` runs compiled (:meth:`MujocoSystem.closed_loop`, every
+    run one continuous simulation); any other policy with ``act(t, x, noise)``
+    (e.g. a DDPG actor) is stepped one control step at a time.
 
     Args:
         noise: (N, T, nu) noise added to every control before clipping.
@@ -46,15 +50,17 @@ def simulate(
     """
     n, horizon, _ = noise.shape
     full = np.repeat(system.full_state(x0)[None], n, axis=0)
+    low, high = policy.control_low, policy.control_high
+    if isinstance(policy, Policy) or not feedback:
+        K = policy.K if feedback else None
+        out, _ = system.closed_loop(full, policy.u_nominal[None] + noise, K, policy.x_nominal[:horizon], low, high)
+        return out.x, out.sensordata[:, -1], out.diverged
     xs = np.empty((n, horizon + 1, system.nq + system.nv))
     xs[:, 0] = system.state_of(full)
     diverged = np.zeros(n, dtype=bool)
     sens = None
     for t in range(horizon):
-        if feedback:
-            u = policy.act(t, xs[:, t], noise[:, t])
-        else:
-            u = np.clip(policy.u_nominal[t] + noise[:, t], policy.control_low, policy.control_high)
+        u = policy.act(t, xs[:, t], noise[:, t])
         out = system.rollout_full(full, u[:, None, :], check=False)
         full = out.full[:, 1]
         xs[:, t + 1] = out.x[:, 1]

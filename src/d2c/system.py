@@ -13,9 +13,9 @@ Notation used throughout d2c
   ``(N, T, nu)``, sensor data ``(N, T+1, nsensordata)``.
 
 The D2C algorithms touch the simulator only through :meth:`MujocoSystem.rollout`
-(and :meth:`MujocoSystem.stepper` for feedback rollouts, which must be stepped
-one control step at a time): no analytic derivatives of the dynamics are used
-anywhere except in ``--method ilqr-model``.
+(and :meth:`MujocoSystem.closed_loop` for rollouts under linear feedback): no
+analytic derivatives of the dynamics are used anywhere except in
+``--method ilqr-model``.
 """
 
 from __future__ import annotations
@@ -29,7 +29,6 @@ import mujoco.rollout
 import numpy as np
 
 FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS
-_CTRL_SPEC = int(mujoco.mjtState.mjSTATE_CTRL)
 
 
 class SimulationDiverged(RuntimeError):
@@ -103,6 +102,7 @@ class MujocoSystem:
         self._model_nosensor.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
         self._nosensor_data = [mujoco.MjData(self._model_nosensor) for _ in range(self.nthread)]
         self._pool: mujoco.rollout.Rollout | None = None
+        self._feedback = None  # d2c.feedback_rollout.FeedbackRollout, made on first use
         mujoco.mj_resetData(model, self._data)
         self._template = np.empty(self.nstate)
         mujoco.mj_getState(model, self._data, self._template, FULL)
@@ -194,6 +194,22 @@ class MujocoSystem:
         return np.concatenate([q.reshape(dx.shape[:-1] + (nq,)), vel], axis=-1)
 
     # -------------------------------------------------------------- rollouts
+    def _diverged(self, full: np.ndarray, sens: np.ndarray, times: np.ndarray | None = None) -> np.ndarray:
+        """(N,) True where a rollout (full (N, T+1, nstate), sensors) blew up.
+
+        MuJoCo resets an unstable simulation to qpos0 with time 0 and carries
+        on, so a clock that does not advance by exactly one physics step (at
+        every physics step in ``times`` (N, steps), else at every control step)
+        flags it, besides NaN/Inf.
+        """
+        if times is None:
+            times, dt = full[:, 1:, 0], self.control_dt
+        else:
+            dt = float(self.model.opt.timestep)
+        expected = full[:, :1, 0] + dt * np.arange(1, times.shape[1] + 1)
+        diverged = ~np.all(np.isfinite(full), axis=(1, 2)) | ~np.all(np.isfinite(sens), axis=(1, 2))
+        return diverged | np.any(np.abs(times - expected) > 1e-6 * (1.0 + np.abs(expected)), axis=1)
+
     def rollout_full(
         self, initial_full: np.ndarray, controls: np.ndarray, check: bool = True, sensors: bool = True
     ) -> Rollouts:
@@ -239,12 +255,7 @@ class MujocoSystem:
         full[:, 0] = initial_full
         full[:, 1:] = state[:, s - 1 : horizon * s : s]
         sens = sensordata[:, 0 : horizon * s + 1 : s] if sensors else np.empty((n, horizon + 1, 0))
-        # MuJoCo resets an unstable simulation to qpos0 with time 0 and carries
-        # on, so a clock that does not advance by exactly one step flags it.
-        times = state[:, :, 0]
-        expected = initial_full[:, :1] + self.model.opt.timestep * np.arange(1, horizon * s + 1 + extra)
-        diverged = ~np.all(np.isfinite(full), axis=(1, 2)) | ~np.all(np.isfinite(sens), axis=(1, 2))
-        diverged |= np.any(np.abs(times - expected) > 1e-6 * (1.0 + np.abs(expected)), axis=1)
+        diverged = self._diverged(full, sens, state[:, :, 0])
         if check and diverged.any():
             raise SimulationDiverged(
                 f"simulation diverged in {int(diverged.sum())} of {n} rollouts (NaN/Inf or MuJoCo instability); "
@@ -253,9 +264,28 @@ class MujocoSystem:
             )
         return Rollouts(x=self.state_of(full), sensordata=sens, full=full, diverged=diverged)
 
-    def stepper(self, n: int) -> "Stepper":
-        """A stepper for feedback rollouts of n trajectories (see :class:`Stepper`)."""
-        return Stepper(self, n)
+    def closed_loop(
+        self, initial_full: np.ndarray, u_ff: np.ndarray, K: np.ndarray | None, x_ref: np.ndarray,
+        low: np.ndarray, high: np.ndarray,
+    ) -> tuple[Rollouts, np.ndarray]:
+        """Rollouts under u_t = clip(u_ff[i, t] + K_t (x_t (-) x_ref_t), low, high).
+
+        Args:
+            initial_full: (N, nstate) or (nstate,) initial full states.
+            u_ff: (N, T, nu) feedforward controls; K: (T, nu, nx) gains or None
+                (open loop); x_ref: (T, nq+nv); low, high: (nu,) limits.
+
+        Returns:
+            The rollouts (as :meth:`rollout_full` with ``check=False``) and the
+            controls applied, (N, T, nu). Runs compiled, see
+            :mod:`d2c.feedback_rollout`.
+        """
+        if self._feedback is None:
+            from d2c.feedback_rollout import FeedbackRollout  # numba: imported when first needed
+
+            self._feedback = FeedbackRollout(self)
+        full, u, sens = self._feedback(initial_full, u_ff, K, x_ref, low, high)
+        return Rollouts(x=self.state_of(full), sensordata=sens, full=full, diverged=self._diverged(full, sens)), u
 
     def rollout(self, x0: np.ndarray, controls: np.ndarray, check: bool = True) -> Rollouts:
         """Open-loop rollouts from states x0 ((N or 1, nq+nv)) at time 0."""
@@ -272,80 +302,3 @@ class MujocoSystem:
             mujoco.mj_forward(self.model, d)
             out[i] = d.sensordata
         return out.reshape(x.shape[:-1] + (self.nsensordata,))
-
-
-class Stepper:
-    """Steps a batch of n trajectories one control step at a time (feedback rollouts).
-
-    A feedback law needs the state before choosing each control, so such a
-    rollout cannot be one open-loop ``mujoco.rollout`` call. Each
-    :meth:`step` is one ``mujoco.rollout`` call of ``substeps`` physics steps on
-    the *calling* thread, with preallocated buffers and no argument checks: for
-    the small batches of a line search, waking a thread pool every control step
-    costs more than the physics (measured: 2-3x slower on 2 threads).
-
-    After ``step(full, u)``: :attr:`sensordata` holds the sensors *at* ``full``
-    (MuJoCo evaluates them before integrating), and the return value is the
-    full state one control step later. The sensors at the final state need one
-    :meth:`sensors` call, one physics step, exactly as :meth:`MujocoSystem.rollout_full`
-    spends one extra physics step for them. Results are identical to
-    ``rollout_full`` driven with the same controls.
-    """
-
-    def __init__(self, system: MujocoSystem, n: int) -> None:
-        self.system = system
-        self.n = int(n)
-        self._pool = mujoco.rollout.Rollout(nthread=0)
-        self._models = [system.model] * self.n
-        self._data = [mujoco.MjData(system.model)]
-        s = system.substeps
-        self._ctrl = np.empty((self.n, s, system.nu))
-        self._state = np.empty((self.n, s, system.nstate))
-        self._sens = np.empty((self.n, s, system.nsensordata))
-
-    @property
-    def sensordata(self) -> np.ndarray:
-        """(n, nsensordata) sensors at the states passed to the last :meth:`step`."""
-        return self._sens[:, 0]
-
-    def step(self, full: np.ndarray, u: np.ndarray, out_full: np.ndarray | None = None,
-             out_sensordata: np.ndarray | None = None) -> np.ndarray:
-        """Full states (n, nstate) after one control step with controls u (n, nu) from full (n, nstate).
-
-        With one physics step per control step, ``out_full`` (n, nstate) and
-        ``out_sensordata`` (n, nsensordata), C-contiguous, receive the new states
-        and the sensors at ``full`` directly (no copies); otherwise they are
-        filled from the internal buffers.
-        """
-        s = self.system.substeps
-        self._ctrl[:] = u[:, None, :]
-        direct = s == 1 and out_full is not None and out_sensordata is not None
-        state = out_full[:, None, :] if direct else self._state
-        sens = out_sensordata[:, None, :] if direct else self._sens
-        # The C++ call itself: the Python wrapper's checks cost as much as the physics here.
-        self._pool.rollout_.rollout(self._models, self._data, s, _CTRL_SPEC, np.ascontiguousarray(full), None,
-                                    self._ctrl, state, sens, None)
-        if direct:
-            return out_full
-        if out_sensordata is not None:
-            out_sensordata[:] = self._sens[:, 0]
-        if out_full is not None:
-            out_full[:] = self._state[:, -1]
-            return out_full
-        return self._state[:, -1].copy()
-
-    def sensors(self, full: np.ndarray, u: np.ndarray, out_sensordata: np.ndarray) -> None:
-        """Sensors (n, nsensordata) at full states (n, nstate), into ``out_sensordata``.
-
-        One physics step with controls u, as the extra step of
-        :meth:`MujocoSystem.rollout_full` (MuJoCo evaluates sensors before integrating).
-        """
-        ctrl = np.ascontiguousarray(u[:, None, :], dtype=float)
-        state = np.empty((self.n, 1, self.system.nstate))
-        sens = np.empty((self.n, 1, self.system.nsensordata))
-        self._pool.rollout_.rollout(self._models, self._data, 1, _CTRL_SPEC, np.ascontiguousarray(full), None,
-                                    ctrl, state, sens, None)
-        out_sensordata[:] = sens[:, 0]
-
-    def close(self) -> None:
-        self._pool.close()

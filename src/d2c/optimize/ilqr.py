@@ -121,58 +121,23 @@ class ILQROptions:
 
 
 class _ForwardPass:
-    """Closed-loop rollouts of the iLQR step for a batch of step sizes."""
+    """Closed-loop rollouts of the iLQR step for a batch of step sizes (compiled, all at once)."""
 
     def __init__(self, task: Task, system: MujocoSystem, counter: RolloutCounter) -> None:
         self.task, self.system, self.counter = task, system, counter
-        self._steppers: dict[int, object] = {}
-        sl = slice(system._qpos_at, system._qpos_at + system.nq + system.nv)
-        # qpos and qvel are adjacent in a full state, so x is a view of it.
-        self._x_slice = sl if system._qvel_at == system._qpos_at + system.nq else None
-
-    def close(self) -> None:
-        for s in self._steppers.values():
-            s.close()
-        self._steppers.clear()
 
     def __call__(self, full0: np.ndarray, x_nom: np.ndarray, u_nom: np.ndarray, k: np.ndarray, K: np.ndarray,
                  alphas: np.ndarray):
-        system, task = self.system, self.task
-        n = alphas.shape[0]
-        horizon, nu = u_nom.shape
-        stepper = self._steppers.get(n)
-        if stepper is None:
-            stepper = self._steppers[n] = system.stepper(n)
-        low, high = task.control_low, task.control_high
-        # Time-major buffers: every step reads and writes contiguous (n, ...) slabs.
-        base = u_nom[:, None] + alphas[None, :, None] * k[:, None]  # (T, n, nu)
-        KT = K.transpose(0, 2, 1)  # (T, nx, nu)
-        fulls = np.empty((horizon + 1, n, system.nstate))
-        U = np.empty((horizon, n, nu))
-        S = np.empty((horizon + 1, n, system.nsensordata))
-        fulls[0] = full0
-        plain = self._x_slice is not None and not system.has_quaternions
-        xs = self._x_slice
-        for t in range(horizon):
-            full = fulls[t]
-            dx = full[:, xs] - x_nom[t] if plain else system.diff(system.state_of(full), x_nom[t])
-            u = np.minimum(np.maximum(base[t] + dx @ KT[t], low), high)
-            U[t] = u
-            stepper.step(full, u, fulls[t + 1], S[t])
-        # sensors at x_T, as rollout_full computes them (one more physics step)
-        stepper.sensors(fulls[horizon], U[-1], S[horizon])
+        task = self.task
+        n, horizon = alphas.shape[0], u_nom.shape[0]
+        u_ff = u_nom[None] + alphas[:, None, None] * k[None]  # (n, T, nu)
+        out, U = self.system.closed_loop(full0, u_ff, K, x_nom[:horizon], task.control_low, task.control_high)
         self.counter.add(n, horizon)
-        fulls, U, S = fulls.transpose(1, 0, 2), U.transpose(1, 0, 2), S.transpose(1, 0, 2)
-        # MuJoCo resets an unstable simulation (time restarts at 0): the clock flags it.
-        expected_time = full0[0] + system.model.opt.timestep * system.substeps * horizon
-        diverged = ~np.all(np.isfinite(fulls), axis=(1, 2)) | ~np.all(np.isfinite(S), axis=(1, 2))
-        diverged |= np.abs(fulls[:, -1, 0] - expected_time) > 1e-6 * (1.0 + abs(expected_time))
-        self.counter.diverged += int(diverged.sum())
-        X = system.state_of(fulls)
+        self.counter.diverged += int(out.diverged.sum())
         with np.errstate(invalid="ignore", over="ignore"):
-            J = task.cost.total(X, U, S)
-        J[diverged | ~np.isfinite(J)] = np.inf
-        return J, X, fulls, U, S
+            J = task.cost.total(out.x, U, out.sensordata)
+        J[out.diverged | ~np.isfinite(J)] = np.inf
+        return J, out.x, out.full, U, out.sensordata
 
 
 def optimize(
@@ -250,120 +215,117 @@ def optimize(
 
     converged = False
     message = "iteration cap reached"
-    try:
-        for it in range(start, options.max_iterations + 1):
-            # A, B: the linearisation of the current nominal (made when it was accepted).
-            # A full, unregularised step that gained less than tol: converged.
-            # With mu > 0 a small gain only says the regularisation shortened
-            # the step (swimmer3 stopped at +10 % of ilqr-model's cost that way,
-            # its last full step taken at mu = 1); the predicted-decrease test
-            # below then lowers mu before it declares convergence.
-            if last_decrease < options.tol * abs(cost) and last_alpha == 1.0 and last_mu == 0.0:
-                converged, message = True, f"relative cost decrease below {options.tol:g}"
-                break
-            # Stalled: the cost fell by less than tol per iteration on average
-            # over the last ``stall_window`` steps. Without it a long-horizon task
-            # creeps on for hundreds of short regularised steps (swimmer3: about
-            # 0.1 % each from iteration 80 to 200, 392 -> 341).
-            w = options.stall_window
-            if w and len(history) > w and history[-1 - w] - cost < w * options.tol * abs(cost):
-                converged, message = True, f"cost decrease below {options.tol:g} per iteration over {w} iterations"
-                break
-            lx, lxx, lu, luu = cost_fn.derivatives(x, u, sens)
-            du_low, du_high = task.control_low - u, task.control_high - u
-            step = None
-            predicted = 0.0
-            relaxations = 0
-            # Bounded: every pass either grows mu (until mu_max) or, at most
-            # _MAX_RELAXATIONS times, shrinks it (geometrically, to 0).
-            while step is None:
-                bp = ilqr_backward(A, B, lx, lxx, lu, luu, None, mu, du_low, du_high, k_warm, options.regularization)
-                if bp.failed_at >= 0:
-                    mu, delta = increase(mu, delta)
-                    if mu > options.mu_max:
-                        break
-                    continue
-                predicted = -float(bp.expected.sum())
-                if predicted < options.tol * abs(cost):
-                    # A small predicted decrease is convergence only without
-                    # regularisation: mu (B'B) can dwarf the cost curvature and
-                    # shrink the step to nothing (e.g. a motor with a huge gear).
-                    if mu > 0 and relaxations < _MAX_RELAXATIONS:
-                        relaxations += 1
-                        mu, delta = decrease(mu, delta)
-                        continue
-                    break
-                seen = []  # (alphas, J, X, F, U, S, ok) of the batches rolled out so far
-                for b0 in range(0, alphas_all.size, batch):
-                    alphas = alphas_all[b0 : b0 + batch]
-                    J, X, F, U, S = forward(full[0], x, u, bp.k, bp.K, alphas)
-                    wanted = -(alphas * bp.expected[0] + alphas**2 * bp.expected[1])
-                    ok = (J < cost) & (cost - J >= options.accept_ratio * wanted)
-                    seen.append((alphas, J, X, F, U, S, ok))
-                    # Bracketing: if the cost still falls at the batch's shortest
-                    # step, the minimum along the step lies at a shorter one, so
-                    # the next batch is rolled out before choosing. Taking the
-                    # first acceptable long step instead sent cart-pole into a
-                    # worse basin (6854 instead of 5462).
-                    if (options.line_search_bracket and ok.any() and b0 + batch < alphas_all.size
-                            and np.argmin(np.where(ok, J, np.inf)) == alphas.size - 1):
-                        continue
-                    if len(seen) > 1:
-                        alphas, J, X, F, U, S, ok = (np.concatenate(z) for z in zip(*seen))
-                    # Best first; a candidate is taken only if it can also be
-                    # linearised: near a stability edge the perturbed rollouts
-                    # around it may diverge even though it did not.
-                    for j in np.argsort(np.where(ok, J, np.inf))[: int(ok.sum())]:
-                        F_j, U_j = np.ascontiguousarray(F[j]), np.ascontiguousarray(U[j])
-                        try:
-                            A_j, B_j = linearise(F_j, U_j)
-                        except SimulationDiverged as exc:
-                            counter.diverged += exc.count
-                            continue
-                        step = (float(alphas[j]), float(J[j]), np.ascontiguousarray(X[j]), F_j, U_j,
-                                np.ascontiguousarray(S[j]), A_j, B_j)
-                        break
-                    if step is not None:
-                        break
-                    seen.clear()  # every acceptable candidate so far failed to linearise
-                if step is None:
-                    mu, delta = increase(mu, delta)
-                    if mu > options.mu_max:
-                        break
-            if step is None:
-                if bp.failed_at < 0 and predicted < options.tol * abs(cost):
-                    converged, message = True, f"predicted decrease below {options.tol:g} of the cost"
-                else:
-                    message = f"no descent step found with regularisation up to {options.mu_max:g}"
-                break
-            alpha, new_cost, x, full, u, sens, A, B = step
-            last_decrease, last_alpha, last_mu = cost - new_cost, alpha, mu
-            cost = new_cost
-            k_warm = bp.k
-            # Levenberg-Marquardt on the step actually taken: a full step means the
-            # quadratic model is trustworthy (less regularisation); needing a short
-            # one means it is trustworthy only closer to the nominal (more).
-            if alpha >= options.alpha_trusted:
-                mu, delta = decrease(mu, delta)
-            elif alpha < options.alpha_distrusted:
+    for it in range(start, options.max_iterations + 1):
+        # A, B: the linearisation of the current nominal (made when it was accepted).
+        # A full, unregularised step that gained less than tol: converged.
+        # With mu > 0 a small gain only says the regularisation shortened
+        # the step (swimmer3 stopped at +10 % of ilqr-model's cost that way,
+        # its last full step taken at mu = 1); the predicted-decrease test
+        # below then lowers mu before it declares convergence.
+        if last_decrease < options.tol * abs(cost) and last_alpha == 1.0 and last_mu == 0.0:
+            converged, message = True, f"relative cost decrease below {options.tol:g}"
+            break
+        # Stalled: the cost fell by less than tol per iteration on average
+        # over the last ``stall_window`` steps. Without it a long-horizon task
+        # creeps on for hundreds of short regularised steps (swimmer3: about
+        # 0.1 % each from iteration 80 to 200, 392 -> 341).
+        w = options.stall_window
+        if w and len(history) > w and history[-1 - w] - cost < w * options.tol * abs(cost):
+            converged, message = True, f"cost decrease below {options.tol:g} per iteration over {w} iterations"
+            break
+        lx, lxx, lu, luu = cost_fn.derivatives(x, u, sens)
+        du_low, du_high = task.control_low - u, task.control_high - u
+        step = None
+        predicted = 0.0
+        relaxations = 0
+        # Bounded: every pass either grows mu (until mu_max) or, at most
+        # _MAX_RELAXATIONS times, shrinks it (geometrically, to 0).
+        while step is None:
+            bp = ilqr_backward(A, B, lx, lxx, lu, luu, None, mu, du_low, du_high, k_warm, options.regularization)
+            if bp.failed_at >= 0:
                 mu, delta = increase(mu, delta)
-            history.append(cost)
-            if checkpoint is not None:
-                checkpoint({
-                    "method": "ilqr" if options.derivatives == "rollouts" else "ilqr-model",
-                    "iteration": it, "u": u, "x": x, "full": full, "sensordata": sens, "cost": cost,
-                    "mu": mu, "mu_delta": delta, "k_warm": k_warm, "history": list(history),
-                    "last_decrease": last_decrease, "last_alpha": last_alpha, "last_mu": last_mu, "rollouts": counter.rollouts,
-                    "physics_steps": counter.physics_steps, "diverged": counter.diverged, "A": A, "B": B,
-                    "rng": rng.bit_generator.state,
-                })
-            info = {"alpha": alpha, "mu": mu, "predicted": predicted, "clamped": bp.clamped,
-                    "terminal_error": float(cost_fn.terminal_error(x[-1], sens[-1]))}
-            if callback is not None and callback(it, cost, info):
-                message = "stopped by callback"
+                if mu > options.mu_max:
+                    break
+                continue
+            predicted = -float(bp.expected.sum())
+            if predicted < options.tol * abs(cost):
+                # A small predicted decrease is convergence only without
+                # regularisation: mu (B'B) can dwarf the cost curvature and
+                # shrink the step to nothing (e.g. a motor with a huge gear).
+                if mu > 0 and relaxations < _MAX_RELAXATIONS:
+                    relaxations += 1
+                    mu, delta = decrease(mu, delta)
+                    continue
                 break
-    finally:
-        forward.close()
+            seen = []  # (alphas, J, X, F, U, S, ok) of the batches rolled out so far
+            for b0 in range(0, alphas_all.size, batch):
+                alphas = alphas_all[b0 : b0 + batch]
+                J, X, F, U, S = forward(full[0], x, u, bp.k, bp.K, alphas)
+                wanted = -(alphas * bp.expected[0] + alphas**2 * bp.expected[1])
+                ok = (J < cost) & (cost - J >= options.accept_ratio * wanted)
+                seen.append((alphas, J, X, F, U, S, ok))
+                # Bracketing: if the cost still falls at the batch's shortest
+                # step, the minimum along the step lies at a shorter one, so
+                # the next batch is rolled out before choosing. Taking the
+                # first acceptable long step instead sent cart-pole into a
+                # worse basin (6854 instead of 5462).
+                if (options.line_search_bracket and ok.any() and b0 + batch < alphas_all.size
+                        and np.argmin(np.where(ok, J, np.inf)) == alphas.size - 1):
+                    continue
+                if len(seen) > 1:
+                    alphas, J, X, F, U, S, ok = (np.concatenate(z) for z in zip(*seen))
+                # Best first; a candidate is taken only if it can also be
+                # linearised: near a stability edge the perturbed rollouts
+                # around it may diverge even though it did not.
+                for j in np.argsort(np.where(ok, J, np.inf))[: int(ok.sum())]:
+                    F_j, U_j = np.ascontiguousarray(F[j]), np.ascontiguousarray(U[j])
+                    try:
+                        A_j, B_j = linearise(F_j, U_j)
+                    except SimulationDiverged as exc:
+                        counter.diverged += exc.count
+                        continue
+                    step = (float(alphas[j]), float(J[j]), np.ascontiguousarray(X[j]), F_j, U_j,
+                            np.ascontiguousarray(S[j]), A_j, B_j)
+                    break
+                if step is not None:
+                    break
+                seen.clear()  # every acceptable candidate so far failed to linearise
+            if step is None:
+                mu, delta = increase(mu, delta)
+                if mu > options.mu_max:
+                    break
+        if step is None:
+            if bp.failed_at < 0 and predicted < options.tol * abs(cost):
+                converged, message = True, f"predicted decrease below {options.tol:g} of the cost"
+            else:
+                message = f"no descent step found with regularisation up to {options.mu_max:g}"
+            break
+        alpha, new_cost, x, full, u, sens, A, B = step
+        last_decrease, last_alpha, last_mu = cost - new_cost, alpha, mu
+        cost = new_cost
+        k_warm = bp.k
+        # Levenberg-Marquardt on the step actually taken: a full step means the
+        # quadratic model is trustworthy (less regularisation); needing a short
+        # one means it is trustworthy only closer to the nominal (more).
+        if alpha >= options.alpha_trusted:
+            mu, delta = decrease(mu, delta)
+        elif alpha < options.alpha_distrusted:
+            mu, delta = increase(mu, delta)
+        history.append(cost)
+        if checkpoint is not None:
+            checkpoint({
+                "method": "ilqr" if options.derivatives == "rollouts" else "ilqr-model",
+                "iteration": it, "u": u, "x": x, "full": full, "sensordata": sens, "cost": cost,
+                "mu": mu, "mu_delta": delta, "k_warm": k_warm, "history": list(history),
+                "last_decrease": last_decrease, "last_alpha": last_alpha, "last_mu": last_mu, "rollouts": counter.rollouts,
+                "physics_steps": counter.physics_steps, "diverged": counter.diverged, "A": A, "B": B,
+                "rng": rng.bit_generator.state,
+            })
+        info = {"alpha": alpha, "mu": mu, "predicted": predicted, "clamped": bp.clamped,
+                "terminal_error": float(cost_fn.terminal_error(x[-1], sens[-1]))}
+        if callback is not None and callback(it, cost, info):
+            message = "stopped by callback"
+            break
     return OpenLoopResult(
         u=u, x=x, full=full, sensordata=sens, cost=cost, iterations=len(history) - 1,
         rollouts=counter.rollouts, physics_steps=counter.physics_steps, converged=converged,

@@ -1,0 +1,157 @@
+"""Closed-loop rollouts of a time-varying linear feedback law, compiled.
+
+For every trajectory i of a batch (notation of :mod:`d2c.system`):
+
+    u_t = clip(u_ff[i, t] + K_t (x_t (-) x_ref_t), low, high),   t = 0..T-1,
+
+each u_t held for ``substeps`` physics steps. The iLQR line search
+(u_ff = ubar + alpha k) and the noisy evaluation of a D2C policy
+(u_ff = ubar + noise) are such rollouts. The feedback needs x_t before u_t, so
+they cannot be one open-loop ``mujoco.rollout`` call; stepped from Python, the
+per-step overhead (a ``mujoco.rollout`` call and a few numpy operations per
+control step) cost 3-4x the physics on the swimmers. Here the loop runs in a
+numba kernel that calls MuJoCo's C API (``mj_step``, ``mj_getState``, ...) of
+the very ``libmujoco`` the Python bindings loaded, one MjData per trajectory,
+trajectories spread over threads. Each trajectory is one continuous
+simulation, as in ``mujoco.rollout`` (warmstart carried from step to step), so
+with K = 0 the result is bit-identical to :meth:`MujocoSystem.rollout_full`.
+
+The kernel is compiled on first use and cached on disk by numba (about 2 s
+once; later processes load it in milliseconds).
+"""
+
+from __future__ import annotations
+
+import os
+
+import mujoco
+import numba
+import numpy as np
+from llvmlite import binding as _llvm
+from numba import types
+
+from d2c.system import FULL, MujocoSystem
+
+# The bindings' own libmujoco, so the kernel runs on the same mjModel/mjData
+# objects (passed as raw addresses) the Python side holds.
+_LIB = os.path.join(os.path.dirname(mujoco.__file__), f"libmujoco.so.{mujoco.__version__}")
+_llvm.load_library_permanently(_LIB)
+_ptr = types.uintp
+_mj_step = types.ExternalFunction("mj_step", types.void(_ptr, _ptr))
+_mj_resetData = types.ExternalFunction("mj_resetData", types.void(_ptr, _ptr))
+_mj_setState = types.ExternalFunction("mj_setState", types.void(_ptr, _ptr, types.voidptr, types.intc))
+_mj_getState = types.ExternalFunction("mj_getState", types.void(_ptr, _ptr, types.voidptr, types.intc))
+_mj_differentiatePos = types.ExternalFunction(
+    "mj_differentiatePos", types.void(_ptr, types.voidptr, types.double, types.voidptr, types.voidptr)
+)
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _kernel(model, datas, ctrls, sensors, spec, substeps, qpos_at, qvel_at, nq, nv, quaternions,
+            full0, u_ff, K, x_ref, low, high, full_out, u_out, sens_out, dx_buf):
+    n, horizon, nu = u_ff.shape
+    for p in numba.prange(n):
+        i = np.int64(p)  # prange counts unsigned; the typed lists index signed
+        d = datas[i]
+        ctrl = ctrls[i]
+        sens = sensors[i]
+        dx = dx_buf[i]
+        _mj_resetData(model, d)  # zero warmstart: no memory of an earlier call
+        _mj_setState(model, d, full0[i].ctypes.data, spec)
+        full_out[i, 0, :] = full0[i]
+        for t in range(horizon + 1):
+            row = full_out[i, t]
+            if t < horizon:
+                if quaternions:
+                    _mj_differentiatePos(model, dx.ctypes.data, 1.0, x_ref[t].ctypes.data, row[qpos_at:].ctypes.data)
+                else:
+                    for j in range(nq):
+                        dx[j] = row[qpos_at + j] - x_ref[t, j]
+                for j in range(nv):
+                    dx[nv + j] = row[qvel_at + j] - x_ref[t, nq + j]
+                for a in range(nu):
+                    v = u_ff[i, t, a]
+                    for j in range(2 * nv):
+                        v += K[t, a, j] * dx[j]
+                    v = min(max(v, low[a]), high[a])
+                    u_out[i, t, a] = v
+                    ctrl[a] = v
+            else:  # the sensors at x_T: one more physics step, as rollout_full takes
+                for a in range(nu):
+                    ctrl[a] = u_out[i, horizon - 1, a]
+            _mj_step(model, d)
+            # mj_step evaluates the sensors before integrating: these are at x_t.
+            sens_out[i, t, :] = sens
+            if t == horizon:
+                break
+            for _ in range(substeps - 1):
+                _mj_step(model, d)
+            _mj_getState(model, d, full_out[i, t + 1].ctypes.data, spec)
+
+
+class FeedbackRollout:
+    """Reusable closed-loop rollouts on ``system`` (its model, substeps, threads).
+
+    Holds one MjData per trajectory of the largest batch seen so far.
+    """
+
+    def __init__(self, system: MujocoSystem) -> None:
+        self.system = system
+        self._datas: list[mujoco.MjData] = []
+        self._ctrls = self._sensors = None
+        self._addresses = np.empty(0, dtype=np.uintp)
+
+    def _ensure(self, n: int) -> None:
+        if len(self._datas) >= n:
+            return
+        model = self.system.model
+        self._datas += [mujoco.MjData(model) for _ in range(n - len(self._datas))]
+        self._addresses = np.array([d._address for d in self._datas], dtype=np.uintp)
+        # live views of each MjData's ctrl and sensordata, written/read by the kernel
+        self._ctrls = numba.typed.List([d.ctrl for d in self._datas])
+        self._sensors = numba.typed.List([d.sensordata for d in self._datas])
+
+    def __call__(
+        self, full0: np.ndarray, u_ff: np.ndarray, K: np.ndarray | None, x_ref: np.ndarray,
+        low: np.ndarray, high: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Run the law of the module docstring.
+
+        Args:
+            full0: (n, nstate) or (nstate,) initial full physics states.
+            u_ff: (n, T, nu) feedforward controls (before clipping).
+            K: (T, nu, 2 nv) gains, or None (open loop, still clipped).
+            x_ref: (T, nq+nv) states the feedback is relative to.
+            low, high: (nu,) control limits.
+
+        Returns:
+            full (n, T+1, nstate), the controls applied u (n, T, nu), and the
+            sensors at every x_t (n, T+1, nsensordata).
+        """
+        system = self.system
+        u_ff = np.ascontiguousarray(u_ff, dtype=float)
+        n, horizon, nu = u_ff.shape
+        if nu != system.nu:
+            raise ValueError(f"u_ff must have shape (n, T, {system.nu}), got {u_ff.shape}")
+        nx = system.nx
+        K = np.zeros((horizon, nu, nx)) if K is None else np.ascontiguousarray(K, dtype=float)
+        x_ref = np.ascontiguousarray(x_ref, dtype=float)
+        if K.shape != (horizon, nu, nx) or x_ref.shape != (horizon, system.nq + system.nv):
+            raise ValueError(f"K must be ({horizon}, {nu}, {nx}) and x_ref ({horizon}, {system.nq + system.nv}); "
+                             f"got {K.shape} and {x_ref.shape}")
+        full0 = np.ascontiguousarray(np.broadcast_to(np.asarray(full0, dtype=float), (n, system.nstate)))
+        self._ensure(n)
+        full = np.empty((n, horizon + 1, system.nstate))
+        u = np.empty((n, horizon, nu))
+        sens = np.empty((n, horizon + 1, system.nsensordata))
+        dx = np.empty((n, nx))
+        previous = numba.get_num_threads()
+        numba.set_num_threads(max(1, min(system.nthread, n, numba.config.NUMBA_NUM_THREADS)))
+        try:
+            _kernel(system.model._address, self._addresses, self._ctrls, self._sensors, int(FULL), system.substeps,
+                    system._qpos_at, system._qvel_at, system.nq, system.nv, system.has_quaternions,
+                    full0, u_ff, K, x_ref, np.asarray(low, dtype=float), np.asarray(high, dtype=float),
+                    full, u, sens, dx)
+        finally:
+            numba.set_num_threads(previous)
+        return full, u, sens
