@@ -16,13 +16,14 @@ trajectories spread over threads. Each trajectory is one continuous
 simulation, as in ``mujoco.rollout`` (warmstart carried from step to step), so
 with K = 0 the result is bit-identical to :meth:`MujocoSystem.rollout_full`.
 
-The kernel is compiled on first use and cached on disk by numba (about 2 s
-once; later processes load it in milliseconds).
+The kernel is compiled when this module is first imported and cached on disk
+by numba (about 3 s, once per installation; later imports load it).
 """
 
 from __future__ import annotations
 
 import os
+from typing import TYPE_CHECKING
 
 import mujoco
 import numba
@@ -30,7 +31,11 @@ import numpy as np
 from llvmlite import binding as _llvm
 from numba import types
 
-from d2c.system import FULL, MujocoSystem
+if TYPE_CHECKING:
+    from d2c.system import MujocoSystem
+
+_FULL = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)  # the full states of d2c.system
+
 
 # The bindings' own libmujoco, so the kernel runs on the same mjModel/mjData
 # objects (passed as raw addresses) the Python side holds.
@@ -46,16 +51,26 @@ _mj_differentiatePos = types.ExternalFunction(
 )
 
 
-@numba.njit(cache=True, nogil=True, parallel=True)
+_vec, _mat, _arr3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
+_int = types.int64
+# An explicit signature: compiled (or loaded from the cache) when this module is
+# imported, not inside the first timed call.
+_SIGNATURE = types.void(
+    _ptr, types.uintp[::1], types.ListType(_vec), types.ListType(_vec), _int, _int, _int, _int, _int, _int,
+    types.boolean, _mat, _arr3, _arr3, _mat, _vec, _vec, _arr3, _arr3, _arr3,
+)
+
+
+@numba.njit(_SIGNATURE, cache=True, nogil=True, parallel=True)
 def _kernel(model, datas, ctrls, sensors, spec, substeps, qpos_at, qvel_at, nq, nv, quaternions,
-            full0, u_ff, K, x_ref, low, high, full_out, u_out, sens_out, dx_buf):
+            full0, u_ff, K, x_ref, low, high, full_out, u_out, sens_out):
     n, horizon, nu = u_ff.shape
     for p in numba.prange(n):
         i = np.int64(p)  # prange counts unsigned; the typed lists index signed
         d = datas[i]
         ctrl = ctrls[i]
         sens = sensors[i]
-        dx = dx_buf[i]
+        dx = np.empty(2 * nv)  # per trajectory: rows of one shared array would share cache lines
         _mj_resetData(model, d)  # zero warmstart: no memory of an earlier call
         _mj_setState(model, d, full0[i].ctypes.data, spec)
         full_out[i, 0, :] = full0[i]
@@ -139,19 +154,18 @@ class FeedbackRollout:
         if K.shape != (horizon, nu, nx) or x_ref.shape != (horizon, system.nq + system.nv):
             raise ValueError(f"K must be ({horizon}, {nu}, {nx}) and x_ref ({horizon}, {system.nq + system.nv}); "
                              f"got {K.shape} and {x_ref.shape}")
-        full0 = np.ascontiguousarray(np.broadcast_to(np.asarray(full0, dtype=float), (n, system.nstate)))
+        full0 = np.array(np.broadcast_to(np.asarray(full0, dtype=float), (n, system.nstate)), order="C")
         self._ensure(n)
         full = np.empty((n, horizon + 1, system.nstate))
         u = np.empty((n, horizon, nu))
         sens = np.empty((n, horizon + 1, system.nsensordata))
-        dx = np.empty((n, nx))
         previous = numba.get_num_threads()
         numba.set_num_threads(max(1, min(system.nthread, n, numba.config.NUMBA_NUM_THREADS)))
         try:
-            _kernel(system.model._address, self._addresses, self._ctrls, self._sensors, int(FULL), system.substeps,
+            _kernel(np.uintp(system.model._address), self._addresses, self._ctrls, self._sensors, _FULL, system.substeps,
                     system._qpos_at, system._qvel_at, system.nq, system.nv, system.has_quaternions,
-                    full0, u_ff, K, x_ref, np.asarray(low, dtype=float), np.asarray(high, dtype=float),
-                    full, u, sens, dx)
+                    full0, u_ff, K, x_ref, np.ascontiguousarray(low, dtype=float), np.ascontiguousarray(high, dtype=float),
+                    full, u, sens)
         finally:
             numba.set_num_threads(previous)
         return full, u, sens

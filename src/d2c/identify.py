@@ -26,7 +26,8 @@ def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray) -> tuple[n
     Solves every t at once with a batched QR factorisation of the (column-scaled)
     regressors, so the error grows with their condition number, not with its
     square as with normal equations; no assumption that X X' = sigma I (the
-    paper's eq. 22 shortcut) is made.
+    paper's eq. 22 shortcut) is made. When the regressors are the same at every
+    t (as :func:`collect_perturbations` makes them), they are factorised once.
 
     Args:
         dX: (N, T, nx) state deviations at t.
@@ -52,14 +53,19 @@ def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray) -> tuple[n
         raise ValueError(f"{n} samples cannot determine A_t, B_t with nx + nu = {m} unknowns per row; use at least {m}")
     Z = np.concatenate([dX, dU], axis=2).transpose(1, 0, 2)  # (T, N, m)
     Y = dX_next.transpose(1, 0, 2)  # (T, N, nx)
-    scale = np.sqrt(np.mean(Z**2, axis=1, keepdims=True))  # (T, 1, m)
+    # The same regressors at every t (collect_perturbations' orthogonal
+    # directions): one factorisation serves all steps.
+    if horizon > 1 and np.array_equal(Z, np.broadcast_to(Z[:1], Z.shape)):
+        Z = Z[:1]
+    scale = np.sqrt(np.mean(Z**2, axis=1, keepdims=True))  # (T or 1, 1, m)
     if np.any(scale == 0):
         raise ValueError("a state or control component was never perturbed; the data cannot determine A_t, B_t")
-    q, r = np.linalg.qr(Z / scale)  # (T, N, m), (T, m, m)
+    q, r = np.linalg.qr(Z / scale)  # (T or 1, N, m), (T or 1, m, m)
     diag = np.abs(np.diagonal(r, axis1=1, axis2=2))
     if not np.all(np.isfinite(diag)) or np.any(diag.min(axis=1) <= 1e-12 * diag.max(axis=1)):
         raise ValueError("perturbation data are degenerate (regressors linearly dependent); use more or independent samples")
-    theta = np.linalg.solve(r, q.transpose(0, 2, 1) @ Y) / scale.transpose(0, 2, 1)  # (T, m, nx)
+    pinv = np.linalg.solve(r, q.transpose(0, 2, 1)) / scale.transpose(0, 2, 1)  # (T or 1, m, N): R^-1 Q'
+    theta = pinv @ Y  # (T, m, nx)
     AB = theta.transpose(0, 2, 1)  # (T, nx, m)
     return AB[:, :, :nx].copy(), AB[:, :, nx:].copy()
 
@@ -158,10 +164,14 @@ def collect_perturbations(
     nx = system.nx
     n = samples or nx + nu
     sig = np.concatenate([np.broadcast_to(np.asarray(sigma_x, float), (nx,)), np.broadcast_to(np.asarray(sigma_u, float), (nu,))])
-    # Directions drawn per time step, so the n samples of each step are orthogonal.
-    Z = perturbation_directions(rng, n, nx + nu, kind, groups=horizon).transpose(1, 0, 2)  # (n, T, nx+nu)
-    if kind == "gaussian":
-        Z = np.clip(Z, -4.0, 4.0)
+    if kind == "orthogonal":
+        # One random orthogonal set for every t: the simulator is deterministic,
+        # so independent sets per t buy nothing, and shared regressors are
+        # factorised once by identify_ltv (a batched QR per t was 12 % of a
+        # swimmer3 training).
+        Z = np.broadcast_to(perturbation_directions(rng, n, nx + nu, kind)[:, None], (n, horizon, nx + nu))
+    else:  # the paper's estimator: i.i.d. Gaussian samples at every t
+        Z = np.clip(perturbation_directions(rng, n, nx + nu, kind, groups=horizon).transpose(1, 0, 2), -4.0, 4.0)
     Z = Z * sig
     dX, dU = Z[..., :nx], Z[..., nx:]
     u_centre = np.asarray(u_nominal, float)

@@ -28,6 +28,8 @@ import mujoco
 import mujoco.rollout
 import numpy as np
 
+from d2c.feedback_rollout import FeedbackRollout
+
 FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
 
@@ -102,7 +104,7 @@ class MujocoSystem:
         self._model_nosensor.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
         self._nosensor_data = [mujoco.MjData(self._model_nosensor) for _ in range(self.nthread)]
         self._pool: mujoco.rollout.Rollout | None = None
-        self._feedback = None  # d2c.feedback_rollout.FeedbackRollout, made on first use
+        self._feedback: FeedbackRollout | None = None  # made on first use
         mujoco.mj_resetData(model, self._data)
         self._template = np.empty(self.nstate)
         mujoco.mj_getState(model, self._data, self._template, FULL)
@@ -281,8 +283,6 @@ class MujocoSystem:
             :mod:`d2c.feedback_rollout`.
         """
         if self._feedback is None:
-            from d2c.feedback_rollout import FeedbackRollout  # numba: imported when first needed
-
             self._feedback = FeedbackRollout(self)
         full, u, sens = self._feedback(initial_full, u_ff, K, x_ref, low, high)
         return Rollouts(x=self.state_of(full), sensordata=sens, full=full, diverged=self._diverged(full, sens)), u
