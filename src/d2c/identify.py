@@ -178,17 +178,15 @@ def collect_perturbations(
     if control_low is not None and control_high is not None:
         margin = 4.0 * np.max(np.abs(dU), axis=(0, 1)) if kind == "orthogonal" else 4.0 * sig[nx:]
         u_centre = np.clip(u_centre, control_low + margin, control_high - margin)
-    x_nominal = system.state_of(full_nominal[:horizon])  # (T, nq+nv)
+    full_nominal = full_nominal[:horizon]
+    x_nominal = system.state_of(full_nominal)  # (T, nq+nv)
     # Initial full states: the nominal's (time, act, mocap...) with x replaced.
     if central:
-        signs = (1.0, -1.0)
-    else:  # the unperturbed step, then the perturbed ones
-        signs = (0.0, 1.0)
-    starts = np.stack([system.with_x(full_nominal[:horizon], system.add(x_nominal[None], sign * dX)) for sign in signs])
-    controls = np.stack([u_centre[None] + sign * dU for sign in signs])  # (2, n, T, nu)
-    if not central:
-        # the unperturbed step is the same for every sample: roll it out once
-        starts, controls = np.concatenate([starts[0, :1], starts[1]]), np.concatenate([controls[0, :1], controls[1]])
+        starts = np.stack([system.with_x(full_nominal, system.add(x_nominal[None], s * dX)) for s in (1.0, -1.0)])
+        controls = np.stack([u_centre[None] + s * dU for s in (1.0, -1.0)])  # (2, n, T, nu)
+    else:  # the unperturbed step (the same for every sample: rolled out once), then the perturbed ones
+        starts = np.concatenate([full_nominal[None], system.with_x(full_nominal, system.add(x_nominal[None], dX))])
+        controls = np.concatenate([u_centre[None], u_centre[None] + dU])  # (n + 1, T, nu)
     out = system.rollout_full(starts.reshape(-1, system.nstate), controls.reshape(-1, 1, nu), sensors=False)
     if central:
         x_end = out.x[:, 1].reshape(2, n, horizon, -1)
