@@ -14,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg.lapack import dposv as _posv
+from numba import njit
 
 
 def _per_step(M: np.ndarray, horizon: int, n: int, name: str) -> np.ndarray:
@@ -81,6 +81,11 @@ def tvlqr(
 # index T of lx/lxx being the terminal cost. Outputs: feedforward k (T, nu),
 # feedback K (T, nu, nx), with du_t = alpha k_t + K_t dx_t (the same sign
 # convention as tvlqr).
+#
+# The recursion over t is sequential, so it runs in numba kernels (compiled on
+# the first call, cached in __pycache__ next to this file). The blocks are
+# nu x nu with nu a handful: a hand-written Cholesky beats a LAPACK call per
+# step. numba does not check bounds, hence the shape checks in the wrappers.
 # ---------------------------------------------------------------------------
 
 
@@ -97,6 +102,152 @@ class BoxQPResult:
     free: np.ndarray
     chol: np.ndarray | None
     ok: bool
+
+
+@njit(cache=True, nogil=True)
+def _factor(H: np.ndarray, free: np.ndarray, idx: np.ndarray, L: np.ndarray) -> bool:
+    """Lower Cholesky factor of H[free, free] into L[:nf, :nf] (idx: the free indices); False if not PD."""
+    nf = 0
+    for i in range(free.shape[0]):
+        if free[i]:
+            idx[nf] = i
+            nf += 1
+    for j in range(nf):
+        d = H[idx[j], idx[j]]
+        for c in range(j):
+            d -= L[j, c] * L[j, c]
+        if not d > 0.0:  # as LAPACK's potrf: a NaN pivot fails too
+            return False
+        d = np.sqrt(d)
+        L[j, j] = d
+        for i in range(j + 1, nf):
+            s = H[idx[i], idx[j]]
+            for c in range(j):
+                s -= L[i, c] * L[j, c]
+            L[i, j] = s / d
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _chol_solve(L: np.ndarray, n: int, b: np.ndarray) -> None:
+    """b[:n] <- (L L')^-1 b[:n], L from :func:`_factor`."""
+    for i in range(n):
+        s = b[i]
+        for c in range(i):
+            s -= L[i, c] * b[c]
+        b[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):
+        s = b[i]
+        for c in range(i + 1, n):
+            s -= L[c, i] * b[c]
+        b[i] = s / L[i, i]
+
+
+@njit(cache=True, nogil=True)
+def _qp_value(H: np.ndarray, g: np.ndarray, x: np.ndarray) -> float:
+    n = g.shape[0]
+    lin, quad = 0.0, 0.0
+    for i in range(n):
+        lin += x[i] * g[i]
+        s = 0.0
+        for j in range(n):
+            s += H[i, j] * x[j]
+        quad += x[i] * s
+    return lin + 0.5 * quad
+
+
+@njit(cache=True, nogil=True)
+def _free_set(H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray, x: np.ndarray,
+              grad: np.ndarray, free: np.ndarray) -> int:
+    """grad <- g + H x; free <- not held at a bound by an outward gradient; returns the free count."""
+    n, nf = g.shape[0], 0
+    for i in range(n):
+        s = g[i]
+        for j in range(n):
+            s += H[i, j] * x[j]
+        grad[i] = s
+        free[i] = not ((x[i] <= lower[i] and s > 0.0) or (x[i] >= upper[i] and s < 0.0))
+        nf += free[i]
+    return nf
+
+
+@njit(cache=True, nogil=True)
+def _box_qp(H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray, x: np.ndarray,
+            max_iterations: int, tol: float, free: np.ndarray, L: np.ndarray, idx: np.ndarray,
+            previous: np.ndarray, work: np.ndarray) -> tuple[bool, int, bool]:
+    """Kernel of :func:`box_qp`: the minimiser into x (which holds the warm start), the free set into free
+    and, if factored, the factor of H[idx[:nf], idx[:nf]] into L[:nf, :nf]. Buffers: previous (n,) bool,
+    work (3, n). Returns (ok, nf, factored)."""
+    n = g.shape[0]
+    grad, search, cand = work[0], work[1], work[2]
+    for i in range(n):
+        x[i] = min(max(x[i], lower[i]), upper[i])
+        free[i] = True
+    value = _qp_value(H, g, x)
+    nf, factored, have_previous = n, False, False
+    for _ in range(max_iterations):
+        nf = _free_set(H, g, lower, upper, x, grad, free)
+        if nf == 0:
+            factored = False
+            break
+        if not have_previous or np.any(free != previous):
+            if not _factor(H, free, idx, L):
+                return False, nf, False
+            previous[:] = free
+            have_previous, factored = True, True
+        norm2 = 0.0
+        for i in range(n):
+            if free[i]:
+                norm2 += grad[i] * grad[i]
+        if np.sqrt(norm2) < tol:
+            break
+        # Newton step on the free set, with the clamped components held.
+        for a in range(nf):
+            s = g[idx[a]]
+            for j in range(n):
+                if not free[j]:
+                    s += H[idx[a], j] * x[j]
+            cand[a] = -s
+        _chol_solve(L, nf, cand)
+        search[:] = 0.0
+        for a in range(nf):
+            search[idx[a]] = cand[a] - x[idx[a]]
+        slope = 0.0
+        for i in range(n):
+            slope += search[i] * grad[i]
+        if slope >= 0.0:  # no descent left (rounding level)
+            break
+        step = 1.0
+        while True:
+            for i in range(n):
+                cand[i] = min(max(x[i] + step * search[i], lower[i]), upper[i])
+            cand_value = _qp_value(H, g, cand)
+            if cand_value - value <= 0.1 * step * slope or step < 1e-12:
+                break
+            step *= 0.6
+        if step < 1e-12:
+            break
+        improvement = value - cand_value
+        x[:] = cand
+        value = cand_value
+        if improvement < tol * (1.0 + abs(value)):
+            # the free set and its factor at the final point
+            nf = _free_set(H, g, lower, upper, x, grad, free)
+            if nf > 0 and np.any(free != previous):
+                if not _factor(H, free, idx, L):
+                    return False, nf, False
+            elif nf == 0:
+                factored = False
+            break
+    return True, nf, factored
+
+
+def _kernel_array(a: np.ndarray) -> np.ndarray:
+    # One array type per argument: a read-only or strided array would make
+    # numba compile (and cache) another specialisation of the kernel.
+    return np.require(a, dtype=float, requirements=("C", "W"))
 
 
 def box_qp(
@@ -117,61 +268,16 @@ def box_qp(
         max_iterations: iteration cap; tol: stop when the free gradient norm
             or the relative improvement is below it.
     """
-    n = g.shape[0]
-    x = np.clip(np.zeros(n) if x0 is None else x0, lower, upper)
-    value = x @ g + 0.5 * x @ H @ x
-    free = np.ones(n, dtype=bool)
-    chol = None
-    ok = True
-    previous_free = None
-    for _ in range(max_iterations):
-        grad = g + H @ x
-        clamped = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
-        free = ~clamped
-        if not free.any():
-            chol = None
-            break
-        if previous_free is None or np.any(free != previous_free):
-            try:
-                chol = np.linalg.cholesky(H[np.ix_(free, free)])
-            except np.linalg.LinAlgError:
-                return BoxQPResult(x=x, free=free, chol=None, ok=False)
-            previous_free = free
-        if np.linalg.norm(grad[free]) < tol:
-            break
-        # Newton step on the free set, with the clamped components held.
-        grad_held = g[free] + H[np.ix_(free, clamped)] @ x[clamped]
-        search = np.zeros(n)
-        y = np.linalg.solve(chol, -grad_held)
-        search[free] = np.linalg.solve(chol.T, y) - x[free]
-        slope = search @ grad
-        if slope >= 0:  # no descent left (rounding level)
-            break
-        step = 1.0
-        while True:
-            candidate = np.clip(x + step * search, lower, upper)
-            cand_value = candidate @ g + 0.5 * candidate @ H @ candidate
-            if cand_value - value <= 0.1 * step * slope or step < 1e-12:
-                break
-            step *= 0.6
-        if step < 1e-12:
-            break
-        improvement = value - cand_value
-        x, value = candidate, cand_value
-        if improvement < tol * (1.0 + abs(value)):
-            # recompute the free set and its factor at the final point
-            grad = g + H @ x
-            clamped = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
-            free = ~clamped
-            if free.any() and np.any(free != previous_free):
-                try:
-                    chol = np.linalg.cholesky(H[np.ix_(free, free)])
-                except np.linalg.LinAlgError:
-                    return BoxQPResult(x=x, free=free, chol=None, ok=False)
-            elif not free.any():
-                chol = None
-            break
-    return BoxQPResult(x=x, free=free, chol=chol, ok=ok)
+    H, g = _kernel_array(H), _kernel_array(g)
+    n = g.shape[0] if g.ndim == 1 else -1
+    if H.shape != (n, n):
+        raise ValueError(f"g must be (n,) and H (n, n); got {g.shape} and {H.shape}")
+    lower, upper = (_kernel_array(np.broadcast_to(np.asarray(b, dtype=float), (n,))) for b in (lower, upper))
+    x = np.zeros(n) if x0 is None else np.array(np.broadcast_to(np.asarray(x0, dtype=float), (n,)))
+    free, L = np.ones(n, dtype=bool), np.zeros((n, n))
+    ok, nf, factored = _box_qp(H, g, lower, upper, x, int(max_iterations), float(tol), free, L,
+                               np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool), np.empty((3, n)))
+    return BoxQPResult(x=x, free=free, chol=L[:nf, :nf].copy() if ok and factored else None, ok=bool(ok))
 
 
 @dataclass
@@ -191,6 +297,135 @@ class BackwardPass:
     expected: np.ndarray
     failed_at: int = -1
     clamped: int = 0
+
+
+@njit(cache=True, nogil=True)
+def _backward(A: np.ndarray, B: np.ndarray, lx: np.ndarray, lxx: np.ndarray, lu: np.ndarray, luu: np.ndarray,
+              lux: np.ndarray, mu: float, state: bool, du_low: np.ndarray, du_high: np.ndarray, k_warm: np.ndarray,
+              k: np.ndarray, K: np.ndarray) -> tuple[int, int, float, float]:
+    """Kernel of :func:`ilqr_backward`: fills k, K from t = T-1 down; returns (failed_at, clamped, *expected)."""
+    T, nx, nu = B.shape
+    Vxx, Vx = lxx[T].copy(), lx[T].copy()
+    VA, VB = np.empty((nx, nx)), np.empty((nx, nu))
+    Qxx, Qx = np.empty((nx, nx)), np.empty(nx)
+    Qux, Qu, Quu = np.empty((nu, nx)), np.empty(nu), np.empty((nu, nu))
+    Hreg, Greg = np.empty((nu, nu)), np.empty((nu, nx))  # regularised Quu, Qux
+    L, b, kt, Kt = np.zeros((nu, nu)), np.empty(nu), np.empty(nu), np.empty((nu, nx))
+    W, w, Vn = np.empty((nu, nx)), np.empty(nu), np.empty((nx, nx))
+    free, previous, idx = np.ones(nu, dtype=np.bool_), np.zeros(nu, dtype=np.bool_), np.empty(nu, dtype=np.int64)
+    work = np.empty((3, nu))
+    clamped, e1, e2 = 0, 0.0, 0.0
+    qp_iterations = np.int64(100)  # box_qp's default; a literal 100 would compile a second _box_qp
+    for t in range(T - 1, -1, -1):
+        At, Bt = A[t], B[t]
+        for i in range(nx):
+            for j in range(nx):
+                s = 0.0
+                for c in range(nx):
+                    s += Vxx[i, c] * At[c, j]
+                VA[i, j] = s
+            for j in range(nu):
+                s = 0.0
+                for c in range(nx):
+                    s += Vxx[i, c] * Bt[c, j]
+                VB[i, j] = s
+        for i in range(nx):
+            s = lx[t, i]
+            for c in range(nx):
+                s += At[c, i] * Vx[c]
+            Qx[i] = s
+            for j in range(nx):
+                s = lxx[t, i, j]
+                for c in range(nx):
+                    s += At[c, i] * VA[c, j]
+                Qxx[i, j] = s
+        for i in range(nu):
+            s = lu[t, i]
+            for c in range(nx):
+                s += Bt[c, i] * Vx[c]
+            Qu[i] = s
+            for j in range(nx):
+                s, r = lux[t, i, j], 0.0
+                for c in range(nx):
+                    s += Bt[c, i] * VA[c, j]
+                    r += Bt[c, i] * At[c, j]
+                Qux[i, j] = s
+                Greg[i, j] = s + mu * r if state else s
+            for j in range(nu):
+                s, r = luu[t, i, j], 0.0
+                for c in range(nx):
+                    s += Bt[c, i] * VB[c, j]
+                    r += Bt[c, i] * Bt[c, j]
+                Quu[i, j] = s
+                # state: mu on Vxx, i.e. mu B'B on Quu and mu B'A on Qux
+                Hreg[i, j] = s + mu * r if state else s + (mu if i == j else 0.0)
+        # Fast path: the unconstrained step, kept if k stays inside the box
+        # (the factorisation is also the positive-definiteness test).
+        free[:] = True
+        if not _factor(Hreg, free, idx, L):
+            return t, clamped, 0.0, 0.0
+        b[:] = Qu
+        _chol_solve(L, nu, b)
+        inside = True
+        for i in range(nu):
+            kt[i] = -b[i]
+            inside = inside and du_low[t, i] <= kt[i] <= du_high[t, i]
+        nf = nu
+        if not inside:
+            kt[:] = k_warm[t]
+            ok, nf, factored = _box_qp(Hreg, Qu, du_low[t], du_high[t], kt, qp_iterations, 1e-10,
+                                       free, L, idx, previous, work)
+            if not ok:
+                return t, clamped, 0.0, 0.0
+            clamped += nu - nf
+            if not factored:
+                nf = 0
+        # Feedback of the free controls only: a correction must not push a
+        # clamped control through its limit.
+        Kt[:] = 0.0
+        for j in range(nx):
+            for a in range(nf):
+                b[a] = Greg[idx[a], j]
+            _chol_solve(L, nf, b)
+            for a in range(nf):
+                Kt[idx[a], j] = -b[a]
+        k[t], K[t] = kt, Kt
+        # Value update with the unregularised blocks (Tassa 2012, eq. 11):
+        # V = [I; K k]' Q [I; K k], then symmetrised, as rounding would
+        # otherwise break the symmetry over T steps.
+        for a in range(nu):
+            s = 0.0
+            for c in range(nu):
+                s += Quu[a, c] * kt[c]
+            w[a] = Qu[a] + s
+            e1 += kt[a] * Qu[a]
+            e2 += kt[a] * s
+            for j in range(nx):
+                s = Qux[a, j]
+                for c in range(nu):
+                    s += Quu[a, c] * Kt[c, j]
+                W[a, j] = s
+        for i in range(nx):
+            s = Qx[i]
+            for a in range(nu):
+                s += Kt[a, i] * w[a] + Qux[a, i] * kt[a]
+            Vx[i] = s
+            for j in range(nx):
+                s = Qxx[i, j]
+                for a in range(nu):
+                    s += Kt[a, i] * W[a, j] + Qux[a, i] * Kt[a, j]
+                Vn[i, j] = s
+        for i in range(nx):
+            for j in range(i + 1):
+                Vxx[i, j] = Vxx[j, i] = 0.5 * (Vn[i, j] + Vn[j, i])
+    return -1, clamped, e1, 0.5 * e2
+
+
+def _as(name: str, a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    if a.shape != shape:
+        raise ValueError(f"{name} must be {shape}; got {a.shape}")
+    return _kernel_array(a)
 
 
 def ilqr_backward(
@@ -223,85 +458,20 @@ def ilqr_backward(
     Returns:
         BackwardPass (``failed_at`` >= 0 when mu was too small).
     """
-    horizon, nx, _ = A.shape
-    nu = B.shape[2]
-    # Augmented coordinates z = [dx; 1; du]: the gradients become the last
-    # column of the augmented Hessians, so the whole step t is a handful of
-    # small matrix products (the loop over t is sequential and runs in Python,
-    # so the number of numpy calls per step is what costs time).
-    # The quadratic model of step t is 0.5 z' Q z with Q = L_t + F_t' V F_t.
-    na = nx + 1  # augmented state [dx; 1]
-    m = na + nu
-    F = np.zeros((horizon, na, m))
-    F[:, :nx, :nx] = A
-    F[:, :nx, na:] = B
-    F[:, nx, nx] = 1.0
-    L = np.zeros((horizon, m, m))
-    L[:, :nx, :nx] = lxx[:horizon]
-    L[:, na:, na:] = luu
-    L[:, :nx, nx] = L[:, nx, :nx] = lx[:horizon]
-    L[:, na:, nx] = L[:, nx, na:] = lu
-    if lux is not None:
-        L[:, na:, :nx] = lux
-        L[:, :nx, na:] = lux.transpose(0, 2, 1)
-    Ft = F.transpose(0, 2, 1).copy()
-    if not mu:
-        Lreg = None
-    elif regularization == "state":
-        # mu on Vxx: mu F' [I 0; 0 0] F, whose u rows are mu [B'A, 0, B'B].
-        Lreg = np.zeros((horizon, nu, m))
-        Lreg[:, :, :nx] = B.transpose(0, 2, 1) @ A
-        Lreg[:, :, na:] = B.transpose(0, 2, 1) @ B
-        Lreg *= mu
-    elif regularization == "control":
-        Lreg = np.zeros((horizon, nu, m))
-        Lreg[:, :, na:] = mu * np.eye(nu)
     if regularization not in ("state", "control"):
         raise ValueError(f"regularization must be 'state' or 'control', got {regularization!r}")
-    KK = np.zeros((horizon, nu, na))  # [K_t | k_t]
-    Qu_rows = np.empty((horizon, nu, m))  # unregularised u rows of Q, for the predicted decrease
-    clamped_total = 0
-    V = np.zeros((na, na))
-    V[:nx, :nx] = lxx[horizon]
-    V[:nx, nx] = V[nx, :nx] = lx[horizon]
-    Mt = np.zeros((m, na))  # [I; K k]
-    Mt[:na] = np.eye(na)
-    for t in range(horizon - 1, -1, -1):
-        Q = L[t] + Ft[t] @ (V @ F[t])
-        Qu = Q[na:]  # (nu, m): [Qux | Qu | Quu]
-        Qu_rows[t] = Qu
-        Qreg = Qu + Lreg[t] if Lreg is not None else Qu
-        Quu_reg = Qreg[:, na:]
-        # Fast path: factor Quu (the positive-definiteness test) and solve for
-        # [K | k] in one LAPACK call; keep it if k stays inside the box.
-        _, sol, info = _posv(Quu_reg, Qreg[:, :na])
-        if info != 0:
-            return _failed(KK, nx, t, clamped_total)
-        kt = -sol[:, nx]
-        lo, hi = du_low[t], du_high[t]
-        if (kt >= lo).all() and (kt <= hi).all():
-            Mt[na:] = -sol
-        else:
-            res = box_qp(Quu_reg, Qu[:, nx], lo, hi, None if k_warm is None else k_warm[t])
-            if not res.ok:
-                return _failed(KK, nx, t, clamped_total)
-            Mt[na:] = 0.0
-            Mt[na:, nx] = res.x
-            if res.chol is not None:
-                free = res.free
-                Mt[na:, :nx][free] = -np.linalg.solve(res.chol.T, np.linalg.solve(res.chol, Qreg[free, :nx]))
-            clamped_total += int(nu - res.free.sum())
-        KK[t] = Mt[na:]
-        # V = [I; K k]' Q [I; K k] (unregularised): Vxx, Vx and the constant at once.
-        V = Mt.T @ (Q @ Mt)
-        V = 0.5 * (V + V.T)  # rounding would otherwise break the symmetry over T steps
-    k = KK[:, :, nx].copy()
-    K = KK[:, :, :nx].copy()
-    Qu_vec = Qu_rows[:, :, nx]
-    Quu = Qu_rows[:, :, na:]
-    expected = np.array([np.einsum("ti,ti->", k, Qu_vec), 0.5 * np.einsum("ti,tij,tj->", k, Quu, k)])
-    return BackwardPass(k=k, K=K, expected=expected, failed_at=-1, clamped=clamped_total)
-
-
-def _failed(KK: np.ndarray, nx: int, t: int, clamped: int) -> BackwardPass:
-    return BackwardPass(k=KK[:, :, nx].copy(), K=KK[:, :, :nx].copy(), expected=np.zeros(2), failed_at=t, clamped=clamped)
+    A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+    if A.ndim != 3 or B.ndim != 3 or A.shape[1] != A.shape[2] or B.shape[:2] != A.shape[:2]:
+        raise ValueError(f"A must be (T, nx, nx) and B (T, nx, nu); got {A.shape} and {B.shape}")
+    horizon, nx, nu = B.shape
+    A, B = _kernel_array(A), _kernel_array(B)
+    lx, lxx = _as("lx", lx, (horizon + 1, nx)), _as("lxx", lxx, (horizon + 1, nx, nx))
+    lu, luu = _as("lu", lu, (horizon, nu)), _as("luu", luu, (horizon, nu, nu))
+    lux = np.zeros((horizon, nu, nx)) if lux is None else _as("lux", lux, (horizon, nu, nx))
+    # the box-QP's default start, 0 clamped, is a zero warm start
+    du_low, du_high, k_warm = (_kernel_array(np.broadcast_to(np.asarray(a, dtype=float), (horizon, nu)))
+                               for a in (du_low, du_high, 0.0 if k_warm is None else k_warm))
+    k, K = np.zeros((horizon, nu)), np.zeros((horizon, nu, nx))
+    failed_at, clamped, e1, e2 = _backward(A, B, lx, lxx, lu, luu, lux, float(mu), regularization == "state",
+                                           du_low, du_high, k_warm, k, K)
+    return BackwardPass(k=k, K=K, expected=np.array([e1, e2]), failed_at=int(failed_at), clamped=int(clamped))
