@@ -96,6 +96,81 @@ def test_backward_pass_without_limits_is_tvlqr():
     np.testing.assert_array_equal(bp.k, 0.0)
 
 
+def random_backward_problem(rng, T, nx, nu):
+    A = np.eye(nx) + 0.2 * rng.standard_normal((T, nx, nx))
+    B = rng.standard_normal((T, nx, nu))
+    M = rng.standard_normal((T + 1, nx, nx))
+    N = rng.standard_normal((T, nu, nu))
+    lxx = M @ M.transpose(0, 2, 1) / nx + 0.1 * np.eye(nx)
+    luu = N @ N.transpose(0, 2, 1) / nu + 0.1 * np.eye(nu)
+    lx, lu = rng.standard_normal((T + 1, nx)), 3 * rng.standard_normal((T, nu))
+    return A, B, lx, lxx, lu, luu, 0.1 * rng.standard_normal((T, nu, nx))
+
+
+@pytest.mark.parametrize("regularization,mu", [("state", 0.0), ("state", 0.5), ("control", 0.5)])
+def test_backward_pass_with_active_limits_solves_each_box_qp(regularization, mu):
+    # Recompute the Q function along the returned gains (plain numpy) and check
+    # that every k_t satisfies the KKT conditions of its box-QP, that the
+    # feedback rows are those of the free controls and zero for the clamped
+    # ones, and that clamped and expected agree with them.
+    rng = np.random.default_rng(7)
+    T, nx, nu = 25, 4, 3
+    A, B, lx, lxx, lu, luu, lux = random_backward_problem(rng, T, nx, nu)
+    lo, hi = -rng.uniform(0.1, 0.6, (T, nu)), rng.uniform(0.1, 0.6, (T, nu))
+    bp = ilqr_backward(A, B, lx, lxx, lu, luu, lux, mu, lo, hi, rng.uniform(lo, hi), regularization)
+    assert bp.failed_at == -1
+    Vx, Vxx = lx[T], lxx[T]
+    clamped, interior, expected = 0, 0, np.zeros(2)
+    for t in range(T - 1, -1, -1):
+        Qx, Qu = lx[t] + A[t].T @ Vx, lu[t] + B[t].T @ Vx
+        Qxx, Quu, Qux = lxx[t] + A[t].T @ Vxx @ A[t], luu[t] + B[t].T @ Vxx @ B[t], lux[t] + B[t].T @ Vxx @ A[t]
+        if regularization == "state":
+            H, G = Quu + mu * B[t].T @ B[t], Qux + mu * B[t].T @ A[t]
+        else:
+            H, G = Quu + mu * np.eye(nu), Qux
+        k, K = bp.k[t], bp.K[t]
+        assert np.all(k >= lo[t]) and np.all(k <= hi[t])
+        grad = Qu + H @ k
+        tol = 1e-8 * (1 + np.abs(Qu).max())
+        at_low, at_high = k == lo[t], k == hi[t]
+        held = (at_low & (grad > tol)) | (at_high & (grad < -tol))
+        free = ~held
+        np.testing.assert_allclose(grad[free], 0.0, atol=tol)
+        assert np.all(grad[at_low] > -tol) and np.all(grad[at_high] < tol)
+        np.testing.assert_array_equal(K[held], 0.0)
+        np.testing.assert_allclose(H[np.ix_(free, free)] @ K[free], -G[free], atol=1e-8 * (1 + np.abs(G).max()))
+        clamped += int(held.sum())
+        interior += int((~at_low & ~at_high).sum())
+        expected += [k @ Qu, 0.5 * k @ Quu @ k]
+        Vx = Qx + K.T @ Qu + Qux.T @ k + K.T @ Quu @ k
+        Vxx = Qxx + K.T @ Qux + Qux.T @ K + K.T @ Quu @ K
+        Vxx = 0.5 * (Vxx + Vxx.T)
+    assert bp.clamped == clamped and 0 < clamped < T * nu and interior > 0
+    np.testing.assert_allclose(bp.expected, expected, rtol=1e-9)
+
+
+@pytest.mark.parametrize("regularization", ["state", "control"])
+def test_backward_pass_reports_an_indefinite_quu(regularization):
+    rng = np.random.default_rng(8)
+    T, nx, nu, bad = 20, 4, 2, 11
+    A, B, lx, lxx, lu, luu, lux = random_backward_problem(rng, T, nx, nu)
+    B *= 0.1
+    luu[bad] = np.diag([1.0, -50.0])  # indefinite, and B'Vxx B is far too small to mend it
+    # wide limits: the unconstrained step is kept; tight ones: the box-QP path
+    for width, mu in itertools.product((1e9, 0.05), (0.0, 1e-3)):
+        lim = np.full((T, nu), width)
+        bp = ilqr_backward(A, B, lx, lxx, lu, luu, lux, mu, -lim, lim, None, regularization)
+        assert bp.failed_at == bad
+        np.testing.assert_array_equal(bp.expected, 0.0)
+        assert np.all(bp.k[bad + 1:] != 0) and np.all(bp.k[: bad + 1] == 0)
+    # Enough control regularisation makes Q_uu + mu I positive definite again.
+    if regularization == "control":
+        assert ilqr_backward(A, B, lx, lxx, lu, luu, lux, 100.0, -lim, lim, None, regularization).failed_at == -1
+    # box_qp alone reports it for the free set
+    res = box_qp(np.diag([1.0, -1.0]), np.array([0.1, 0.1]), -np.ones(2), np.ones(2))
+    assert not res.ok and res.chol is None
+
+
 # ------------------------------------------------------- on the real simulator
 def test_linear_quadratic_problem_converges_in_one_iteration_to_lqr():
     task = point_mass_task()
