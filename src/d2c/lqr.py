@@ -14,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 
 
 def _per_step(M: np.ndarray, horizon: int, n: int, name: str) -> np.ndarray:
@@ -173,7 +173,14 @@ def _free_set(H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray
     return nf
 
 
-@njit(cache=True, nogil=True)
+_v, _m, _a3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
+_bv, _iv = types.boolean[::1], types.int64[::1]
+
+
+# Explicit signatures for the kernels Python calls: compiled (or loaded from
+# numba's cache) when this module is imported, not inside the first timed call.
+@njit(types.Tuple((types.boolean, types.int64, types.boolean))(_m, _v, _v, _v, _v,
+      types.int64, types.float64, _bv, _m, _iv, _bv, _m), cache=True, nogil=True)
 def _box_qp(H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray, x: np.ndarray,
             max_iterations: int, tol: float, free: np.ndarray, L: np.ndarray, idx: np.ndarray,
             previous: np.ndarray, work: np.ndarray) -> tuple[bool, int, bool]:
@@ -299,7 +306,8 @@ class BackwardPass:
     clamped: int = 0
 
 
-@njit(cache=True, nogil=True)
+@njit(types.Tuple((types.int64, types.int64, types.float64, types.float64))(
+      _a3, _a3, _m, _a3, _m, _a3, _a3, types.float64, types.boolean, _m, _m, _m, _m, _a3), cache=True, nogil=True)
 def _backward(A: np.ndarray, B: np.ndarray, lx: np.ndarray, lxx: np.ndarray, lu: np.ndarray, luu: np.ndarray,
               lux: np.ndarray, mu: float, state: bool, du_low: np.ndarray, du_high: np.ndarray, k_warm: np.ndarray,
               k: np.ndarray, K: np.ndarray) -> tuple[int, int, float, float]:
