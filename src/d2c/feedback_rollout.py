@@ -35,6 +35,7 @@ if TYPE_CHECKING:
     from d2c.system import MujocoSystem
 
 _FULL = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)  # the full states of d2c.system
+_CTRL = int(mujoco.mjtState.mjSTATE_CTRL)
 
 
 # The bindings' own libmujoco, so the kernel runs on the same mjModel/mjData
@@ -46,6 +47,8 @@ _mj_step = types.ExternalFunction("mj_step", types.void(_ptr, _ptr))
 _mj_resetData = types.ExternalFunction("mj_resetData", types.void(_ptr, _ptr))
 _mj_setState = types.ExternalFunction("mj_setState", types.void(_ptr, _ptr, types.voidptr, types.intc))
 _mj_getState = types.ExternalFunction("mj_getState", types.void(_ptr, _ptr, types.voidptr, types.intc))
+# (destination, source address, n): the source is an MjData's sensordata, known by address
+_mju_copy = types.ExternalFunction("mju_copy", types.void(types.voidptr, _ptr, types.intc))
 _mj_differentiatePos = types.ExternalFunction(
     "mj_differentiatePos", types.void(_ptr, types.voidptr, types.double, types.voidptr, types.voidptr)
 )
@@ -56,20 +59,19 @@ _int = types.int64
 # An explicit signature: compiled (or loaded from the cache) when this module is
 # imported, not inside the first timed call.
 _SIGNATURE = types.void(
-    _ptr, types.uintp[::1], types.ListType(_vec), types.ListType(_vec), _int, _int, _int, _int, _int, _int,
+    _ptr, types.uintp[::1], types.uintp[::1], _int, _int, _int, _int, _int, _int,
     types.boolean, _mat, _arr3, _arr3, _mat, _vec, _vec, _arr3, _arr3, _arr3,
 )
 
 
 @numba.njit(_SIGNATURE, cache=True, nogil=True, parallel=True)
-def _kernel(model, datas, ctrls, sensors, spec, substeps, qpos_at, qvel_at, nq, nv, quaternions,
+def _kernel(model, datas, sensors, spec, substeps, qpos_at, qvel_at, nq, nv, quaternions,
             full0, u_ff, K, x_ref, low, high, full_out, u_out, sens_out):
     n, horizon, nu = u_ff.shape
     for p in numba.prange(n):
-        i = np.int64(p)  # prange counts unsigned; the typed lists index signed
+        i = np.int64(p)
         d = datas[i]
-        ctrl = ctrls[i]
-        sens = sensors[i]
+        nsens = sens_out.shape[2]
         dx = np.empty(2 * nv)  # per trajectory: rows of one shared array would share cache lines
         _mj_resetData(model, d)  # zero warmstart: no memory of an earlier call
         _mj_setState(model, d, full0[i].ctypes.data, spec)
@@ -88,15 +90,14 @@ def _kernel(model, datas, ctrls, sensors, spec, substeps, qpos_at, qvel_at, nq, 
                     v = u_ff[i, t, a]
                     for j in range(2 * nv):
                         v += K[t, a, j] * dx[j]
-                    v = min(max(v, low[a]), high[a])
-                    u_out[i, t, a] = v
-                    ctrl[a] = v
-            else:  # the sensors at x_T: one more physics step, as rollout_full takes
-                for a in range(nu):
-                    ctrl[a] = u_out[i, horizon - 1, a]
+                    u_out[i, t, a] = min(max(v, low[a]), high[a])
+                _mj_setState(model, d, u_out[i, t].ctypes.data, _CTRL)
+            # at t = T, u_{T-1} held: the extra physics step that yields the
+            # sensors at x_T, as rollout_full takes
             _mj_step(model, d)
             # mj_step evaluates the sensors before integrating: these are at x_t.
-            sens_out[i, t, :] = sens
+            if nsens:
+                _mju_copy(sens_out[i, t].ctypes.data, sensors[i], nsens)
             if t == horizon:
                 break
             for _ in range(substeps - 1):
@@ -113,8 +114,7 @@ class FeedbackRollout:
     def __init__(self, system: MujocoSystem) -> None:
         self.system = system
         self._datas: list[mujoco.MjData] = []
-        self._ctrls = self._sensors = None
-        self._addresses = np.empty(0, dtype=np.uintp)
+        self._addresses = self._sensors = np.empty(0, dtype=np.uintp)
 
     def _ensure(self, n: int) -> None:
         if len(self._datas) >= n:
@@ -122,9 +122,8 @@ class FeedbackRollout:
         model = self.system.model
         self._datas += [mujoco.MjData(model) for _ in range(n - len(self._datas))]
         self._addresses = np.array([d._address for d in self._datas], dtype=np.uintp)
-        # live views of each MjData's ctrl and sensordata, written/read by the kernel
-        self._ctrls = numba.typed.List([d.ctrl for d in self._datas])
-        self._sensors = numba.typed.List([d.sensordata for d in self._datas])
+        # where each MjData keeps its sensor values (fixed for its lifetime)
+        self._sensors = np.array([d.sensordata.ctypes.data for d in self._datas], dtype=np.uintp)
 
     def __call__(
         self, full0: np.ndarray, u_ff: np.ndarray, K: np.ndarray | None, x_ref: np.ndarray,
@@ -162,7 +161,7 @@ class FeedbackRollout:
         previous = numba.get_num_threads()
         numba.set_num_threads(max(1, min(system.nthread, n, numba.config.NUMBA_NUM_THREADS)))
         try:
-            _kernel(np.uintp(system.model._address), self._addresses, self._ctrls, self._sensors, _FULL, system.substeps,
+            _kernel(np.uintp(system.model._address), self._addresses, self._sensors, _FULL, system.substeps,
                     system._qpos_at, system._qvel_at, system.nq, system.nv, system.has_quaternions,
                     full0, u_ff, K, x_ref, np.ascontiguousarray(low, dtype=float), np.ascontiguousarray(high, dtype=float),
                     full, u, sens)
