@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import mujoco
+import mujoco.batch
 import numpy as np
 
 
@@ -86,7 +87,19 @@ class Cost:
 
     def __post_init__(self) -> None:
         self.R = np.asarray(self.R, dtype=float)
-        self._data = mujoco.MjData(self.model)
+        self._batches: dict[int, mujoco.batch.Batch] = {}
+
+    def _batch(self, n: int) -> "mujoco.batch.Batch":
+        if n not in self._batches:
+            self._batches[n] = mujoco.batch.Batch(self.model, n)
+        return self._batches[n]
+
+    def _body_of(self, p: PositionTerm) -> int:
+        if p.kind == "site":
+            return int(self.model.site_bodyid[p.obj_id])
+        if p.kind == "geom":
+            return int(self.model.geom_bodyid[p.obj_id])
+        return p.obj_id
 
     # --------------------------------------------------------------- values
     def stage_costs(self, x: np.ndarray, u: np.ndarray, sensordata: np.ndarray) -> np.ndarray:
@@ -164,34 +177,19 @@ class Cost:
             lx[:, nv + j.dof_adr] += 2.0 * wv * v
             lxx[:, nv + j.dof_adr, nv + j.dof_adr] += 2.0 * wv
         if self.positions:
-            d = self._data
-            jac = np.zeros((3, nv))
             weights = np.array([[p.running] * horizon + [p.terminal] for p in self.positions])  # (P, T+1)
             times = np.flatnonzero(np.any(weights != 0.0, axis=0))
-            # MuJoCo's kinematic Jacobians need one forward-kinematics pass per
-            # time step; only those calls stay in the loop, the algebra is batched.
-            jacs = np.zeros((len(self.positions), times.size, 3, nv))
-            for i, t in enumerate(times):
-                d.qpos[:] = x[t, :nq]
-                mujoco.mj_kinematics(m, d)
-                mujoco.mj_comPos(m, d)
-                for k, p in enumerate(self.positions):
-                    if weights[k, t] != 0.0:
-                        _jacobian(m, d, p, jac)
-                        jacs[k, i] = jac
+            # MuJoCo's kinematic Jacobians at every such step, in one threaded
+            # batch call per term (one simulation per time step; a Python loop
+            # of mj_kinematics + mj_jac* was 10 % of a swimmer3 training).
+            batch = self._batch(times.size)
+            batch.bind("qpos")[:] = x[times, :nq]
             for k, p in enumerate(self.positions):
-                J = jacs[k, :, : p.dims]  # (n, dims, nv)
+                # the point: the framepos sensor's reading, the object's world position
+                jacp, _ = batch.jac(self._body_of(p), sensordata[times, p.sensor_adr : p.sensor_adr + 3])
+                J = jacp[:, : p.dims]  # (n, dims, nv)
                 e = p.error(sensordata[times])  # (n, dims)
                 w = weights[k, times][:, None]
                 lx[times, :nv] += 2.0 * w * np.einsum("tdv,td->tv", J, e)
                 lxx[times, :nv, :nv] += 2.0 * w[:, :, None] * np.einsum("tdv,tdw->tvw", J, J)
         return lx, lxx, lu, luu
-
-
-def _jacobian(m: mujoco.MjModel, d: mujoco.MjData, p: PositionTerm, out: np.ndarray) -> None:
-    if p.kind == "site":
-        mujoco.mj_jacSite(m, d, out, None, p.obj_id)
-    elif p.kind == "geom":
-        mujoco.mj_jacGeom(m, d, out, None, p.obj_id)
-    else:
-        mujoco.mj_jacBody(m, d, out, None, p.obj_id)
