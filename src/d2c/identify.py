@@ -187,11 +187,11 @@ def collect_perturbations(
     else:  # the unperturbed step (the same for every sample: rolled out once), then the perturbed ones
         starts = np.concatenate([full_nominal[None], system.with_x(full_nominal, system.add(x_nominal[None], dX))])
         controls = np.concatenate([u_centre[None], u_centre[None] + dU])  # (n + 1, T, nu)
-    out = system.rollout_full(starts.reshape(-1, system.nstate), controls.reshape(-1, 1, nu), sensors=False)
+    x_end = system.step(starts.reshape(-1, system.nstate), controls.reshape(-1, nu))
     if central:
-        x_end = out.x[:, 1].reshape(2, n, horizon, -1)
+        x_end = x_end.reshape(2, n, horizon, -1)
         dX_next = 0.5 * system.diff(x_end[0], x_end[1])
     else:
-        x_end = out.x[:, 1].reshape(n + 1, horizon, -1)
+        x_end = x_end.reshape(n + 1, horizon, -1)
         dX_next = system.diff(x_end[1:], x_end[:1])
     return dX, dU, dX_next

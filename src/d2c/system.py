@@ -212,9 +212,7 @@ class MujocoSystem:
         diverged = ~np.all(np.isfinite(full), axis=(1, 2)) | ~np.all(np.isfinite(sens), axis=(1, 2))
         return diverged | np.any(np.abs(times - expected) > 1e-6 * (1.0 + np.abs(expected)), axis=1)
 
-    def rollout_full(
-        self, initial_full: np.ndarray, controls: np.ndarray, check: bool = True, sensors: bool = True
-    ) -> Rollouts:
+    def rollout_full(self, initial_full: np.ndarray, controls: np.ndarray, check: bool = True) -> Rollouts:
         """Open-loop rollouts from full physics states.
 
         Args:
@@ -222,10 +220,6 @@ class MujocoSystem:
             controls: (N, T, nu) or (T, nu) controls, one per control step.
             check: raise if any rollout diverged; with False, callers read
                 ``Rollouts.diverged`` and decide (e.g. reject a line-search step).
-            sensors: with False, sensors are not evaluated and the extra physics
-                step that yields the sensors at x_T is skipped; ``sensordata``
-                then has 0 columns. Rollouts that need only states (one-step
-                identification rollouts: half the physics) use this.
 
         Returns:
             Rollouts with x, sensordata and full of shape (N, T+1, ...).
@@ -246,17 +240,15 @@ class MujocoSystem:
         s = self.substeps
         # One extra physics step at the end: sensors are computed before each
         # step's integration, so that step's sensor data is the one *at* x_T.
-        extra = 1 if sensors else 0
-        ctrl = np.empty((n, horizon * s + extra, self.nu))
+        ctrl = np.empty((n, horizon * s + 1, self.nu))
         ctrl[:, : horizon * s] = np.repeat(controls, s, axis=1)
-        if extra:
-            ctrl[:, -1] = controls[:, -1] if horizon else 0.0
-        model, data = (self.model, self._thread_data) if sensors else (self._model_nosensor, self._nosensor_data)
-        state, sensordata = self._rollout_pool().rollout(model, data, initial_full, ctrl, skip_checks=False)
+        ctrl[:, -1] = controls[:, -1] if horizon else 0.0
+        state, sensordata = self._rollout_pool().rollout(self.model, self._thread_data, initial_full, ctrl,
+                                                         skip_checks=False)
         full = np.empty((n, horizon + 1, self.nstate))
         full[:, 0] = initial_full
         full[:, 1:] = state[:, s - 1 : horizon * s : s]
-        sens = sensordata[:, 0 : horizon * s + 1 : s] if sensors else np.empty((n, horizon + 1, 0))
+        sens = sensordata[:, 0 : horizon * s + 1 : s]
         diverged = self._diverged(full, sens, state[:, :, 0])
         if check and diverged.any():
             raise SimulationDiverged(
@@ -265,6 +257,33 @@ class MujocoSystem:
                 count=int(diverged.sum()),
             )
         return Rollouts(x=self.state_of(full), sensordata=sens, full=full, diverged=diverged)
+
+    def step(self, initial_full: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """States x (N, nq+nv) one control step after full states (N, nstate) under controls u (N, nu).
+
+        The one-step rollouts of identification: only the end states are
+        kept, and sensors are off (a copy of the model), which halves the
+        physics on the suite models.
+
+        Raises:
+            SimulationDiverged: as :meth:`rollout_full`.
+        """
+        initial_full = np.ascontiguousarray(initial_full, dtype=float)
+        u = np.asarray(u, dtype=float)
+        n, s = u.shape[0], self.substeps
+        ctrl = np.ascontiguousarray(np.broadcast_to(u[:, None, :], (n, s, self.nu)))
+        state, _ = self._rollout_pool().rollout(self._model_nosensor, self._nosensor_data, initial_full, ctrl,
+                                                skip_checks=False)
+        end = state[:, -1]
+        x = self.state_of(end)
+        expected = initial_full[:, 0] + self.control_dt
+        diverged = ~np.all(np.isfinite(end), axis=1) | (np.abs(end[:, 0] - expected) > 1e-6 * (1.0 + np.abs(expected)))
+        if diverged.any():
+            raise SimulationDiverged(
+                f"simulation diverged in {int(diverged.sum())} of {n} one-step rollouts (NaN/Inf or MuJoCo "
+                "instability); reduce the timestep or the control limits", count=int(diverged.sum()),
+            )
+        return x
 
     def closed_loop(
         self, initial_full: np.ndarray, u_ff: np.ndarray, K: np.ndarray | None, x_ref: np.ndarray,
