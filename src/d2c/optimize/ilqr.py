@@ -95,7 +95,11 @@ class ILQROptions:
         if the best accepted one is the batch's shortest).
     line_search_bracket: see the module docstring, step 4.
     accept_ratio: minimum ratio of actual to predicted decrease.
-    tol: relative decrease below which the optimiser has converged.
+    tol: relative decrease below which the optimiser has converged. At 1e-3
+        the swimmers stopped part-way down a slow descent, wherever it first
+        fell below 0.1 % per iteration (swimmer6: model-free 1064.8 vs
+        ilqr-model 1045.3, seed 0); at 3e-4 both go on to 1017.9 / 1012.7
+        (swimmer3: 348.38 / 348.44) in 122 / 140 iterations.
     stall_window: iterations over which an average relative decrease below
         ``tol`` also counts as converged (0: off).
     """
@@ -116,7 +120,7 @@ class ILQROptions:
     line_search_batch: int = 2
     line_search_bracket: bool = True
     accept_ratio: float = 0.1
-    tol: float = 1e-3
+    tol: float = 3e-4
     stall_window: int = 10
 
 
