@@ -17,7 +17,9 @@ simulation, as in ``mujoco.rollout`` (warmstart carried from step to step), so
 with K = 0 the result is bit-identical to :meth:`MujocoSystem.rollout_full`.
 
 The kernel is compiled when this module is first imported and cached on disk
-by numba (about 3 s, once per installation; later imports load it).
+by numba (about 3 s, once per installation; later imports load it). It relies
+on the bindings' ``MjModel._address`` / ``MjData._address`` (the raw pointers
+they expose for interoperation) and on MuJoCo's public C functions only.
 """
 
 from __future__ import annotations
@@ -38,10 +40,19 @@ _FULL = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)  # the full states of d2c.syste
 _CTRL = int(mujoco.mjtState.mjSTATE_CTRL)
 
 
-# The bindings' own libmujoco, so the kernel runs on the same mjModel/mjData
-# objects (passed as raw addresses) the Python side holds.
-_LIB = os.path.join(os.path.dirname(mujoco.__file__), f"libmujoco.so.{mujoco.__version__}")
-_llvm.load_library_permanently(_LIB)
+
+
+def _libmujoco() -> str:
+    """The bindings' own libmujoco, so the kernel runs on the very mjModel/mjData
+    objects (passed by their raw addresses) the Python side holds."""
+    folder = os.path.dirname(mujoco.__file__)
+    names = [f for f in os.listdir(folder) if f.startswith("libmujoco.") or f == "mujoco.dll"]
+    if not names:
+        raise ImportError(f"no libmujoco shared library next to the mujoco bindings in {folder}; reinstall mujoco")
+    return os.path.join(folder, sorted(names)[0])
+
+
+_llvm.load_library_permanently(_libmujoco())
 _ptr = types.uintp
 _mj_step = types.ExternalFunction("mj_step", types.void(_ptr, _ptr))
 _mj_resetData = types.ExternalFunction("mj_resetData", types.void(_ptr, _ptr))
