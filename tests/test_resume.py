@@ -56,8 +56,9 @@ def work(tmp_path_factory) -> Path:
 
 def test_sigkill_then_resume_gives_the_uninterrupted_policy(work: Path) -> None:
     run = work / "killed"
+    # checkpoints after every iteration, so the kill lands mid-run at a known one
     proc = d2c_popen("train", "free_body.toml", "--out", "killed", "--max-iterations", ITERATIONS, "--seed", "3",
-                     "-q", cwd=work)
+                     "-q", "--checkpoint-seconds", "0", cwd=work)
     killed_at = wait_for_checkpoint(proc, run, 3)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
@@ -85,13 +86,18 @@ def test_ctrl_c_checkpoints_says_how_to_resume_and_resumes_exactly(work: Path) -
     run = work / "stopped"
     proc = d2c_popen("train", "free_body.toml", "--out", "stopped", "--max-iterations", ITERATIONS, "--seed", "3",
                      cwd=work)
-    wait_for_checkpoint(proc, run, 2)
+    # Default --checkpoint-seconds 1: after the first write the next is due in a
+    # second, longer than the whole run, so only Ctrl-C's own flush can put a
+    # later iteration on disk.
+    wait_for_checkpoint(proc, run, 1)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "Traceback" not in err
     last = err.strip().splitlines()[-1]
     assert last.startswith("d2c: error: interrupted; checkpoint at iteration"), last
+    stopped_at = int(last.split("checkpoint at iteration ")[1].split()[0])
+    assert stopped_at >= 2 and checkpoint_iteration(run) == stopped_at
     assert "resume with: d2c train free_body.toml --out stopped --resume --seed 3 --max-iterations 40" in last
     assert not (run / "policy.npz").exists() and (run / CHECKPOINT_FILE).is_file()
     # Different options or a changed task are refused, naming what differs.
@@ -131,3 +137,18 @@ def test_resume_from_any_iteration_is_bit_for_bit(tmp_path: Path) -> None:
         assert got.open_loop.history == ref.open_loop.history
         a, b = ref.policy.arrays(), got.policy.arrays()
         assert all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_checkpoints_are_throttled_and_flushed(tmp_path: Path) -> None:
+    from d2c.checkpoint import Checkpointer
+
+    task = taskfile.load(EXAMPLES / "free_body.toml")
+    ckpt = Checkpointer(tmp_path / "run", task, TrainConfig(task="fb"), min_seconds=60.0)
+    for it in (1, 2, 3):
+        ckpt({"iteration": it, "u": np.full(3, float(it))})
+    assert checkpoint_iteration(tmp_path / "run") == 1 and ckpt.writes == 1  # the first is written at once
+    ckpt.flush()
+    assert checkpoint_iteration(tmp_path / "run") == 3 and ckpt.writes == 2
+    assert np.array_equal(decode(tmp_path / "run" / CHECKPOINT_FILE)[1]["u"], np.full(3, 3.0))
+    ckpt.flush()  # nothing pending: no rewrite
+    assert ckpt.writes == 2

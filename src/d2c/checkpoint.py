@@ -1,11 +1,16 @@
 """Checkpoints, resuming, Ctrl-C and the rules for an existing ``--out`` folder.
 
 While ``d2c train ... --out DIR`` runs, DIR holds only ``checkpoint.npz``: the
-optimiser's complete state after the last finished iteration (whatever method:
-the state is the opaque dict of the optimiser contract, see
-:mod:`d2c.optimize`), the TrainConfig and a fingerprint of the task. It is
-rewritten atomically (temporary file, fsync, rename) after every iteration, so a
-``kill -9`` leaves the previous or the new checkpoint, never a torn one.
+optimiser's complete state after a finished iteration (whatever method: the
+state is the opaque dict of the optimiser contract, see :mod:`d2c.optimize`),
+the TrainConfig and a fingerprint of the task. It is rewritten atomically
+(temporary file, fsync, rename), so a ``kill -9`` leaves the previous or the
+new checkpoint, never a torn one. It is rewritten after an iteration when the
+last write is at least ``checkpoint_seconds`` old (default 1 s; 0: after every
+iteration): a write costs about 10 ms on swimmer6 (the iLQR state holds A_t,
+B_t, 2.6 MB), 10 % of its training when done after each of its 0.1 s
+iterations. A kill loses at most that much work; Ctrl-C loses none (the last
+iteration is written before stopping).
 
 ``--resume`` loads it, refuses if the task or the options differ, and the
 optimiser continues bit for bit. The final files are published together at the
@@ -23,6 +28,7 @@ import json
 import signal
 import sys
 import threading
+import time
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable
@@ -180,12 +186,15 @@ class Checkpointer:
     its first iteration leaves nothing behind.
     """
 
-    def __init__(self, out: str | Path, task: Task, config: TrainConfig) -> None:
+    def __init__(self, out: str | Path, task: Task, config: TrainConfig, min_seconds: float = 1.0) -> None:
         self.out = Path(out)
         self.path = self.out / CHECKPOINT_FILE
         self.created_dir = False
         self.writes = 0
-        self.iteration: int | None = None
+        self.iteration: int | None = None  # of the checkpoint on disk
+        self.min_seconds = float(min_seconds)
+        self._pending: dict[str, Any] | None = None
+        self._last_write = -np.inf
         self._meta = {
             "format": FORMAT,
             "method": config.method,
@@ -195,6 +204,17 @@ class Checkpointer:
         }
 
     def __call__(self, state: dict[str, Any]) -> None:
+        # The optimiser hands over fresh arrays every iteration, so holding on
+        # to the state until it is written needs no copy.
+        self._pending = state
+        if time.monotonic() - self._last_write >= self.min_seconds:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write the latest state handed over, if it is not on disk yet."""
+        state, self._pending = self._pending, None
+        if state is None:
+            return
         if not self.out.exists():
             self.out.mkdir(parents=True)
             self.created_dir = True
@@ -202,9 +222,11 @@ class Checkpointer:
         fileio.write_npz(self.path, payload)  # refuses NaN/Inf arrays
         self.writes += 1
         self.iteration = state.get("iteration")
+        self._last_write = time.monotonic()
 
     def discard(self) -> None:
         """Remove what this run wrote (after a failure that a resume would only repeat)."""
+        self._pending = None
         self.path.unlink(missing_ok=True)
         if self.created_dir and self.out.is_dir() and not any(self.out.iterdir()):
             self.out.rmdir()
@@ -268,6 +290,7 @@ def run(
     resume: bool = False,
     overwrite: bool = False,
     callback: Callable[[int, float, dict], Any] | None = None,
+    checkpoint_seconds: float = 1.0,
 ) -> TrainResult:
     """Train into the run directory ``out`` with checkpoints; see the module docstring.
 
@@ -280,7 +303,7 @@ def run(
     if overwrite and (out / CHECKPOINT_FILE).is_file():
         # A stale checkpoint of the run being replaced must not be resumed later.
         (out / CHECKPOINT_FILE).unlink()
-    ckpt = Checkpointer(out, task, config)
+    ckpt = Checkpointer(out, task, config, checkpoint_seconds)
     if out.is_dir():
         # A kill during a checkpoint write leaves its temporary file (never a torn checkpoint).
         for tmp in out.glob(f".{CHECKPOINT_FILE}.*.tmp"):
@@ -292,8 +315,9 @@ def run(
     with StopOnSigint() as stop, MujocoWarnings() as warnings:
 
         def step(it: int, cost: float, info: dict) -> Any:
-            # Raised from the callback, i.e. after the optimiser checkpointed this iteration.
+            # Raised from the callback, i.e. after the optimiser handed over this iteration's state.
             if stop.requested:
+                ckpt.flush()
                 raise Interrupted(f"interrupted; {resume_hint()}")
             return callback(it, cost, info) if callback is not None else None
 
@@ -304,6 +328,7 @@ def run(
                 raise Interrupted("interrupted before the first checkpoint; nothing to resume, start again") from None
             raise
         except KeyboardInterrupt:
+            ckpt.flush()  # the last finished iteration (the one in progress is lost)
             if ckpt.iteration is None and state is None:
                 raise
             raise Interrupted(f"interrupted; {resume_hint()}") from None
@@ -313,6 +338,7 @@ def run(
                 ckpt.discard()
             raise
         if stop.requested:
+            ckpt.flush()
             raise Interrupted(f"interrupted after the open loop; {resume_hint()}")
     result.summary["mujoco_warnings"] = warnings.count
     result.summary["first_mujoco_warning"] = warnings.first

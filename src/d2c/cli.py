@@ -138,6 +138,9 @@ def train_cmd(
     id_sigma: Optional[float] = typer.Option(
         None, help="Identification perturbation size (default: the method's own; see d2c.train.TrainConfig)."
     ),
+    checkpoint_seconds: float = typer.Option(
+        1.0, help="Rewrite DIR/checkpoint.npz after an iteration at most this often (0: after every iteration)."
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     plot: bool = typer.Option(False, "--plot", help="Also draw the cost per iteration to DIR/cost.png."),
 ) -> None:
@@ -153,6 +156,8 @@ def train_cmd(
             raise ValueError(f"--max-iterations must be >= 1, got {max_iterations}")
         if learning_rate is not None and not 0 < learning_rate <= 1:
             raise ValueError(f"--learning-rate must be in (0, 1], got {learning_rate}")
+        if not checkpoint_seconds >= 0:
+            raise ValueError(f"--checkpoint-seconds must be >= 0, got {checkpoint_seconds}")
         if learning_rate is not None and method != "gd":
             raise ValueError(f"--learning-rate is a gd option; add --method gd or drop it (method is {method})")
         config = TrainConfig(task=task, method=method, seed=seed, threads=threads, max_iterations=max_iterations, learning_rate=learning_rate,
@@ -170,7 +175,8 @@ def train_cmd(
             bars[0].set_postfix(cost=f"{cost:.6g}", refresh=False)
 
         try:
-            result = run(t, config, out, resume=resume, overwrite=overwrite, callback=progress)
+            result = run(t, config, out, resume=resume, overwrite=overwrite, callback=progress,
+                         checkpoint_seconds=checkpoint_seconds)
         finally:
             if bars:
                 bars[0].close()
