@@ -91,7 +91,7 @@ def test_ilqr_rejects_diverging_candidates_and_their_linearisations(blowup: Path
 def test_checkpoints_hold_no_nan(blowup: Path) -> None:
     task = taskfile.load(blowup / "blowup.toml")
     config = TrainConfig(task="blowup", max_iterations=15)
-    ckpt = Checkpointer(blowup / "ck", task, config)
+    ckpt = Checkpointer(blowup / "ck", task, config, min_seconds=0)  # every iteration
     seen = []
 
     def check(state: dict) -> None:
