@@ -130,3 +130,19 @@ def test_closed_loop_flags_divergence_per_trajectory():
         u_ff[1] = 1e8
         out, _ = system.closed_loop(system.full_state(np.zeros(2)), u_ff, None, np.zeros((40, 2)), [-1e9], [1e9])
         assert out.diverged.tolist() == [False, True, False]
+
+
+def test_closed_loop_stops_on_a_mujoco_warning_as_rollout_does():
+    # 60 balls dropped on a plane with a tiny arena: MuJoCo warns that the
+    # constraints do not fit and carries on without them. mujoco.rollout stops
+    # such a simulation (rollout_full flags it); the compiled loop must too.
+    balls = "".join(f'<body pos="{0.05 * (i % 5)} {0.05 * (i // 5 % 5)} {0.1 + 0.05 * (i // 25)}"><freejoint/>'
+                    '<geom size="0.03"/></body>' for i in range(60))
+    model = mujoco.MjModel.from_xml_string(
+        f'<mujoco><size memory="200K"/><worldbody><geom type="plane" size="1 1 0.1"/>{balls}</worldbody></mujoco>')
+    with MujocoSystem(model, 1, nthread=2) as system:
+        full0 = system.full_state(np.concatenate([model.qpos0, np.zeros(model.nv)]))
+        assert system.rollout_full(full0, np.zeros((1, 100, 0)), check=False).diverged.all()
+        out, _ = system.closed_loop(full0, np.zeros((2, 100, 0)), None, np.zeros((100, model.nq + model.nv)), [], [])
+        assert out.diverged.all()
+        assert np.all(np.isfinite(out.full))  # the stopped simulation's last state repeats

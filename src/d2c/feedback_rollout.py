@@ -60,6 +60,8 @@ _mj_setState = types.ExternalFunction("mj_setState", types.void(_ptr, _ptr, type
 _mj_getState = types.ExternalFunction("mj_getState", types.void(_ptr, _ptr, types.voidptr, types.intc))
 # (destination, source address, n): the source is an MjData's sensordata, known by address
 _mju_copy = types.ExternalFunction("mju_copy", types.void(types.voidptr, _ptr, types.intc))
+# (destination, source address, bytes): reads an MjData's warning counters
+_memcpy = types.ExternalFunction("memcpy", types.voidptr(types.voidptr, _ptr, types.uintp))
 _mj_differentiatePos = types.ExternalFunction(
     "mj_differentiatePos", types.void(_ptr, types.voidptr, types.double, types.voidptr, types.voidptr)
 )
@@ -70,21 +72,24 @@ _int = types.int64
 # An explicit signature: compiled (or loaded from the cache) when this module is
 # imported, not inside the first timed call.
 _SIGNATURE = types.void(
-    _ptr, types.uintp[::1], types.uintp[::1], _int, _int, _int, _int, _int, _int,
-    types.boolean, _mat, _arr3, _arr3, _mat, _vec, _vec, _arr3, _arr3, _arr3,
+    _ptr, types.uintp[::1], types.uintp[::1], types.uintp[::1], _int, _int, _int, _int, _int, _int,
+    types.boolean, _mat, _arr3, _arr3, _mat, _vec, _vec, _arr3, _arr3, _arr3, types.boolean[::1],
 )
+_WARNING_BYTES = 8 * int(mujoco.mjtWarning.mjNWARNING)  # mjData.warning: mjNWARNING x {int lastinfo, number}
 
 
 @numba.njit(_SIGNATURE, cache=True, nogil=True, parallel=True)
-def _kernel(model, datas, sensors, spec, substeps, qpos_at, qvel_at, nq, nv, quaternions,
-            full0, u_ff, K, x_ref, low, high, full_out, u_out, sens_out):
+def _kernel(model, datas, sensors, warnings, spec, substeps, qpos_at, qvel_at, nq, nv, quaternions,
+            full0, u_ff, K, x_ref, low, high, full_out, u_out, sens_out, warned):
     n, horizon, nu = u_ff.shape
     for p in numba.prange(n):
         i = np.int64(p)
         d = datas[i]
         nsens = sens_out.shape[2]
         dx = np.empty(2 * nv)  # per trajectory: rows of one shared array would share cache lines
-        _mj_resetData(model, d)  # zero warmstart: no memory of an earlier call
+        counters = np.zeros(_WARNING_BYTES // 4, dtype=np.int32)
+        warned[i] = False
+        _mj_resetData(model, d)  # zero warmstart and warning counters: no memory of an earlier call
         _mj_setState(model, d, full0[i].ctypes.data, spec)
         full_out[i, 0, :] = full0[i]
         for t in range(horizon + 1):
@@ -105,6 +110,13 @@ def _kernel(model, datas, sensors, spec, substeps, qpos_at, qvel_at, nq, nv, qua
                 _mj_setState(model, d, u_out[i, t].ctypes.data, _CTRL)
             # at t = T, u_{T-1} held: the extra physics step that yields the
             # sensors at x_T, as rollout_full takes
+            if warned[i]:
+                # As mujoco.rollout: a simulation that raised a MuJoCo warning
+                # (instability, arena full, ...) stops; its last records repeat.
+                sens_out[i, t, :] = sens_out[i, t - 1]  # t >= 1: set after a step
+                if t < horizon:
+                    full_out[i, t + 1, :] = row
+                continue
             _mj_step(model, d)
             # mj_step evaluates the sensors before integrating: these are at x_t.
             if nsens:
@@ -114,6 +126,9 @@ def _kernel(model, datas, sensors, spec, substeps, qpos_at, qvel_at, nq, nv, qua
             for _ in range(substeps - 1):
                 _mj_step(model, d)
             _mj_getState(model, d, full_out[i, t + 1].ctypes.data, spec)
+            _memcpy(counters.ctypes.data, warnings[i], _WARNING_BYTES)
+            if np.any(counters != 0):
+                warned[i] = True
 
 
 class FeedbackRollout:
@@ -125,7 +140,7 @@ class FeedbackRollout:
     def __init__(self, system: MujocoSystem) -> None:
         self.system = system
         self._datas: list[mujoco.MjData] = []
-        self._addresses = self._sensors = np.empty(0, dtype=np.uintp)
+        self._addresses = self._sensors = self._warnings = np.empty(0, dtype=np.uintp)
 
     def _ensure(self, n: int) -> None:
         if len(self._datas) >= n:
@@ -133,13 +148,15 @@ class FeedbackRollout:
         model = self.system.model
         self._datas += [mujoco.MjData(model) for _ in range(n - len(self._datas))]
         self._addresses = np.array([d._address for d in self._datas], dtype=np.uintp)
-        # where each MjData keeps its sensor values (fixed for its lifetime)
+        # where each MjData keeps its sensor values and its warning counters (fixed for its lifetime)
         self._sensors = np.array([d.sensordata.ctypes.data for d in self._datas], dtype=np.uintp)
+        # the counters' view starts at the first .number, 4 bytes into the {lastinfo, number} array
+        self._warnings = np.array([d.warning.number.ctypes.data - 4 for d in self._datas], dtype=np.uintp)
 
     def __call__(
         self, full0: np.ndarray, u_ff: np.ndarray, K: np.ndarray | None, x_ref: np.ndarray,
         low: np.ndarray, high: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Run the law of the module docstring.
 
         Args:
@@ -150,8 +167,10 @@ class FeedbackRollout:
             low, high: (nu,) control limits.
 
         Returns:
-            full (n, T+1, nstate), the controls applied u (n, T, nu), and the
-            sensors at every x_t (n, T+1, nsensordata).
+            full (n, T+1, nstate), the controls applied u (n, T, nu), the
+            sensors at every x_t (n, T+1, nsensordata), and (n,) True where
+            MuJoCo raised a warning (that trajectory stopped there, as in
+            ``mujoco.rollout``).
         """
         system = self.system
         u_ff = np.ascontiguousarray(u_ff, dtype=float)
@@ -169,13 +188,14 @@ class FeedbackRollout:
         full = np.empty((n, horizon + 1, system.nstate))
         u = np.empty((n, horizon, nu))
         sens = np.empty((n, horizon + 1, system.nsensordata))
+        warned = np.zeros(n, dtype=bool)
         previous = numba.get_num_threads()
         numba.set_num_threads(max(1, min(system.nthread, n, numba.config.NUMBA_NUM_THREADS)))
         try:
-            _kernel(np.uintp(system.model._address), self._addresses, self._sensors, _FULL, system.substeps,
-                    system._qpos_at, system._qvel_at, system.nq, system.nv, system.has_quaternions,
+            _kernel(np.uintp(system.model._address), self._addresses, self._sensors, self._warnings, _FULL,
+                    system.substeps, system._qpos_at, system._qvel_at, system.nq, system.nv, system.has_quaternions,
                     full0, u_ff, K, x_ref, np.ascontiguousarray(low, dtype=float), np.ascontiguousarray(high, dtype=float),
-                    full, u, sens)
+                    full, u, sens, warned)
         finally:
             numba.set_num_threads(previous)
-        return full, u, sens
+        return full, u, sens, warned

@@ -303,8 +303,9 @@ class MujocoSystem:
         """
         if self._feedback is None:
             self._feedback = FeedbackRollout(self)
-        full, u, sens = self._feedback(initial_full, u_ff, K, x_ref, low, high)
-        return Rollouts(x=self.state_of(full), sensordata=sens, full=full, diverged=self._diverged(full, sens)), u
+        full, u, sens, warned = self._feedback(initial_full, u_ff, K, x_ref, low, high)
+        diverged = self._diverged(full, sens) | warned
+        return Rollouts(x=self.state_of(full), sensordata=sens, full=full, diverged=diverged), u
 
     def rollout(self, x0: np.ndarray, controls: np.ndarray, check: bool = True) -> Rollouts:
         """Open-loop rollouts from states x0 ((N or 1, nq+nv)) at time 0."""
