@@ -88,7 +88,7 @@ def _kernel(model, datas, sensors, warnings, spec, substeps, qpos_at, qvel_at, n
         nsens = sens_out.shape[2]
         dx = np.empty(2 * nv)  # per trajectory: rows of one shared array would share cache lines
         counters = np.zeros(_WARNING_BYTES // 4, dtype=np.int32)
-        warned[i] = False
+        stopped = False
         _mj_resetData(model, d)  # zero warmstart and warning counters: no memory of an earlier call
         _mj_setState(model, d, full0[i].ctypes.data, spec)
         full_out[i, 0, :] = full0[i]
@@ -110,7 +110,7 @@ def _kernel(model, datas, sensors, warnings, spec, substeps, qpos_at, qvel_at, n
                 _mj_setState(model, d, u_out[i, t].ctypes.data, _CTRL)
             # at t = T, u_{T-1} held: the extra physics step that yields the
             # sensors at x_T, as rollout_full takes
-            if warned[i]:
+            if stopped:
                 # As mujoco.rollout: a simulation that raised a MuJoCo warning
                 # (instability, arena full, ...) stops; its last records repeat.
                 sens_out[i, t, :] = sens_out[i, t - 1]  # t >= 1: set after a step
@@ -127,8 +127,10 @@ def _kernel(model, datas, sensors, warnings, spec, substeps, qpos_at, qvel_at, n
                 _mj_step(model, d)
             _mj_getState(model, d, full_out[i, t + 1].ctypes.data, spec)
             _memcpy(counters.ctypes.data, warnings[i], _WARNING_BYTES)
-            if np.any(counters != 0):
-                warned[i] = True
+            for c in counters:
+                if c != 0:
+                    stopped = True
+        warned[i] = stopped
 
 
 class FeedbackRollout:
