@@ -306,6 +306,38 @@ class BackwardPass:
     clamped: int = 0
 
 
+@njit(cache=True, nogil=True)
+def _mul(X: np.ndarray, Y: np.ndarray, out: np.ndarray) -> None:
+    """out = X Y."""
+    for i in range(X.shape[0]):
+        for j in range(Y.shape[1]):
+            s = 0.0
+            for c in range(X.shape[1]):
+                s += X[i, c] * Y[c, j]
+            out[i, j] = s
+
+
+@njit(cache=True, nogil=True)
+def _add_tmul(C: np.ndarray, X: np.ndarray, Y: np.ndarray, out: np.ndarray) -> None:
+    """out = C + X' Y."""
+    for i in range(X.shape[1]):
+        for j in range(Y.shape[1]):
+            s = C[i, j]
+            for c in range(X.shape[0]):
+                s += X[c, i] * Y[c, j]
+            out[i, j] = s
+
+
+@njit(cache=True, nogil=True)
+def _add_tmul_vec(c: np.ndarray, X: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
+    """out = c + X' v."""
+    for i in range(X.shape[1]):
+        s = c[i]
+        for r in range(X.shape[0]):
+            s += X[r, i] * v[r]
+        out[i] = s
+
+
 @njit(types.Tuple((types.int64, types.int64, types.float64, types.float64))(
       _a3, _a3, _m, _a3, _m, _a3, _a3, types.float64, types.boolean, _m, _m, _m, _m, _a3), cache=True, nogil=True)
 def _backward(A: np.ndarray, B: np.ndarray, lx: np.ndarray, lxx: np.ndarray, lu: np.ndarray, luu: np.ndarray,
@@ -322,51 +354,33 @@ def _backward(A: np.ndarray, B: np.ndarray, lx: np.ndarray, lxx: np.ndarray, lu:
     W, w, Vn = np.empty((nu, nx)), np.empty(nu), np.empty((nx, nx))
     free, previous, idx = np.ones(nu, dtype=np.bool_), np.zeros(nu, dtype=np.bool_), np.empty(nu, dtype=np.int64)
     work = np.empty((3, nu))
+    BA, BB, zero_ux, zero_uu = np.empty((nu, nx)), np.empty((nu, nu)), np.zeros((nu, nx)), np.zeros((nu, nu))
     clamped, e1, e2 = 0, 0.0, 0.0
     qp_iterations = np.int64(100)  # box_qp's default; a literal 100 would compile a second _box_qp
     for t in range(T - 1, -1, -1):
         At, Bt = A[t], B[t]
-        for i in range(nx):
-            for j in range(nx):
-                s = 0.0
-                for c in range(nx):
-                    s += Vxx[i, c] * At[c, j]
-                VA[i, j] = s
-            for j in range(nu):
-                s = 0.0
-                for c in range(nx):
-                    s += Vxx[i, c] * Bt[c, j]
-                VB[i, j] = s
-        for i in range(nx):
-            s = lx[t, i]
-            for c in range(nx):
-                s += At[c, i] * Vx[c]
-            Qx[i] = s
-            for j in range(nx):
-                s = lxx[t, i, j]
-                for c in range(nx):
-                    s += At[c, i] * VA[c, j]
-                Qxx[i, j] = s
-        for i in range(nu):
-            s = lu[t, i]
-            for c in range(nx):
-                s += Bt[c, i] * Vx[c]
-            Qu[i] = s
-            for j in range(nx):
-                s, r = lux[t, i, j], 0.0
-                for c in range(nx):
-                    s += Bt[c, i] * VA[c, j]
-                    r += Bt[c, i] * At[c, j]
-                Qux[i, j] = s
-                Greg[i, j] = s + mu * r if state else s
-            for j in range(nu):
-                s, r = luu[t, i, j], 0.0
-                for c in range(nx):
-                    s += Bt[c, i] * VB[c, j]
-                    r += Bt[c, i] * Bt[c, j]
-                Quu[i, j] = s
-                # state: mu on Vxx, i.e. mu B'B on Quu and mu B'A on Qux
-                Hreg[i, j] = s + mu * r if state else s + (mu if i == j else 0.0)
+        # Q = L_t + F_t' V F_t (Gauss-Newton), block by block
+        _mul(Vxx, At, VA)
+        _mul(Vxx, Bt, VB)
+        _add_tmul_vec(lx[t], At, Vx, Qx)
+        _add_tmul(lxx[t], At, VA, Qxx)
+        _add_tmul_vec(lu[t], Bt, Vx, Qu)
+        _add_tmul(lux[t], Bt, VA, Qux)
+        _add_tmul(luu[t], Bt, VB, Quu)
+        if state:  # mu on Vxx: mu B'A on Qux and mu B'B on Quu
+            _add_tmul(zero_ux, Bt, At, BA)
+            _add_tmul(zero_uu, Bt, Bt, BB)
+            for i in range(nu):
+                for j in range(nx):
+                    Greg[i, j] = Qux[i, j] + mu * BA[i, j]
+                for j in range(nu):
+                    Hreg[i, j] = Quu[i, j] + mu * BB[i, j]
+        else:  # mu on Quu
+            for i in range(nu):
+                for j in range(nx):
+                    Greg[i, j] = Qux[i, j]
+                for j in range(nu):
+                    Hreg[i, j] = Quu[i, j] + (mu if i == j else 0.0)
         # Fast path: the unconstrained step, kept if k stays inside the box
         # (the factorisation is also the positive-definiteness test).
         free[:] = True
