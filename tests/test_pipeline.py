@@ -122,3 +122,24 @@ def test_cli_usage_errors_are_one_line(tmp_path, args):
     assert r.returncode == 2
     assert r.stderr.startswith("d2c: error: ") and r.stderr.strip().count("\n") == 0, r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "x").exists()
+
+
+def test_noiseless_closed_loop_reproduces_the_nominal_bit_for_bit_on_a_swimmer():
+    # The swimmer's joint limits make MuJoCo's constraint solver depend on its
+    # warmstart; an evaluation that restarted every control step drifted 1e-5
+    # from the nominal after 800 steps. The compiled loop is one simulation.
+    from d2c.evaluate import simulate
+
+    task = tasks.load("swimmer3")
+    rng = np.random.default_rng(0)
+    with task.system(nthread=2) as system:
+        u = task.clip(0.5 * task.control_high * rng.standard_normal((task.horizon, task.nu)))
+        nominal = system.rollout(task.x0, u[None])
+        policy = Policy(u_nominal=u, x_nominal=nominal.x[0], K=rng.standard_normal((task.horizon, task.nu, system.nx)),
+                        A=np.zeros((task.horizon, system.nx, system.nx)), B=np.zeros((task.horizon, system.nx, task.nu)),
+                        control_low=task.control_low, control_high=task.control_high, substeps=task.substeps,
+                        model=task.model)
+        xs, sens, diverged = simulate(system, policy, task.x0, np.zeros((2, task.horizon, task.nu)))
+        assert not diverged.any()
+        np.testing.assert_array_equal(xs[0], nominal.x[0])
+        np.testing.assert_array_equal(sens[1], nominal.sensordata[0, -1])
