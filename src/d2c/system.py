@@ -196,21 +196,16 @@ class MujocoSystem:
         return np.concatenate([q.reshape(dx.shape[:-1] + (nq,)), vel], axis=-1)
 
     # -------------------------------------------------------------- rollouts
-    def _diverged(self, full: np.ndarray, sens: np.ndarray, times: np.ndarray | None = None) -> np.ndarray:
-        """(N,) True where a rollout (full (N, T+1, nstate), sensors) blew up.
-
-        MuJoCo resets an unstable simulation to qpos0 with time 0 and carries
-        on, so a clock that does not advance by exactly one physics step (at
-        every physics step in ``times`` (N, steps), else at every control step)
-        flags it, besides NaN/Inf.
-        """
-        if times is None:
-            times, dt = full[:, 1:, 0], self.control_dt
-        else:
-            dt = float(self.model.opt.timestep)
-        expected = full[:, :1, 0] + dt * np.arange(1, times.shape[1] + 1)
-        diverged = ~np.all(np.isfinite(full), axis=(1, 2)) | ~np.all(np.isfinite(sens), axis=(1, 2))
-        return diverged | np.any(np.abs(times - expected) > 1e-6 * (1.0 + np.abs(expected)), axis=1)
+    def _diverged(self, t0: np.ndarray, times: np.ndarray, dt: float, *arrays: np.ndarray) -> np.ndarray:
+        """(N,) True where a rollout blew up: NaN/Inf in any of ``arrays`` (N, ...),
+        or a clock ``times`` (N, steps) that does not advance from ``t0`` (N,)
+        by exactly ``dt`` per step (MuJoCo resets an unstable simulation to
+        qpos0 with time 0 and carries on)."""
+        expected = t0[:, None] + dt * np.arange(1, times.shape[1] + 1)
+        diverged = np.any(np.abs(times - expected) > 1e-6 * (1.0 + np.abs(expected)), axis=1)
+        for a in arrays:
+            diverged |= ~np.all(np.isfinite(a.reshape(a.shape[0], -1)), axis=1)
+        return diverged
 
     def rollout_full(self, initial_full: np.ndarray, controls: np.ndarray, check: bool = True) -> Rollouts:
         """Open-loop rollouts from full physics states.
@@ -249,7 +244,7 @@ class MujocoSystem:
         full[:, 0] = initial_full
         full[:, 1:] = state[:, s - 1 : horizon * s : s]
         sens = sensordata[:, 0 : horizon * s + 1 : s]
-        diverged = self._diverged(full, sens, state[:, :, 0])
+        diverged = self._diverged(initial_full[:, 0], state[:, :, 0], self.model.opt.timestep, full, sens)
         if check and diverged.any():
             raise SimulationDiverged(
                 f"simulation diverged in {int(diverged.sum())} of {n} rollouts (NaN/Inf or MuJoCo instability); "
@@ -275,15 +270,13 @@ class MujocoSystem:
         state, _ = self._rollout_pool().rollout(self._model_nosensor, self._nosensor_data, initial_full, ctrl,
                                                 skip_checks=False)
         end = state[:, -1]
-        x = self.state_of(end)
-        expected = initial_full[:, 0] + self.control_dt
-        diverged = ~np.all(np.isfinite(end), axis=1) | (np.abs(end[:, 0] - expected) > 1e-6 * (1.0 + np.abs(expected)))
+        diverged = self._diverged(initial_full[:, 0], state[:, :, 0], self.model.opt.timestep, end)
         if diverged.any():
             raise SimulationDiverged(
                 f"simulation diverged in {int(diverged.sum())} of {n} one-step rollouts (NaN/Inf or MuJoCo "
                 "instability); reduce the timestep or the control limits", count=int(diverged.sum()),
             )
-        return x
+        return self.state_of(end)
 
     def closed_loop(
         self, initial_full: np.ndarray, u_ff: np.ndarray, K: np.ndarray | None, x_ref: np.ndarray,
@@ -304,7 +297,7 @@ class MujocoSystem:
         if self._feedback is None:
             self._feedback = FeedbackRollout(self)
         full, u, sens, warned = self._feedback(initial_full, u_ff, K, x_ref, low, high)
-        diverged = self._diverged(full, sens) | warned
+        diverged = self._diverged(full[:, 0, 0], full[:, 1:, 0], self.control_dt, full, sens) | warned
         return Rollouts(x=self.state_of(full), sensordata=sens, full=full, diverged=diverged), u
 
     def rollout(self, x0: np.ndarray, controls: np.ndarray, check: bool = True) -> Rollouts:
