@@ -70,7 +70,7 @@ def transition_jacobians(
 def _rk4_jacobians(system: MujocoSystem, full_nominal: np.ndarray, u_nominal: np.ndarray, eps: float):
     m = system.model
     horizon = u_nominal.shape[0]
-    nx, nu, nv, s = system.nx, system.nu, system.nv, system.substeps
+    nx, nu, s = system.nx, system.nu, system.substeps
     d = mujoco.MjData(m)
     A = np.empty((horizon, nx, nx))
     B = np.empty((horizon, nx, nu))
@@ -94,11 +94,7 @@ def _rk4_jacobians(system: MujocoSystem, full_nominal: np.ndarray, u_nominal: np
             for sign in (1.0, -1.0):
                 dx = np.zeros(nx)
                 dx[i] = sign * eps
-                full = full_nominal[t].copy()
-                x = system.add(x_t, dx)
-                full[system._qpos_at : system._qpos_at + system.nq] = x[: system.nq]
-                full[system._qvel_at : system._qvel_at + nv] = x[system.nq :]
-                ends.append(step(full, u_c))
+                ends.append(step(system.with_x(full_nominal[t], system.add(x_t, dx)), u_c))
             A[t, :, i] = system.diff(ends[0], ends[1]) / (2 * eps)
         for j in range(nu):
             ends = []
