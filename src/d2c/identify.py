@@ -70,46 +70,29 @@ def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray) -> tuple[n
     return AB[:, :, :nx].copy(), AB[:, :, nx:].copy()
 
 
-def perturbation_directions(
-    rng: np.random.Generator, n: int, dim: int, kind: str = "orthogonal", groups: int | None = None
-) -> np.ndarray:
-    """(n, dim) unit-RMS perturbation directions, or (groups, n, dim) independent sets.
+def perturbation_directions(rng: np.random.Generator, n: int, dim: int, kind: str = "orthogonal") -> np.ndarray:
+    """(n, dim) unit-RMS perturbation directions.
 
     ``orthogonal``: blocks of a random orthogonal basis (times sqrt(dim)), so
     that with n = dim the regressors are exactly orthogonal and the least
-    squares is perfectly conditioned. With ``groups`` (e.g. one per time step),
-    every group gets its own blocks, so each group's n directions are orthogonal
-    by themselves; the blocks of all groups come from one batched QR.
-    ``gaussian``: i.i.d. standard normal, as in the paper.
+    squares is perfectly conditioned. ``gaussian``: i.i.d. standard normal, as
+    in the paper.
     """
-    if kind not in ("orthogonal", "gaussian"):
-        raise ValueError(f"unknown perturbation kind {kind!r}; use 'orthogonal' or 'gaussian'")
-    if groups is None:
-        if kind == "gaussian":
-            return rng.standard_normal((n, dim))
-        blocks = []
-        remaining = n
-        while remaining > 0:
-            k = min(remaining, dim)
-            # Reduced QR of a (dim, k) Gaussian: k orthonormal columns, uniformly
-            # distributed, at O(dim k^2) cost instead of a full dim x dim basis.
-            q, r = np.linalg.qr(rng.standard_normal((dim, k)))
-            q = q * np.sign(np.diag(r))
-            blocks.append(q.T)
-            remaining -= k
-        return np.concatenate(blocks, axis=0) * np.sqrt(dim)
-    g = int(groups)
     if kind == "gaussian":
-        return rng.standard_normal((g, n, dim))
+        return rng.standard_normal((n, dim))
+    if kind != "orthogonal":
+        raise ValueError(f"unknown perturbation kind {kind!r}; use 'orthogonal' or 'gaussian'")
     blocks = []
     remaining = n
     while remaining > 0:
         k = min(remaining, dim)
-        q, r = np.linalg.qr(rng.standard_normal((g, dim, k)))  # batched over the groups
-        q = q * np.sign(np.diagonal(r, axis1=1, axis2=2))[:, None, :]
-        blocks.append(q.transpose(0, 2, 1))
+        # Reduced QR of a (dim, k) Gaussian: k orthonormal columns, uniformly
+        # distributed, at O(dim k^2) cost instead of a full dim x dim basis.
+        q, r = np.linalg.qr(rng.standard_normal((dim, k)))
+        q = q * np.sign(np.diag(r))
+        blocks.append(q.T)
         remaining -= k
-    return np.concatenate(blocks, axis=1) * np.sqrt(dim)
+    return np.concatenate(blocks, axis=0) * np.sqrt(dim)
 
 
 def collect_perturbations(
@@ -171,7 +154,8 @@ def collect_perturbations(
         # swimmer3 training).
         Z = np.broadcast_to(perturbation_directions(rng, n, nx + nu, kind)[:, None], (n, horizon, nx + nu))
     else:  # the paper's estimator: i.i.d. Gaussian samples at every t
-        Z = np.clip(perturbation_directions(rng, n, nx + nu, kind, groups=horizon).transpose(1, 0, 2), -4.0, 4.0)
+        Z = perturbation_directions(rng, horizon * n, nx + nu, kind).reshape(horizon, n, nx + nu).transpose(1, 0, 2)
+        Z = np.clip(Z, -4.0, 4.0)
     Z = Z * sig
     dX, dU = Z[..., :nx], Z[..., nx:]
     u_centre = np.asarray(u_nominal, float)
