@@ -8,11 +8,12 @@ distorts the shares):
   the perturbed one-step rollouts at every t);
 - identification, the rest: directions, tangent-space maps and the least
   squares (``collect_perturbations`` minus the rollouts, plus ``identify_ltv``);
-- line search: the compiled closed-loop rollouts of the candidate steps and
-  their costs (``_ForwardPass``);
+- line search: the compiled closed-loop rollouts of the candidate steps
+  (``MujocoSystem.closed_loop``; their costs count as "other");
 - backward pass: ``ilqr_backward`` (compiled);
 - cost derivatives: ``Cost.derivatives``;
-- other: everything else (Python glue, the closed-loop LQR, bookkeeping).
+- other: everything else (Python glue, the candidates' costs, the closed-loop
+  LQR, bookkeeping).
 
     PYTHONPATH=src python benchmarks/profile_ilqr.py            # swimmer3 swimmer6
     PYTHONPATH=src python benchmarks/profile_ilqr.py --tasks pendulum cartpole swimmer3 swimmer6
@@ -37,7 +38,7 @@ from d2c.train import TrainConfig, train
 PARTS = {
     "step": "identification: one-step rollouts",
     "collect": "identification: the rest",
-    "forward": "line search (closed-loop rollouts, costs)",
+    "forward": "line search (closed-loop rollouts)",
     "backward": "backward pass",
     "cost": "cost derivatives",
 }
@@ -59,7 +60,7 @@ def profile(name: str, seed: int) -> dict:
     seconds = dict.fromkeys(["step", "collect", "identify", "forward", "backward", "cost"], 0.0)
     patches = [
         (MujocoSystem, "step"), (ilqr, "collect_perturbations"), (ilqr, "identify_ltv"),
-        (ilqr._ForwardPass, "__call__"), (ilqr, "ilqr_backward"), (cost.Cost, "derivatives"),
+        (MujocoSystem, "closed_loop"), (ilqr, "ilqr_backward"), (cost.Cost, "derivatives"),
     ]
     keys = ["step", "collect", "identify", "forward", "backward", "cost"]
     originals = [getattr(owner, attr) for owner, attr in patches]
@@ -98,7 +99,7 @@ def main() -> None:
         row = profile(name, args.seed)
         rows.append(row)
         print(f"{name}: {row['total_seconds']:.2f} s, {row['iterations']} iterations", flush=True)
-    labels = {**PARTS, "other": "other (glue, closed-loop LQR, bookkeeping)"}
+    labels = {**PARTS, "other": "other (glue, candidate costs, closed-loop LQR, bookkeeping)"}
     lines = ["| part | " + " | ".join(f"{r['task']} ({r['total_seconds']:.2f} s, {r['iterations']} it)" for r in rows) + " |",
              "|---|" + "---|" * len(rows)]
     for key, label in labels.items():

@@ -124,26 +124,6 @@ class ILQROptions:
     stall_window: int = 10
 
 
-class _ForwardPass:
-    """Closed-loop rollouts of the iLQR step for a batch of step sizes (compiled, all at once)."""
-
-    def __init__(self, task: Task, system: MujocoSystem, counter: RolloutCounter) -> None:
-        self.task, self.system, self.counter = task, system, counter
-
-    def __call__(self, full0: np.ndarray, x_nom: np.ndarray, u_nom: np.ndarray, k: np.ndarray, K: np.ndarray,
-                 alphas: np.ndarray):
-        task = self.task
-        n, horizon = alphas.shape[0], u_nom.shape[0]
-        u_ff = u_nom[None] + alphas[:, None, None] * k[None]  # (n, T, nu)
-        out, U = self.system.closed_loop(full0, u_ff, K, x_nom[:horizon], task.control_low, task.control_high)
-        self.counter.add(n, horizon)
-        self.counter.diverged += int(out.diverged.sum())
-        with np.errstate(invalid="ignore", over="ignore"):
-            J = task.cost.total(out.x, U, out.sensordata)
-        J[out.diverged | ~np.isfinite(J)] = np.inf
-        return J, out.x, out.full, U, out.sensordata
-
-
 def optimize(
     task: Task,
     system: MujocoSystem,
@@ -161,10 +141,20 @@ def optimize(
     half = 0.5 * (task.control_high - task.control_low)
     counter = RolloutCounter(system.substeps)
     cost_fn = task.cost
-    forward = _ForwardPass(task, system, counter)
     alphas_all = np.asarray(options.alphas, dtype=float)
     batch = max(1, int(options.line_search_batch))
     samples = options.id_samples or system.nx + nu
+
+    def forward(full0, x_nom, u_nom, k, K, alphas):
+        """Costs and trajectories of the closed-loop iLQR steps for the step sizes alphas (compiled, all at once)."""
+        u_ff = u_nom[None] + alphas[:, None, None] * k[None]  # (n, T, nu)
+        out, U = system.closed_loop(full0, u_ff, K, x_nom[:horizon], task.control_low, task.control_high)
+        counter.add(alphas.shape[0], horizon)
+        counter.diverged += int(out.diverged.sum())
+        with np.errstate(invalid="ignore", over="ignore"):
+            J = cost_fn.total(out.x, U, out.sensordata)
+        J[out.diverged | ~np.isfinite(J)] = np.inf
+        return J, out.x, out.full, U, out.sensordata
 
     def linearise(full, u):
         if options.derivatives == "model":
