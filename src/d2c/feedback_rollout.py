@@ -40,8 +40,6 @@ _FULL = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)  # the full states of d2c.syste
 _CTRL = int(mujoco.mjtState.mjSTATE_CTRL)
 
 
-
-
 def _libmujoco() -> str:
     """The bindings' own libmujoco, so the kernel runs on the very mjModel/mjData
     objects (passed by their raw addresses) the Python side holds."""
@@ -108,8 +106,6 @@ def _kernel(model, datas, sensors, warnings, spec, substeps, qpos_at, qvel_at, n
                         v += K[t, a, j] * dx[j]
                     u_out[i, t, a] = min(max(v, low[a]), high[a])
                 _mj_setState(model, d, u_out[i, t].ctypes.data, _CTRL)
-            # at t = T, u_{T-1} held: the extra physics step that yields the
-            # sensors at x_T, as rollout_full takes
             if stopped:
                 # As mujoco.rollout: a simulation that raised a MuJoCo warning
                 # (instability, arena full, ...) stops; its last records repeat.
@@ -117,6 +113,8 @@ def _kernel(model, datas, sensors, warnings, spec, substeps, qpos_at, qvel_at, n
                 if t < horizon:
                     full_out[i, t + 1, :] = row
                 continue
+            # (at t = T, u_{T-1} held: the extra physics step that yields the
+            # sensors at x_T, as rollout_full takes)
             _mj_step(model, d)
             # mj_step evaluates the sensors before integrating: these are at x_t.
             if nsens:
