@@ -90,6 +90,9 @@ def test_ctrl_c_checkpoints_says_how_to_resume_and_resumes_exactly(work: Path) -
     # second, longer than the whole run, so only Ctrl-C's own flush can put a
     # later iteration on disk.
     wait_for_checkpoint(proc, run, 1)
+    # The file appears just before iteration 1's callback; a few more
+    # iterations (about 10 ms each) make the stop land past it.
+    time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
