@@ -15,6 +15,8 @@ Shapes: N samples, T steps; dX (N, T, nx), dU (N, T, nu), dX_next (N, T, nx).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from d2c.system import MujocoSystem
@@ -143,6 +145,59 @@ def collect_perturbations(
         Uses 2 N T (central) or (N + 1) T (forward) one-step rollouts, each of
         ``substeps`` physics steps (no sensors are evaluated).
     """
+    plan = plan_perturbations(system, full_nominal, u_nominal, rng=rng, samples=samples, sigma_x=sigma_x,
+                              sigma_u=sigma_u, control_low=control_low, control_high=control_high, kind=kind,
+                              central=central)
+    return plan.finish(system, system.step(plan.starts, plan.controls))
+
+
+@dataclass
+class PerturbationPlan:
+    """The one-step rollouts of an identification, before they are run.
+
+    dX (N, T, nx), dU (N, T, nu): the perturbations; starts (M, nstate) and
+    controls (M, nu): the M one-step rollouts that measure their effect
+    (M = 2 N T central, (N + 1) T forward); :meth:`finish` turns the end states
+    of those rollouts into the data of :func:`identify_ltv`.
+    """
+
+    dX: np.ndarray
+    dU: np.ndarray
+    starts: np.ndarray
+    controls: np.ndarray
+    central: bool
+
+    @property
+    def rollouts(self) -> int:
+        return self.starts.shape[0]
+
+    def finish(self, system: MujocoSystem, x_end: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(dX, dU, dX_next) from the end states (M, nq+nv) of the planned rollouts."""
+        n, horizon = self.dX.shape[:2]
+        if self.central:
+            x_end = x_end.reshape(2, n, horizon, -1)
+            dX_next = 0.5 * system.diff(x_end[0], x_end[1])
+        else:
+            x_end = x_end.reshape(n + 1, horizon, -1)
+            dX_next = system.diff(x_end[1:], x_end[:1])
+        return self.dX, self.dU, dX_next
+
+
+def plan_perturbations(
+    system: MujocoSystem,
+    full_nominal: np.ndarray,
+    u_nominal: np.ndarray,
+    *,
+    rng: np.random.Generator,
+    samples: int | None = None,
+    sigma_x: float = 1e-6,
+    sigma_u: float | np.ndarray = 1e-6,
+    control_low: np.ndarray | None = None,
+    control_high: np.ndarray | None = None,
+    kind: str = "orthogonal",
+    central: bool = True,
+) -> PerturbationPlan:
+    """The perturbations and one-step rollouts of :func:`collect_perturbations` (same arguments), not yet run."""
     horizon, nu = u_nominal.shape
     nx = system.nx
     n = samples or nx + nu
@@ -171,11 +226,5 @@ def collect_perturbations(
     else:  # the unperturbed step (the same for every sample: rolled out once), then the perturbed ones
         starts = np.concatenate([full_nominal[None], system.with_x(full_nominal, system.add(x_nominal[None], dX))])
         controls = np.concatenate([u_centre[None], u_centre[None] + dU])  # (n + 1, T, nu)
-    x_end = system.step(starts.reshape(-1, system.nstate), controls.reshape(-1, nu))
-    if central:
-        x_end = x_end.reshape(2, n, horizon, -1)
-        dX_next = 0.5 * system.diff(x_end[0], x_end[1])
-    else:
-        x_end = x_end.reshape(n + 1, horizon, -1)
-        dX_next = system.diff(x_end[1:], x_end[:1])
-    return dX, dU, dX_next
+    return PerturbationPlan(dX=dX, dU=dU, starts=starts.reshape(-1, system.nstate), controls=controls.reshape(-1, nu),
+                            central=central)

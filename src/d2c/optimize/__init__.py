@@ -1,19 +1,22 @@
-"""Open-loop trajectory optimisers (step 1 of D2C).
+"""Open-loop trajectory optimisers (step 1 of D2C), as state machines with one protocol.
 
-Each optimiser is a function
+Every optimiser module (``ilqr``, ``gd``) has
 
-    optimize(task, system, u_init, options, rng, callback=None,
-             checkpoint=None, resume=None) -> OpenLoopResult
+    Options                                  a dataclass of settings
+    State                                    a dataclass whose fields are its checkpoint
+    init(problem, u0, options, rng) -> State the state at iteration 0
+    step(problem, state, options) -> State   one iteration (``state.done`` when it stopped)
+    info(problem, state) -> dict             what a progress callback reports
 
-that touches the simulator only through rollouts. The contract every optimiser keeps:
+and touches the simulator only through the rollout requests of
+:mod:`d2c.optimize.problem` (so a driver can advance several states in the
+same batched rollouts). A step never changes the state it is given. Rules every
+optimiser keeps: a candidate whose rollout diverges is rejected like a cost
+increase, never accepted, and no NaN/Inf reaches a state.
 
-- ``callback(iteration, cost, info)`` after every iteration; a True return stops.
-- ``checkpoint(state)`` at the end of every iteration with the *complete*
-  optimiser state as a flat dict of numpy arrays, Python scalars, lists and the
-  generator state ``rng.bit_generator.state``; ``optimize(..., resume=state)``
-  then continues exactly (bit for bit) as the uninterrupted run would.
-- Candidates whose rollout diverges (``Rollouts.diverged``) are rejected like a
-  cost increase, never accepted, and no NaN/Inf ever reaches the result.
+:func:`solve` is the driver: it runs a method to the end with a progress
+callback (a True return stops) and a checkpoint hook; ``solve(..., resume=d)``
+with the dict ``d`` of a checkpoint continues bit for bit.
 
 - :mod:`d2c.optimize.ilqr`: iLQR with box limits; A_t, B_t identified from
   perturbed rollouts every iteration (``ilqr``, the default) or from MuJoCo's
@@ -24,56 +27,57 @@ that touches the simulator only through rollouts. The contract every optimiser k
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Callable
+import dataclasses
+from types import ModuleType
+from typing import Any, Callable
 
 import numpy as np
 
-
-@dataclass
-class OpenLoopResult:
-    """A nominal trajectory and how it was found.
-
-    u: (T, nu) nominal controls; x: (T+1, nq+nv) nominal states;
-    full: (T+1, nstate) full physics states; sensordata: (T+1, nsensordata).
-    history: cost after every iteration (history[0]: the initial guess).
-    """
-
-    u: np.ndarray
-    x: np.ndarray
-    full: np.ndarray
-    sensordata: np.ndarray
-    cost: float
-    iterations: int
-    rollouts: int
-    physics_steps: int
-    converged: bool
-    history: list[float] = field(default_factory=list)
-    message: str = ""
-    # Identification around the final nominal, when the method made one
-    # (model-free iLQR does every iteration); the closed loop then reuses it.
-    A: np.ndarray | None = None
-    B: np.ndarray | None = None
-    # Rollouts that diverged (NaN/Inf, MuJoCo instability) and were rejected.
-    diverged_rollouts: int = 0
-
+from d2c.optimize import gd, ilqr
+from d2c.optimize.problem import Problem
+from d2c.optimize.state import OpenLoopResult, from_dict, to_dict
 
 # callback(iteration, cost, info) after every iteration; return True to stop early.
 Callback = Callable[[int, float, dict], "bool | None"]
-# checkpoint(state) at the end of every iteration; state resumes the run exactly.
+# checkpoint(state dict) after every iteration; the dict resumes the run exactly.
 Checkpoint = Callable[[dict], None]
 
+_STATES: dict[ModuleType, type] = {ilqr: ilqr.ILQRState, gd: gd.GDState}
 
-class RolloutCounter:
-    """Counts rollouts and physics steps as a method spends them."""
 
-    def __init__(self, substeps: int) -> None:
-        self.substeps = substeps
-        self.rollouts = 0
-        self.physics_steps = 0
-        self.diverged = 0  # rollouts flagged by Rollouts.diverged (and rejected)
+def result(state: Any) -> OpenLoopResult:
+    """The OpenLoopResult of a state (gd's: its best iterate)."""
+    return OpenLoopResult(
+        u=getattr(state, "best_u", state.u), x=state.x, full=state.full, sensordata=state.sensordata,
+        cost=state.cost, iterations=state.iteration, rollouts=state.rollouts, physics_steps=state.physics_steps,
+        converged=state.converged, history=list(state.history), message=state.message,
+        A=getattr(state, "A", None), B=getattr(state, "B", None), diverged_rollouts=state.diverged,
+    )
 
-    def add(self, n: int, control_steps: int, sensors: bool = True) -> None:
-        """n rollouts of control_steps control steps each (+1 sensor step unless sensors=False)."""
-        self.rollouts += n
-        self.physics_steps += n * (control_steps * self.substeps + (1 if sensors else 0))
+
+def solve(
+    method: ModuleType, problem: Problem, u0: np.ndarray, options: Any, rng: np.random.Generator,
+    callback: Callback | None = None, checkpoint: Checkpoint | None = None, resume: dict | None = None,
+) -> OpenLoopResult:
+    """Run ``method`` (the module :mod:`ilqr` or :mod:`gd`) from u0, or from a checkpoint dict ``resume``.
+
+    After every iteration: ``checkpoint(state dict)``, then ``callback(iteration,
+    cost, info)`` (checkpoint first, so a stop requested by the callback, e.g.
+    Ctrl-C, leaves a state that resumes as if nothing had happened).
+    """
+    state = method.init(problem, u0, options, rng) if resume is None else from_dict(_STATES[method], resume)
+    while not state.done:
+        new = method.step(problem, state, options)
+        advanced = new.iteration > state.iteration
+        state = new
+        if not advanced:
+            break
+        if checkpoint is not None:
+            checkpoint(to_dict(state))
+        if callback is not None and callback(state.iteration, state.cost, method.info(problem, state)) and not state.done:
+            state = dataclasses.replace(state, message="stopped by callback")
+            break
+    return result(state)
+
+
+__all__ = ["Problem", "OpenLoopResult", "solve", "result", "gd", "ilqr", "Callback", "Checkpoint"]

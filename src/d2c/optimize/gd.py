@@ -11,7 +11,8 @@ improvements that keep its spirit (black box, rollouts only):
   estimate is the exact projection of the gradient onto an m-dimensional random
   subspace (with m = T nu: the finite-difference gradient itself).
 
-The step is Adam's (a first-order rule with per-control step sizes) at a fixed
+``init(problem, u0, options, rng)`` and ``step(problem, state, options)`` are
+the state machine (as :mod:`d2c.optimize.ilqr`'s). The step is Adam's (a first-order rule with per-control step sizes) at a fixed
 learning rate, in units of the control half-range. A greedy line search along
 the gradient (tried first) stopped in a local minimum of the cart-pole swing-up
 in 10 of 12 starts (terminal error 0.17-1.9); fixed-step Adam carries momentum
@@ -27,14 +28,18 @@ gradient estimate of its 4500 controls is noisy); a smaller rate goes on.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import Any, Generator
 
 import numpy as np
 
 from d2c.identify import perturbation_directions
-from d2c.optimize import Callback, Checkpoint, OpenLoopResult, RolloutCounter
-from d2c.system import MujocoSystem, SimulationDiverged
-from d2c.task import Task
+from d2c.optimize.problem import OpenLoop, Problem, serve
+from d2c.optimize.state import Counts, copy_rng
+from d2c.system import SimulationDiverged
+
+_BETA1, _BETA2 = 0.9, 0.999  # Adam's moment decay rates
 
 
 @dataclass
@@ -60,140 +65,156 @@ class GDOptions:
     halvings: int = 6
 
 
-def optimize(
-    task: Task,
-    system: MujocoSystem,
-    u_init: np.ndarray,
-    options: GDOptions,
-    rng: np.random.Generator,
-    callback: Callback | None = None,
-    checkpoint: Checkpoint | None = None,
-    resume: dict | None = None,
-) -> OpenLoopResult:
-    """Gradient descent from ``u_init`` (or from a checkpointed ``resume`` state).
+@dataclass
+class GDState:
+    """The complete state of a gradient-descent run after an iteration: its fields are the checkpoint.
 
-    ``checkpoint(state)`` gets the complete state after every iteration; the
-    state of a finished run has ``done`` set, and resuming from it returns the
-    same result without another rollout.
+    u (T, nu): the current iterate; best_u, x, full, sensordata: the best
+    iterate so far and its trajectory, of cost ``cost``; lr: the current rate;
+    last_progress: the last iteration that improved the best cost by tol;
+    mom, sec (T, nu): Adam's moments; history: best cost per iteration.
     """
-    horizon, nu = u_init.shape
-    half = 0.5 * (task.control_high - task.control_low)
-    counter = RolloutCounter(system.substeps)
-    x0 = system.full_state(task.x0)
 
-    def costs(U: np.ndarray):
-        out = system.rollout_full(x0, U, check=False)
-        counter.add(U.shape[0], horizon)
-        counter.diverged += int(out.diverged.sum())
-        J = task.cost.total(out.x, U, out.sensordata)
-        # A diverged rollout (NaN/Inf or MuJoCo's instability reset) never wins.
-        J[out.diverged | ~np.isfinite(J)] = np.inf
-        return J, out
+    iteration: int
+    u: np.ndarray
+    best_u: np.ndarray
+    x: np.ndarray
+    full: np.ndarray
+    sensordata: np.ndarray
+    cost: float
+    lr: float
+    last_progress: int
+    mom: np.ndarray
+    sec: np.ndarray
+    history: list[float]
+    rollouts: int
+    physics_steps: int
+    diverged: int
+    rng: np.random.Generator
+    done: bool = False
+    converged: bool = False
+    message: str = ""
 
+
+def info(problem: Problem, state: GDState) -> dict[str, Any]:
+    """What a progress callback reports about the last iteration."""
+    return {"lr": state.lr, "diverged": state.diverged}
+
+
+def _costs(problem: Problem, U: np.ndarray, counts: Counts) -> Generator[Any, Any, tuple[np.ndarray, Any]]:
+    out = yield OpenLoop(problem.x0, U)
+    counts.add(U.shape[0], problem.horizon, problem.system.substeps)
+    counts.diverged += int(out.diverged.sum())
+    J = problem.cost.total(out.x, U, out.sensordata)
+    # A diverged rollout (NaN/Inf or MuJoCo's instability reset) never wins.
+    J[out.diverged | ~np.isfinite(J)] = np.inf
+    return J, out
+
+
+def init_steps(problem: Problem, u0: np.ndarray, options: GDOptions,
+               rng: np.random.Generator) -> Generator[Any, Any, GDState]:
+    """The generator behind :func:`init`."""
+    counts = Counts()
+    u = problem.clip(u0)
+    J, out = yield from _costs(problem, u[None], counts)
+    cost = float(J[0])
+    if not np.isfinite(cost):
+        raise SimulationDiverged(
+            "the initial controls make the simulation diverge (NaN/Inf or MuJoCo instability); "
+            "lower init_noise or the control limits, or reduce the model timestep"
+        )
+    return GDState(iteration=0, u=u, best_u=u, x=out.x[0], full=out.full[0], sensordata=out.sensordata[0],
+                   cost=cost, lr=options.learning_rate, last_progress=0, mom=np.zeros_like(u), sec=np.zeros_like(u),
+                   history=[cost], rollouts=counts.rollouts, physics_steps=counts.physics_steps,
+                   diverged=counts.diverged, rng=copy_rng(rng), message="iteration cap reached")
+
+
+def init(problem: Problem, u0: np.ndarray, options: GDOptions, rng: np.random.Generator) -> GDState:
+    """The state at iteration 0: u0 (clipped) rolled out."""
+    return serve(problem.system, init_steps(problem, u0, options, rng))
+
+
+def _gradient(problem: Problem, u: np.ndarray, options: GDOptions, rng: np.random.Generator,
+              counts: Counts) -> Generator[Any, Any, np.ndarray]:
+    """The antithetic perturbation estimate of dJ/du in normalised control units (u / half-range)."""
+    horizon, nu = u.shape
     dim = horizon * nu
     m = options.directions or min(dim, 64)
-    beta1, beta2 = 0.9, 0.999
-    if resume is None:
-        u = task.clip(u_init)
-        J, out = costs(u[None])
-        cost = float(J[0])
-        if not np.isfinite(cost):
-            raise SimulationDiverged(
-                "the initial controls make the simulation diverge (NaN/Inf or MuJoCo instability); "
-                "lower init_noise or the control limits, or reduce the model timestep"
-            )
-        best_u, best_x, best_full, best_sens = u, out.x[0], out.full[0], out.sensordata[0]
-        history = [cost]  # best cost so far, per iteration
-        lr = options.learning_rate
-        last_progress = 0
-        mom = np.zeros((horizon, nu))
-        sec = np.zeros((horizon, nu))
-        converged, done = False, False
-        message = "iteration cap reached"
-        it = 0
+    half = problem.half_range
+    D = perturbation_directions(rng, m, dim).reshape(m, horizon, nu) * options.sigma
+    Jpm, _ = yield from _costs(problem, np.concatenate([problem.clip(u[None] + D * half),
+                                                        problem.clip(u[None] - D * half)]), counts)
+    dJ = Jpm[:m] - Jpm[m:]
+    # A pair with a diverged side says nothing about the local slope: drop it.
+    dJ[~np.isfinite(dJ)] = 0.0
+    # Exact projection for orthogonal D: g = D' (D D')^{-1} dJ / 2.
+    return np.einsum("j,jtk->tk", dJ, D) / (2.0 * options.sigma**2 * dim)
+
+
+def step_steps(problem: Problem, state: GDState, options: GDOptions) -> Generator[Any, Any, GDState]:
+    """The generator behind :func:`step`."""
+    if state.done:
+        return state
+    if state.iteration >= options.max_iterations:
+        return dataclasses.replace(state, done=True)
+    it = state.iteration + 1
+    rng, counts = copy_rng(state.rng), Counts(state.rollouts, state.physics_steps, state.diverged)
+    s = dict(u=state.u, best_u=state.best_u, x=state.x, full=state.full, sensordata=state.sensordata,
+             cost=state.cost, lr=state.lr, last_progress=state.last_progress, mom=state.mom.copy(),
+             sec=state.sec.copy(), history=list(state.history), done=False, converged=False, message=state.message)
+    g = yield from _gradient(problem, state.u, options, rng, counts)
+    if not np.any(g):
+        s.update(converged=True, done=True, message="zero gradient estimate")
     else:
-        u = np.array(resume["u"], dtype=float)
-        if u.shape != (horizon, nu):
-            raise ValueError(f"checkpoint controls have shape {u.shape}, the task needs {(horizon, nu)}")
-        best_u = np.array(resume["best_u"], dtype=float)
-        cost, lr, last_progress = float(resume["cost"]), float(resume["lr"]), int(resume["last_progress"])
-        best_x, best_full, best_sens = (np.array(resume[k], dtype=float) for k in ("x", "full", "sensordata"))
-        mom, sec = np.array(resume["mom"], dtype=float), np.array(resume["sec"], dtype=float)
-        history = [float(v) for v in resume["history"]]
-        converged, done, message = bool(resume["converged"]), bool(resume["done"]), str(resume["message"])
-        it = int(resume["iteration"])
-        counter.rollouts, counter.physics_steps = int(resume["rollouts"]), int(resume["physics_steps"])
-        counter.diverged = int(resume["diverged"])
-        rng.bit_generator.state = resume["rng"]
+        yield from _adam_step(problem, s, g, it, options, counts)
+        _plateau(s, it, options)
+    return GDState(iteration=it, **s, rollouts=counts.rollouts, physics_steps=counts.physics_steps,
+                   diverged=counts.diverged, rng=rng)
 
-    def state() -> dict:
-        return {
-            "iteration": it, "u": u, "best_u": best_u, "cost": cost, "lr": lr, "last_progress": last_progress,
-            "mom": mom, "sec": sec, "x": best_x, "full": best_full, "sensordata": best_sens, "history": list(history),
-            "converged": converged, "done": done, "message": message,
-            "rollouts": counter.rollouts, "physics_steps": counter.physics_steps, "diverged": counter.diverged,
-            "rng": rng.bit_generator.state,
-        }
 
-    while not done and it < options.max_iterations:
-        it += 1
-        # Gradient in normalised control units (u / half-range).
-        D = perturbation_directions(rng, m, dim).reshape(m, horizon, nu) * options.sigma
-        Up = task.clip(u[None] + D * half)
-        Um = task.clip(u[None] - D * half)
-        Jpm, _ = costs(np.concatenate([Up, Um]))
-        dJ = Jpm[:m] - Jpm[m:]
-        # A pair with a diverged side says nothing about the local slope: drop it.
-        dJ[~np.isfinite(dJ)] = 0.0
-        # Exact projection for orthogonal D: g = D' (D D')^{-1} dJ / 2.
-        g = np.einsum("j,jtk->tk", dJ, D) / (2.0 * options.sigma**2 * dim)
-        if not np.any(g):
-            converged, done, message = True, True, "zero gradient estimate"
+def _adam_step(problem: Problem, s: dict, g: np.ndarray, it: int, options: GDOptions,
+               counts: Counts) -> Generator[Any, Any, None]:
+    """Adam's step from s["u"] (updates s); the best iterate is kept, a diverged step undone."""
+    mom = s["mom"] = _BETA1 * s["mom"] + (1 - _BETA1) * g
+    sec = s["sec"] = _BETA2 * s["sec"] + (1 - _BETA2) * g**2
+    mhat, vhat = mom / (1 - _BETA1**it), sec / (1 - _BETA2**it)
+    step = s["lr"] * mhat / (np.sqrt(vhat) + 1e-12 * np.sqrt(np.mean(vhat)))
+    u_new = problem.clip(s["u"] - step * problem.half_range)
+    Jn, outn = yield from _costs(problem, u_new[None], counts)
+    if not np.isfinite(Jn[0]):
+        # Diverged: undo the step from the best point, with a smaller rate.
+        s["u"], s["lr"] = s["best_u"], 0.5 * s["lr"]
+        s["mom"][:] = 0.0
+    else:
+        s["u"] = u_new
+        if Jn[0] < s["cost"]:
+            if (s["cost"] - Jn[0]) > options.tol * abs(s["cost"]):
+                s["last_progress"] = it
+            s.update(cost=float(Jn[0]), best_u=u_new, x=outn.x[0], full=outn.full[0], sensordata=outn.sensordata[0])
+    s["history"].append(s["cost"])
+
+
+def _plateau(s: dict, it: int, options: GDOptions) -> None:
+    """Halve the rate on a plateau (restarting from the best iterate), or stop after ``halvings`` of them."""
+    lr = s["lr"]
+    plateaus = round(np.log2(options.learning_rate / lr)) if lr < options.learning_rate else 0
+    if it - s["last_progress"] >= (options.patience if plateaus == 0 else max(1, options.patience // 4)):
+        if plateaus >= options.halvings:
+            s.update(converged=True, done=True,
+                     message=f"best cost improved less than {options.tol:g} (relative) at {plateaus} rate halvings")
         else:
-            mom = beta1 * mom + (1 - beta1) * g
-            sec = beta2 * sec + (1 - beta2) * g**2
-            mhat, vhat = mom / (1 - beta1**it), sec / (1 - beta2**it)
-            step = lr * mhat / (np.sqrt(vhat) + 1e-12 * np.sqrt(np.mean(vhat)))
-            u_new = task.clip(u - step * half)
-            Jn, outn = costs(u_new[None])
-            if not np.isfinite(Jn[0]):
-                # Diverged: undo the step from the best point, with a smaller rate.
-                u, lr = best_u, 0.5 * lr
-                mom[:] = 0.0
-            else:
-                u = u_new
-                if Jn[0] < cost:
-                    if (cost - Jn[0]) > options.tol * abs(cost):
-                        last_progress = it
-                    cost = float(Jn[0])
-                    best_u, best_x, best_full, best_sens = u, outn.x[0], outn.full[0], outn.sensordata[0]
-            history.append(cost)
-            plateaus = round(np.log2(options.learning_rate / lr)) if lr < options.learning_rate else 0
-            if it - last_progress >= (options.patience if plateaus == 0 else max(1, options.patience // 4)):
-                if plateaus >= options.halvings:
-                    converged, done = True, True
-                    message = f"best cost improved less than {options.tol:g} (relative) at {plateaus} rate halvings"
-                else:
-                    u, lr, last_progress = best_u, 0.5 * lr, it
-                    mom[:] = 0.0
-        # Checkpoint before the callback, so a stop requested by the callback
-        # (e.g. Ctrl-C) leaves a state that resumes as if nothing had happened.
-        if checkpoint is not None:
-            checkpoint(state())
-        if callback is not None and callback(it, cost, {"lr": lr, "diverged": counter.diverged}) and not done:
-            message = "stopped by callback"
-            break
-    return OpenLoopResult(
-        u=best_u,
-        x=best_x,
-        full=best_full,
-        sensordata=best_sens,
-        cost=cost,
-        iterations=it,
-        rollouts=counter.rollouts,
-        physics_steps=counter.physics_steps,
-        converged=converged,
-        history=history,
-        message=message,
-        diverged_rollouts=counter.diverged,
-    )
+            s.update(u=s["best_u"], lr=0.5 * lr, last_progress=it)
+            s["mom"][:] = 0.0
+
+
+def step(problem: Problem, state: GDState, options: GDOptions) -> GDState:
+    """One iteration from ``state`` (a new state; ``state`` is left as it was)."""
+    return serve(problem.system, step_steps(problem, state, options))
+
+
+def optimize(task, system, u_init, options, rng, callback=None, checkpoint=None, resume=None):
+    """Compatibility shim for d2c.train while it moves to d2c.optimize.solve (removed at merge)."""
+    from d2c import optimize as _opt
+
+    return _opt.solve(__import__("sys").modules[__name__], Problem.from_task(task, system), u_init, options, rng,
+                      callback, checkpoint, resume)

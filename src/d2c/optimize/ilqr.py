@@ -1,69 +1,56 @@
-"""iLQR with box control limits, model-free or with model derivatives.
+"""iLQR with box control limits, model-free or with model derivatives, as a state machine.
 
+``init(problem, u0, options, rng) -> ILQRState`` rolls out u0 and linearises
+around it; ``step(problem, state, options) -> ILQRState`` is one iteration
+(``state.done`` once it has converged or stopped). Notation of :mod:`d2c.lqr`.
 One iteration around the nominal (xbar, ubar), cost J:
 
 1. linearise: A_t, B_t for every t at once. ``derivatives="rollouts"`` (the
-   ``ilqr`` method, model-free): :func:`d2c.identify.collect_perturbations`
-   (one-control-step rollouts at every t in one batched call, forward
-   differences by default, see :class:`ILQROptions`) and the least squares of
-   :func:`d2c.identify.identify_ltv`.
-   ``derivatives="model"`` (``ilqr-model``): :mod:`d2c.model_derivatives`
-   (MuJoCo's ``mjd_transitionFD``; own finite differences for RK4).
-2. cost derivatives: analytic (Gauss-Newton), :meth:`d2c.cost.Cost.derivatives`.
+   ``ilqr`` method, model-free): one-control-step rollouts at every t
+   (:func:`d2c.identify.plan_perturbations`, forward differences by default)
+   and the least squares of :func:`d2c.identify.identify_ltv`.
+   ``derivatives="model"`` (``ilqr-model``): MuJoCo's finite differences
+   (:mod:`d2c.model_derivatives`), the model-based yardstick.
+2. cost derivatives: analytic Gauss-Newton, :meth:`d2c.cost.Cost.derivatives`.
 3. backward pass: :func:`d2c.lqr.ilqr_backward` (box-QP for the limits,
    Levenberg-Marquardt regularisation mu on Vxx).
-4. forward pass / line search: closed-loop rollouts
-   u_t = clip(ubar_t + alpha k_t + K_t (x_t (-) xbar_t)) for a batch of step
-   sizes alpha at once, stepped one control step at a time (the feedback needs
-   x_t). A candidate is accepted only if its cost is lower than J, it did not
-   diverge, and the actual decrease is at least ``accept_ratio`` times the
-   decrease predicted for *its own* alpha, alpha e0 + alpha^2 e1. The
-   lowest-cost accepted candidate wins; when it is the shortest step of its
-   batch, the next batch is rolled out too before choosing (the cost may fall
-   further at shorter steps: bracketing instead of the first acceptable
-   step). If no step size of the schedule is
-   accepted, mu grows and steps 3-4 repeat on the same linearisation. After
-   an accepted step mu shrinks if the step was long (alpha >= alpha_trusted)
-   and grows if it was short (alpha < alpha_distrusted): the step the line
-   search had to take says how far the quadratic model can be trusted. The
-   growth/shrink factors follow Tassa et al. 2012. On the swimmers, shrinking
-   after every accepted step (the textbook rule) left mu at 0 while the line
-   search kept needing alpha = 0.01-0.03; the rule above reached the same
-   cost in about half the iterations. With bracketing the line search often
-   picks alpha = 0.25; with alpha_trusted = 0.5 that left mu frozen (neither
-   rule fired) while the 6-link swimmer crept on at alpha = 0.25 for 99
-   iterations; alpha_trusted = 0.25 (no step size of the schedule between the
-   two thresholds) converged in 67.
+4. line search (:mod:`d2c.optimize.line_search`): closed-loop rollouts
+   u_t = clip(ubar_t + alpha k_t + K_t (x_t (-) xbar_t)) over a schedule of step
+   sizes. If none is accepted, mu grows and 3-4 repeat on the same linearisation.
+   After an accepted step mu shrinks if the step was long (alpha >= alpha_trusted)
+   and grows if it was short (alpha < alpha_distrusted): the step the line search
+   had to take says how far the quadratic model can be trusted (growth and shrink
+   factors as in Tassa et al. 2012).
 
-A candidate is accepted only once it is linearised too (its perturbed
-rollouts may diverge near a stability edge; then the next best is tried), so
-the A_t, B_t at hand are always those of the current nominal: the closed loop
-reuses the final ones. Checkpoints carry them.
+A candidate is accepted only once it is linearised too (its perturbed rollouts
+may diverge near a stability edge; then the next best is tried), so the A_t,
+B_t of a state are always those of its nominal: the closed loop reuses the
+final ones, and checkpoints carry them.
 
-Termination (every loop is bounded): converged when the predicted decrease of
-a full step without regularisation (mu = 0; a small prediction with mu > 0
-first lowers mu), or the decrease achieved by a previous full step taken at
-mu = 0, is below ``tol`` times J, or when J fell by less than ``tol`` per
-iteration on average over the last ``stall_window`` iterations. Otherwise the
-optimiser stops at ``max_iterations``, at mu > ``mu_max`` (no descent found),
-or when the callback asks.
-
-The optimiser contract (callback, checkpoint/resume, divergence) is that of
-:mod:`d2c.optimize`.
+Termination (every loop is bounded): converged when the predicted decrease of a
+full step without regularisation (mu = 0; a small prediction with mu > 0 first
+lowers mu), or the decrease achieved by a previous full step taken at mu = 0, is
+below ``tol`` times J, or when J fell by less than ``tol`` per iteration on
+average over the last ``stall_window`` iterations. Otherwise it stops at
+``max_iterations`` or at mu > ``mu_max`` (no descent found). The reasons behind
+these rules, with measurements, are in docs/design-ilqr.md.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import Any, Generator
 
 import numpy as np
 
-from d2c.identify import collect_perturbations, identify_ltv
-from d2c.lqr import ilqr_backward
+from d2c.identify import identify_ltv, plan_perturbations
+from d2c.lqr import BackwardPass, ilqr_backward
 from d2c.model_derivatives import transition_jacobians
-from d2c.optimize import Callback, Checkpoint, OpenLoopResult, RolloutCounter
-from d2c.system import MujocoSystem, SimulationDiverged
-from d2c.task import Task
+from d2c.optimize.line_search import Candidate, search
+from d2c.optimize.problem import OneStep, OpenLoop, Problem, serve
+from d2c.optimize.state import Counts, copy_rng
+from d2c.system import SimulationDiverged
 
 DERIVATIVES = ("rollouts", "model")
 # Regularisation decreases allowed per iteration when the predicted decrease is
@@ -76,30 +63,22 @@ class ILQROptions:
     """Settings of the iLQR optimiser.
 
     derivatives: ``rollouts`` (model-free identification) or ``model``.
-    max_iterations: iteration cap (an iteration = one linearisation).
+    max_iterations: iteration cap (an iteration = one accepted step).
     id_samples: perturbations per time step (default nx + nu, the fewest that
         determine A_t, B_t; orthogonal directions make that exact).
     id_sigma: perturbation size (states; controls: times the half-range).
-    id_central: central (True) or forward differences. Measured against
-        centred ``mjd_transitionFD`` (eps 1e-6) on random nominals, max relative
-        error of A / B: forward differences at sigma 1e-7 gave 7e-8 / 1e-8
-        (pendulum), 7e-8 / 1e-7 (cart-pole), 1.2e-4 / 6e-6 (swimmer3, the A
-        floor is the reference's own error at a joint limit), 2e-6 / 8e-6
-        (swimmer6): as accurate as central differences at 1e-6 for half the
-        rollouts (N + 1 instead of 2 N per step). Larger sigmas see curvature
-        (forward at 1e-4: up to 2e-2 on the swimmers).
+        Forward differences at 1e-7 are as accurate as central ones at 1e-6
+        against ``mjd_transitionFD`` on the built-in tasks, for half the rollouts.
+    id_central: central (True) or forward differences.
     mu_init, mu_min, mu_max, mu_factor: the regularisation schedule.
     alphas: candidate step sizes, largest first.
-    line_search_batch: step sizes rolled out together; the next batch is tried
-        only if none of a batch is accepted (or, with ``line_search_bracket``,
-        if the best accepted one is the batch's shortest).
-    line_search_bracket: see the module docstring, step 4.
+    regularization: ``state`` (Vxx + mu I) or ``control`` (Quu + mu I).
+    alpha_trusted, alpha_distrusted: accepted step sizes that shrink / grow mu.
+    line_search_batch: step sizes rolled out together.
+    line_search_bracket: roll out the next batch when the best accepted step is
+        the batch's shortest (see :mod:`d2c.optimize.line_search`).
     accept_ratio: minimum ratio of actual to predicted decrease.
-    tol: relative decrease below which the optimiser has converged. At 1e-3
-        the swimmers stopped part-way down a slow descent, wherever it first
-        fell below 0.1 % per iteration (swimmer6: model-free 1064.8 vs
-        ilqr-model 1045.3, seed 0); at 3e-4 both go on to 1017.9 / 1012.7
-        (swimmer3: 348.38 / 348.44) in 122 / 140 iterations.
+    tol: relative decrease below which the optimiser has converged.
     stall_window: iterations over which an average relative decrease below
         ``tol`` also counts as converged (0: off).
     """
@@ -124,205 +103,210 @@ class ILQROptions:
     stall_window: int = 10
 
 
-def optimize(
-    task: Task,
-    system: MujocoSystem,
-    u_init: np.ndarray,
-    options: ILQROptions,
-    rng: np.random.Generator,
-    callback: Callback | None = None,
-    checkpoint: Checkpoint | None = None,
-    resume: dict | None = None,
-) -> OpenLoopResult:
-    """iLQR from ``u_init`` (or from a checkpointed ``resume`` state); see the module docstring."""
+@dataclass
+class ILQRState:
+    """The complete state of an iLQR run after an iteration: its fields are the checkpoint.
+
+    u (T, nu), x (T+1, nq+nv), full (T+1, nstate), sensordata (T+1, nsensordata):
+    the current nominal, of cost ``cost``; A (T, nx, nx), B (T, nx, nu): its
+    linearisation; mu, mu_delta: the regularisation and its growth factor;
+    k_warm (T, nu): the last feedforward step (warm start of the box-QPs);
+    history: cost after every iteration (history[0]: the initial nominal);
+    last_decrease, last_alpha, last_mu: the last accepted step; predicted,
+    clamped: the last backward pass; rollouts, physics_steps, diverged: work
+    spent; rng: the generator of the perturbations; done, converged, message:
+    whether and why it stopped.
+    """
+
+    iteration: int
+    u: np.ndarray
+    x: np.ndarray
+    full: np.ndarray
+    sensordata: np.ndarray
+    cost: float
+    A: np.ndarray
+    B: np.ndarray
+    mu: float
+    mu_delta: float
+    k_warm: np.ndarray
+    history: list[float]
+    last_decrease: float
+    last_alpha: float
+    last_mu: float
+    predicted: float
+    clamped: int
+    rollouts: int
+    physics_steps: int
+    diverged: int
+    rng: np.random.Generator
+    done: bool = False
+    converged: bool = False
+    message: str = ""
+
+    def counts(self) -> Counts:
+        return Counts(self.rollouts, self.physics_steps, self.diverged)
+
+
+def info(problem: Problem, state: ILQRState) -> dict[str, Any]:
+    """What a progress callback reports about the last iteration."""
+    return {"alpha": state.last_alpha, "mu": state.mu, "predicted": state.predicted, "clamped": state.clamped,
+            "terminal_error": float(problem.cost.terminal_error(state.x[-1], state.sensordata[-1]))}
+
+
+# ------------------------------------------------------------ linearisation
+def linearise(problem: Problem, full: np.ndarray, u: np.ndarray, options: ILQROptions, rng: np.random.Generator,
+              counts: Counts) -> Generator[Any, Any, tuple[np.ndarray, np.ndarray] | None]:
+    """A_t, B_t of the nominal (full, u); None if its perturbed rollouts diverged. A generator (see problem.py)."""
+    system = problem.system
+    horizon, nu = u.shape
+    if options.derivatives == "model":
+        # counted as physics steps: the centred differences step every state
+        # and control coordinate both ways, plus the nominal
+        counts.physics_steps += horizon * system.substeps * (2 * (system.nx + nu) + 1)
+        return transition_jacobians(system, full, u)
+    plan = plan_perturbations(
+        system, full, u, rng=rng, samples=options.id_samples or system.nx + nu, sigma_x=options.id_sigma,
+        sigma_u=options.id_sigma * problem.half_range, control_low=problem.control_low,
+        control_high=problem.control_high, central=options.id_central,
+    )
+    answer = yield OneStep(plan.starts, plan.controls)
+    if answer.x_end is None:
+        counts.diverged += answer.diverged
+        return None
+    counts.add(plan.rollouts, 1, system.substeps, sensors=False)
+    return identify_ltv(*plan.finish(system, answer.x_end))
+
+
+# ---------------------------------------------------------------- init/step
+def init_steps(problem: Problem, u0: np.ndarray, options: ILQROptions,
+               rng: np.random.Generator) -> Generator[Any, Any, ILQRState]:
+    """The generator behind :func:`init`."""
     if options.derivatives not in DERIVATIVES:
         raise ValueError(f"unknown derivatives {options.derivatives!r}; use one of {DERIVATIVES}")
-    horizon, nu = u_init.shape
-    half = 0.5 * (task.control_high - task.control_low)
-    counter = RolloutCounter(system.substeps)
-    cost_fn = task.cost
-    alphas_all = np.asarray(options.alphas, dtype=float)
-    batch = max(1, int(options.line_search_batch))
-    samples = options.id_samples or system.nx + nu
-
-    def forward(full0, x_nom, u_nom, k, K, alphas):
-        """Costs and trajectories of the closed-loop iLQR steps for the step sizes alphas (compiled, all at once)."""
-        u_ff = u_nom[None] + alphas[:, None, None] * k[None]  # (n, T, nu)
-        out, U = system.closed_loop(full0, u_ff, K, x_nom[:horizon], task.control_low, task.control_high)
-        counter.add(alphas.shape[0], horizon)
-        counter.diverged += int(out.diverged.sum())
-        with np.errstate(invalid="ignore", over="ignore"):
-            J = cost_fn.total(out.x, U, out.sensordata)
-        J[out.diverged | ~np.isfinite(J)] = np.inf
-        return J, out.x, out.full, U, out.sensordata
-
-    def linearise(full, u):
-        if options.derivatives == "model":
-            # counted as physics steps: the centred differences step every
-            # state and control coordinate both ways, plus the nominal
-            counter.physics_steps += horizon * system.substeps * (2 * (system.nx + nu) + 1)
-            return transition_jacobians(system, full, u)
-        dX, dU, dXn = collect_perturbations(
-            system, full, u, rng=rng, samples=samples, sigma_x=options.id_sigma, sigma_u=options.id_sigma * half,
-            control_low=task.control_low, control_high=task.control_high, central=options.id_central,
-        )
-        n_roll = (2 * samples if options.id_central else samples + 1) * horizon
-        counter.add(n_roll, 1, sensors=False)
-        return identify_ltv(dX, dU, dXn)
-
-    if resume is None:
-        u = task.clip(u_init)
-        out = system.rollout_full(system.full_state(task.x0), u[None], check=False)
-        counter.add(1, horizon)
-        if out.diverged[0]:
-            raise ValueError("the initial controls make the simulation diverge; lower init_noise or the control limits")
-        x, full, sens = out.x[0], out.full[0], out.sensordata[0]
-        cost = float(cost_fn.total(x, u, sens))
-        mu, delta = options.mu_init, 1.0
-        k_warm = np.zeros((horizon, nu))
-        history = [cost]
-        last_decrease, last_alpha, last_mu = np.inf, 0.0, 0.0
-        start = 1
-        A, B = linearise(full, u)
-    else:
-        u, x, full, sens = (np.array(resume[key], dtype=float) for key in ("u", "x", "full", "sensordata"))
-        cost = float(resume["cost"])
-        mu, delta = float(resume["mu"]), float(resume["mu_delta"])
-        k_warm = np.array(resume["k_warm"], dtype=float)
-        history = [float(h) for h in resume["history"]]
-        last_decrease, last_alpha = float(resume["last_decrease"]), float(resume["last_alpha"])
-        last_mu = float(resume.get("last_mu", 0.0))
-        counter.rollouts, counter.physics_steps = int(resume["rollouts"]), int(resume["physics_steps"])
-        counter.diverged = int(resume["diverged"])
-        rng.bit_generator.state = resume["rng"]
-        start = int(resume["iteration"]) + 1
-        A, B = np.array(resume["A"], dtype=float), np.array(resume["B"], dtype=float)
-
-    def increase(mu, delta):
-        delta = max(options.mu_factor, delta * options.mu_factor)
-        return max(options.mu_min, mu * delta), delta
-
-    def decrease(mu, delta):
-        delta = min(1.0 / options.mu_factor, delta / options.mu_factor)
-        mu = mu * delta
-        return (mu if mu >= options.mu_min else 0.0), delta
-
-    converged = False
-    message = "iteration cap reached"
-    for it in range(start, options.max_iterations + 1):
-        # A, B: the linearisation of the current nominal (made when it was accepted).
-        # A full, unregularised step that gained less than tol: converged.
-        # With mu > 0 a small gain only says the regularisation shortened
-        # the step (swimmer3 stopped at +10 % of ilqr-model's cost that way,
-        # its last full step taken at mu = 1); the predicted-decrease test
-        # below then lowers mu before it declares convergence.
-        if last_decrease < options.tol * abs(cost) and last_alpha == 1.0 and last_mu == 0.0:
-            converged, message = True, f"relative cost decrease below {options.tol:g}"
-            break
-        # Stalled: the cost fell by less than tol per iteration on average
-        # over the last ``stall_window`` steps. Without it a long-horizon task
-        # creeps on for hundreds of short regularised steps (swimmer3: about
-        # 0.1 % each from iteration 80 to 200, 392 -> 341).
-        w = options.stall_window
-        if w and len(history) > w and history[-1 - w] - cost < w * options.tol * abs(cost):
-            converged, message = True, f"cost decrease below {options.tol:g} per iteration over {w} iterations"
-            break
-        lx, lxx, lu, luu = cost_fn.derivatives(x, u, sens)
-        du_low, du_high = task.control_low - u, task.control_high - u
-        step = None
-        predicted = 0.0
-        relaxations = 0
-        # Bounded: every pass either grows mu (until mu_max) or, at most
-        # _MAX_RELAXATIONS times, shrinks it (geometrically, to 0).
-        while step is None:
-            bp = ilqr_backward(A, B, lx, lxx, lu, luu, None, mu, du_low, du_high, k_warm, options.regularization)
-            if bp.failed_at >= 0:
-                mu, delta = increase(mu, delta)
-                if mu > options.mu_max:
-                    break
-                continue
-            predicted = -float(bp.expected.sum())
-            if predicted < options.tol * abs(cost):
-                # A small predicted decrease is convergence only without
-                # regularisation: mu (B'B) can dwarf the cost curvature and
-                # shrink the step to nothing (e.g. a motor with a huge gear).
-                if mu > 0 and relaxations < _MAX_RELAXATIONS:
-                    relaxations += 1
-                    mu, delta = decrease(mu, delta)
-                    continue
-                break
-            seen = []  # (alphas, J, X, F, U, S, ok) of the batches rolled out so far
-            for b0 in range(0, alphas_all.size, batch):
-                alphas = alphas_all[b0 : b0 + batch]
-                J, X, F, U, S = forward(full[0], x, u, bp.k, bp.K, alphas)
-                wanted = -(alphas * bp.expected[0] + alphas**2 * bp.expected[1])
-                ok = (J < cost) & (cost - J >= options.accept_ratio * wanted)
-                seen.append((alphas, J, X, F, U, S, ok))
-                # Bracketing: if the cost still falls at the batch's shortest
-                # step, the minimum along the step lies at a shorter one, so
-                # the next batch is rolled out before choosing. Taking the
-                # first acceptable long step instead sent cart-pole into a
-                # worse basin (6854 instead of 5462).
-                if (options.line_search_bracket and ok.any() and b0 + batch < alphas_all.size
-                        and np.argmin(np.where(ok, J, np.inf)) == alphas.size - 1):
-                    continue
-                if len(seen) > 1:
-                    alphas, J, X, F, U, S, ok = (np.concatenate(z) for z in zip(*seen))
-                # Best first; a candidate is taken only if it can also be
-                # linearised: near a stability edge the perturbed rollouts
-                # around it may diverge even though it did not.
-                for j in np.argsort(np.where(ok, J, np.inf))[: int(ok.sum())]:
-                    F_j, U_j = np.ascontiguousarray(F[j]), np.ascontiguousarray(U[j])
-                    try:
-                        A_j, B_j = linearise(F_j, U_j)
-                    except SimulationDiverged as exc:
-                        counter.diverged += exc.count
-                        continue
-                    step = (float(alphas[j]), float(J[j]), np.ascontiguousarray(X[j]), F_j, U_j,
-                            np.ascontiguousarray(S[j]), A_j, B_j)
-                    break
-                if step is not None:
-                    break
-                seen.clear()  # every acceptable candidate so far failed to linearise
-            if step is None:
-                mu, delta = increase(mu, delta)
-                if mu > options.mu_max:
-                    break
-        if step is None:
-            if bp.failed_at < 0 and predicted < options.tol * abs(cost):
-                converged, message = True, f"predicted decrease below {options.tol:g} of the cost"
-            else:
-                message = f"no descent step found with regularisation up to {options.mu_max:g}"
-            break
-        alpha, new_cost, x, full, u, sens, A, B = step
-        last_decrease, last_alpha, last_mu = cost - new_cost, alpha, mu
-        cost = new_cost
-        k_warm = bp.k
-        # Levenberg-Marquardt on the step actually taken: a full step means the
-        # quadratic model is trustworthy (less regularisation); needing a short
-        # one means it is trustworthy only closer to the nominal (more).
-        if alpha >= options.alpha_trusted:
-            mu, delta = decrease(mu, delta)
-        elif alpha < options.alpha_distrusted:
-            mu, delta = increase(mu, delta)
-        history.append(cost)
-        if checkpoint is not None:
-            checkpoint({
-                "method": "ilqr" if options.derivatives == "rollouts" else "ilqr-model",
-                "iteration": it, "u": u, "x": x, "full": full, "sensordata": sens, "cost": cost,
-                "mu": mu, "mu_delta": delta, "k_warm": k_warm, "history": list(history),
-                "last_decrease": last_decrease, "last_alpha": last_alpha, "last_mu": last_mu, "rollouts": counter.rollouts,
-                "physics_steps": counter.physics_steps, "diverged": counter.diverged, "A": A, "B": B,
-                "rng": rng.bit_generator.state,
-            })
-        info = {"alpha": alpha, "mu": mu, "predicted": predicted, "clamped": bp.clamped,
-                "terminal_error": float(cost_fn.terminal_error(x[-1], sens[-1]))}
-        if callback is not None and callback(it, cost, info):
-            message = "stopped by callback"
-            break
-    return OpenLoopResult(
-        u=u, x=x, full=full, sensordata=sens, cost=cost, iterations=len(history) - 1,
-        rollouts=counter.rollouts, physics_steps=counter.physics_steps, converged=converged,
-        history=history, message=message, diverged_rollouts=counter.diverged,
-        A=A, B=B,
+    rng = copy_rng(rng)
+    counts = Counts()
+    u = problem.clip(u0)
+    out = yield OpenLoop(problem.x0, u[None])
+    counts.add(1, problem.horizon, problem.system.substeps)
+    if out.diverged[0]:
+        raise ValueError("the initial controls make the simulation diverge; lower init_noise or the control limits")
+    x, full, sens = out.x[0], out.full[0], out.sensordata[0]
+    cost = float(problem.cost.total(x, u, sens))
+    AB = yield from linearise(problem, full, u, options, rng, counts)
+    if AB is None:
+        raise SimulationDiverged("the perturbed rollouts around the initial controls diverge; lower init_noise or "
+                                 "the control limits, or reduce the model timestep", count=counts.diverged)
+    return ILQRState(
+        iteration=0, u=u, x=x, full=full, sensordata=sens, cost=cost, A=AB[0], B=AB[1], mu=options.mu_init,
+        mu_delta=1.0, k_warm=np.zeros_like(u), history=[cost], last_decrease=np.inf, last_alpha=0.0, last_mu=0.0,
+        predicted=0.0, clamped=0, rollouts=counts.rollouts, physics_steps=counts.physics_steps,
+        diverged=counts.diverged, rng=rng,
     )
+
+
+def init(problem: Problem, u0: np.ndarray, options: ILQROptions, rng: np.random.Generator) -> ILQRState:
+    """The state at iteration 0: u0 (clipped) rolled out and linearised."""
+    return serve(problem.system, init_steps(problem, u0, options, rng))
+
+
+def _stopped(state: ILQRState, options: ILQROptions) -> tuple[bool, str] | None:
+    """(converged, message) if the run ends before another iteration, else None."""
+    if state.iteration >= options.max_iterations:
+        return False, "iteration cap reached"
+    cost = state.cost
+    # A full, unregularised step that gained less than tol: converged. With
+    # mu > 0 a small gain only says the regularisation shortened the step;
+    # the predicted-decrease test of the step then lowers mu first.
+    if state.last_decrease < options.tol * abs(cost) and state.last_alpha == 1.0 and state.last_mu == 0.0:
+        return True, f"relative cost decrease below {options.tol:g}"
+    w, history = options.stall_window, state.history
+    if w and len(history) > w and history[-1 - w] - cost < w * options.tol * abs(cost):
+        return True, f"cost decrease below {options.tol:g} per iteration over {w} iterations"
+    return None
+
+
+def _grow(mu: float, delta: float, options: ILQROptions) -> tuple[float, float]:
+    delta = max(options.mu_factor, delta * options.mu_factor)
+    return max(options.mu_min, mu * delta), delta
+
+
+def _shrink(mu: float, delta: float, options: ILQROptions) -> tuple[float, float]:
+    delta = min(1.0 / options.mu_factor, delta / options.mu_factor)
+    mu = mu * delta
+    return (mu if mu >= options.mu_min else 0.0), delta
+
+
+def step_steps(problem: Problem, state: ILQRState, options: ILQROptions) -> Generator[Any, Any, ILQRState]:
+    """The generator behind :func:`step`."""
+    if state.done:
+        return state
+    stop = _stopped(state, options)
+    if stop is not None:
+        return dataclasses.replace(state, done=True, converged=stop[0], message=stop[1])
+    rng, counts = copy_rng(state.rng), state.counts()
+    cost, u = state.cost, state.u
+    derivatives = problem.cost.derivatives(state.x, u, state.sensordata)
+    du_low, du_high = problem.control_low - u, problem.control_high - u
+    mu, delta = state.mu, state.mu_delta
+    step: Candidate | None = None
+    bp: BackwardPass | None = None
+    predicted, relaxations = 0.0, 0
+    # Bounded: every pass either grows mu (until mu_max) or, at most
+    # _MAX_RELAXATIONS times, shrinks it (geometrically, to 0).
+    while step is None:
+        bp = ilqr_backward(state.A, state.B, *derivatives, None, mu, du_low, du_high, state.k_warm,
+                           options.regularization)
+        if bp.failed_at >= 0:
+            mu, delta = _grow(mu, delta, options)
+            if mu > options.mu_max:
+                break
+            continue
+        predicted = -float(bp.expected.sum())
+        if predicted < options.tol * abs(cost):
+            # A small predicted decrease is convergence only without
+            # regularisation: mu (B'B) can dwarf the cost curvature and
+            # shrink the step to nothing (e.g. a motor with a huge gear).
+            if mu > 0 and relaxations < _MAX_RELAXATIONS:
+                relaxations += 1
+                mu, delta = _shrink(mu, delta, options)
+                continue
+            break
+        step = yield from search(problem, state, bp, options, counts,
+                                 lambda f, v: linearise(problem, f, v, options, rng, counts))
+        if step is None:
+            mu, delta = _grow(mu, delta, options)
+            if mu > options.mu_max:
+                break
+    done = dict(rng=rng, rollouts=counts.rollouts, physics_steps=counts.physics_steps, diverged=counts.diverged)
+    if step is None:
+        if bp is not None and bp.failed_at < 0 and predicted < options.tol * abs(cost):
+            return dataclasses.replace(state, **done, mu=mu, mu_delta=delta, done=True, converged=True,
+                                       message=f"predicted decrease below {options.tol:g} of the cost")
+        return dataclasses.replace(state, **done, mu=mu, mu_delta=delta, done=True,
+                                   message=f"no descent step found with regularisation up to {options.mu_max:g}")
+    last_mu = mu
+    if step.alpha >= options.alpha_trusted:
+        mu, delta = _shrink(mu, delta, options)
+    elif step.alpha < options.alpha_distrusted:
+        mu, delta = _grow(mu, delta, options)
+    return dataclasses.replace(
+        state, **done, iteration=state.iteration + 1, u=step.u, x=step.x, full=step.full, sensordata=step.sensordata,
+        cost=step.cost, A=step.A, B=step.B, mu=mu, mu_delta=delta, k_warm=bp.k, history=state.history + [step.cost],
+        last_decrease=cost - step.cost, last_alpha=step.alpha, last_mu=last_mu, predicted=predicted,
+        clamped=bp.clamped,
+    )
+
+
+def step(problem: Problem, state: ILQRState, options: ILQROptions) -> ILQRState:
+    """One iteration from ``state`` (a new state; ``state`` is left as it was)."""
+    return serve(problem.system, step_steps(problem, state, options))
+
+
+
+
+def optimize(task, system, u_init, options, rng, callback=None, checkpoint=None, resume=None):
+    """Compatibility shim for d2c.train while it moves to d2c.optimize.solve (removed at merge)."""
+    from d2c import optimize as _opt
+
+    return _opt.solve(__import__("sys").modules[__name__], Problem.from_task(task, system), u_init, options, rng,
+                      callback, checkpoint, resume)

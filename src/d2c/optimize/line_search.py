@@ -1,0 +1,98 @@
+"""The iLQR line search: closed-loop rollouts over a schedule of step sizes, with bracketing.
+
+For the backward pass (k, K) of the nominal (xbar, ubar) of cost J, the candidate
+of step size alpha is the closed-loop rollout
+
+    u_t = clip(ubar_t + alpha k_t + K_t (x_t (-) xbar_t)),
+
+``line_search_batch`` step sizes at a time (one compiled batch). A candidate is
+acceptable if it did not diverge, its cost is below J, and the decrease is at
+least ``accept_ratio`` times the decrease predicted for *its own* alpha,
+-(alpha e0 + alpha^2 e1) (:func:`acceptable`). The lowest-cost acceptable
+candidate wins; when it is the shortest step of its batch, the next batch is
+rolled out too before choosing (bracketing: the cost may fall further at
+shorter steps; taking the first acceptable long step instead can carry the
+nominal into a worse basin). A winner is taken only once it can be linearised
+(near a stability edge its perturbed rollouts may diverge); then the next best
+is tried. The search ends after the last step size of the schedule.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Generator
+
+import numpy as np
+
+from d2c.lqr import BackwardPass
+from d2c.optimize.problem import ClosedLoop, Problem
+from d2c.optimize.state import Counts
+
+
+@dataclass
+class Candidate:
+    """An accepted step: its size, cost, trajectory (as in ILQRState) and linearisation."""
+
+    alpha: float
+    cost: float
+    x: np.ndarray
+    full: np.ndarray
+    u: np.ndarray
+    sensordata: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+
+
+def acceptable(J: np.ndarray, cost: float, predicted: np.ndarray, accept_ratio: float) -> np.ndarray:
+    """(n,) True where a candidate of cost J lowers ``cost`` by at least accept_ratio times its predicted decrease."""
+    return (J < cost) & (cost - J >= accept_ratio * predicted)
+
+
+def predicted_decrease(bp: BackwardPass, alphas: np.ndarray) -> np.ndarray:
+    """The decrease the quadratic model predicts for each step size."""
+    return -(alphas * bp.expected[0] + alphas**2 * bp.expected[1])
+
+
+def forward(problem: Problem, state: Any, bp: BackwardPass, alphas: np.ndarray,
+            counts: Counts) -> Generator[Any, Any, tuple[np.ndarray, ...]]:
+    """Costs (n,) and trajectories (x, full, u, sensordata) of the candidates of step sizes alphas (n,)."""
+    u_ff = state.u[None] + alphas[:, None, None] * bp.k[None]
+    out, U = yield ClosedLoop(state.full[0], u_ff, bp.K, state.x[:problem.horizon], problem.control_low,
+                              problem.control_high)
+    counts.add(alphas.shape[0], problem.horizon, problem.system.substeps)
+    counts.diverged += int(out.diverged.sum())
+    with np.errstate(invalid="ignore", over="ignore"):
+        J = problem.cost.total(out.x, U, out.sensordata)
+    J[out.diverged | ~np.isfinite(J)] = np.inf
+    return J, out.x, out.full, U, out.sensordata
+
+
+def search(problem: Problem, state: Any, bp: BackwardPass, options: Any, counts: Counts,
+           linearise: Callable[[np.ndarray, np.ndarray], Generator]) -> Generator[Any, Any, Candidate | None]:
+    """The accepted candidate of the module docstring, or None. A generator (see :mod:`d2c.optimize.problem`).
+
+    ``options`` has alphas, line_search_batch, line_search_bracket and
+    accept_ratio; ``linearise(full, u)`` is a generator returning (A, B) or None.
+    """
+    alphas_all = np.asarray(options.alphas, dtype=float)
+    batch = max(1, int(options.line_search_batch))
+    seen: list[tuple[np.ndarray, ...]] = []  # (alphas, J, X, F, U, S, ok) of the batches rolled out so far
+    for b0 in range(0, alphas_all.size, batch):
+        alphas = alphas_all[b0 : b0 + batch]
+        J, X, F, U, S = yield from forward(problem, state, bp, alphas, counts)
+        ok = acceptable(J, state.cost, predicted_decrease(bp, alphas), options.accept_ratio)
+        seen.append((alphas, J, X, F, U, S, ok))
+        if (options.line_search_bracket and ok.any() and b0 + batch < alphas_all.size
+                and np.argmin(np.where(ok, J, np.inf)) == alphas.size - 1):
+            continue
+        if len(seen) > 1:
+            alphas, J, X, F, U, S, ok = (np.concatenate(z) for z in zip(*seen))
+        for j in np.argsort(np.where(ok, J, np.inf))[: int(ok.sum())]:
+            F_j, U_j = np.ascontiguousarray(F[j]), np.ascontiguousarray(U[j])
+            AB = yield from linearise(F_j, U_j)
+            if AB is None:
+                continue
+            return Candidate(alpha=float(alphas[j]), cost=float(J[j]), x=np.ascontiguousarray(X[j]), full=F_j,
+                             u=U_j, sensordata=np.ascontiguousarray(S[j]), A=AB[0], B=AB[1])
+        seen.clear()  # every acceptable candidate so far failed to linearise
+    return None
