@@ -115,3 +115,20 @@ def test_requests_of_several_states_can_be_answered_in_one_batch(pendulum):
     assert batched_calls >= 1
     for a, b in zip(alone, results):
         assert _equal(_snapshot(a), _snapshot(b))
+
+
+def test_serve_many_advances_several_states_exactly_as_separate_steps(pendulum):
+    from d2c.optimize.batch import serve_many
+
+    task, prob = pendulum
+    opts = ilqr.ILQROptions()
+    starts = [ilqr.init(prob, initial_controls(task, np.random.default_rng(s)) + 0.5 * s, opts,
+                        np.random.default_rng(s)) for s in range(3)]
+    alone = [ilqr.step(prob, s, opts) for s in starts]
+    together = serve_many(prob.system, [ilqr.step_steps(prob, s, opts) for s in starts])
+    for a, b in zip(alone, together):
+        assert _equal(_snapshot(a), _snapshot(b))
+    inits = serve_many(prob.system, [ilqr.init_steps(prob, initial_controls(task, np.random.default_rng(s)) + 0.5 * s,
+                                                     opts, np.random.default_rng(s)) for s in range(3)])
+    for a, b in zip(starts, inits):
+        assert _equal(_snapshot(a), _snapshot(b))

@@ -263,6 +263,16 @@ class MujocoSystem:
         Raises:
             SimulationDiverged: as :meth:`rollout_full`.
         """
+        x, diverged = self.step_flagged(initial_full, u)
+        if diverged.any():
+            raise SimulationDiverged(
+                f"simulation diverged in {int(diverged.sum())} of {len(diverged)} one-step rollouts (NaN/Inf or "
+                "MuJoCo instability); reduce the timestep or the control limits", count=int(diverged.sum()),
+            )
+        return x
+
+    def step_flagged(self, initial_full: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """As :meth:`step`, but diverged rollouts are flagged ((N,) bool), not raised."""
         initial_full = np.ascontiguousarray(initial_full, dtype=float)
         u = np.asarray(u, dtype=float)
         n, s = u.shape[0], self.substeps
@@ -271,12 +281,7 @@ class MujocoSystem:
                                                 skip_checks=False)
         end = state[:, -1]
         diverged = self._diverged(initial_full[:, 0], state[:, :, 0], self.model.opt.timestep, end)
-        if diverged.any():
-            raise SimulationDiverged(
-                f"simulation diverged in {int(diverged.sum())} of {n} one-step rollouts (NaN/Inf or MuJoCo "
-                "instability); reduce the timestep or the control limits", count=int(diverged.sum()),
-            )
-        return self.state_of(end)
+        return self.state_of(end), diverged
 
     def closed_loop(
         self, initial_full: np.ndarray, u_ff: np.ndarray, K: np.ndarray | None, x_ref: np.ndarray,
