@@ -55,8 +55,10 @@ def test_every_builtin_is_a_task_file(name: str, tmp_path: Path) -> None:
     assert loaded.xml == builtin.xml  # same compiled model, cost sensors included
     for attr in ("name", "horizon", "substeps", "init_noise", "description"):
         assert getattr(loaded, attr) == getattr(builtin, attr)
-    for attr in ("x0", "control_low", "control_high", "Q", "R", "QT"):
+    for attr in ("x0", "control_low", "control_high"):
         assert np.array_equal(getattr(loaded, attr), getattr(builtin, attr))
+    for attr in ("Q", "R", "QT"):
+        assert np.array_equal(getattr(loaded.feedback, attr), getattr(builtin.feedback, attr))
     assert loaded.cost.joints == builtin.cost.joints and loaded.cost.positions == builtin.cost.positions
     assert np.array_equal(loaded.cost.R, builtin.cost.R)
 

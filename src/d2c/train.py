@@ -148,7 +148,7 @@ def train(
             samples = config.id_samples or task.nx + task.nu
             id_rollouts = 2 * samples * task.horizon
             id_steps = id_rollouts * task.substeps
-        K, _ = tvlqr(A, B, task.Q, task.R, task.QT)
+        K, _ = tvlqr(A, B, task.feedback.Q, task.feedback.R, task.feedback.QT)
         t2 = time.perf_counter()
     policy = Policy(
         u_nominal=result.u, x_nominal=result.x, K=K, A=A, B=B,
