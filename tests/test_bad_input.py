@@ -78,6 +78,15 @@ def test_malformed_xml_passes_on_mujocos_message(pendulum_dir: Path) -> None:
     assert not (pendulum_dir / "run").exists()
 
 
+def test_actuator_on_a_missing_joint_passes_on_mujocos_message(pendulum_dir: Path) -> None:
+    xml = (pendulum_dir / "pendulum.xml").read_text().replace('joint="hinge" gear', 'joint="hinje" gear')
+    (pendulum_dir / "pendulum.xml").write_text(xml)
+    r = d2c("train", "task.toml", "--out", "run", cwd=pendulum_dir)
+    line = assert_one_line_error(r, "task.toml", "the model does not compile", "'hinje'")
+    assert "no actuators" not in line
+    assert not (pendulum_dir / "run").exists()
+
+
 def test_schema_error_in_xml(pendulum_dir: Path) -> None:
     xml = (pendulum_dir / "pendulum.xml").read_text().replace('type="hinge"', 'type="hinge" bogus="1"')
     (pendulum_dir / "pendulum.xml").write_text(xml)

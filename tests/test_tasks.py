@@ -1,11 +1,17 @@
 """Every registered task: builds, is standalone, matches its documented settings."""
 
+import dataclasses
+from pathlib import Path
+
 import mujoco
 import numpy as np
 import pytest
+from conftest import EXAMPLES, PENDULUM_XML
 
-from d2c import tasks
-from d2c.task import TaskError
+from d2c import taskfile, tasks
+from d2c.task import FeedbackWeights, TaskError, build_task
+from d2c.tasks import pendulum, swimmer
+from d2c.tasks._suite import load_spec, set_ctrlrange
 
 PAPER = {  # name: (horizon, control_dt, nx, nu, limit)
     "pendulum": (30, 0.1, 2, 1, 10.0),
@@ -69,3 +75,73 @@ def test_swimmer_target_geom_sits_at_the_goal_and_error_is_nose_distance(name, t
 def test_unknown_task_lists_the_known_ones():
     with pytest.raises(TaskError, match="pendulum, cartpole"):
         tasks.load("pendulm")
+
+
+# ------------------------------------------------------------- build_task
+def test_feedback_weights_are_the_lqr_record_of_task_json():
+    task = tasks.load("cartpole")
+    fb = task.feedback
+    assert isinstance(fb, FeedbackWeights)
+    np.testing.assert_array_equal(fb.Q, 10.0 * np.eye(4))
+    np.testing.assert_array_equal(fb.R, 2.0 * np.eye(1))
+    np.testing.assert_array_equal(fb.QT, 100.0 * np.eye(4))
+    assert task.to_json()["feedback"] == {"Q": fb.Q.tolist(), "R": fb.R.tolist(), "QT": fb.QT.tolist()}
+    # Not the open-loop control weight, which the task dictionary sets apart.
+    np.testing.assert_array_equal(task.cost.R, 0.005 * np.eye(1))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        fb.Q = np.eye(4)
+
+
+def _pendulum_spec() -> mujoco.MjSpec:
+    spec = load_spec("pendulum.xml")
+    set_ctrlrange(spec, -10.0, 10.0)
+    return spec
+
+
+def _spec_with_cost_sensors() -> mujoco.MjSpec:
+    """A model as a run directory saves it: d2c's framepos cost sensor included."""
+    return mujoco.MjSpec.from_string(tasks.load("swimmer3").xml)
+
+
+@pytest.mark.parametrize("make,config", [
+    (_pendulum_spec, pendulum.CONFIG),
+    (lambda: swimmer.swimmer_spec(3, 0.01), swimmer.config(3, 800, 0.01, "swimmer3")),
+    (_spec_with_cost_sensors, swimmer.config(3, 800, 0.01, "swimmer3")),
+], ids=["suite-pendulum", "swimmer3", "saved-with-cost-sensors"])
+def test_build_task_leaves_the_callers_spec_untouched(make, config):
+    spec = make()
+    before, nsensor = spec.to_xml(), len(spec.sensors)
+    task = build_task(spec, config)
+    assert spec.to_xml() == before and len(spec.sensors) == nsensor
+    # The same spec builds the same task again (it used to gain and lose sensors in place).
+    assert build_task(spec, config).xml == task.xml
+
+
+def test_build_task_leaves_a_task_files_spec_untouched():
+    path = EXAMPLES / "free_body.toml"
+    config = taskfile.read_config(path)
+    spec = taskfile.load_spec(path, config)
+    before = spec.to_xml()
+    task = build_task(spec, {k: v for k, v in config.items() if k != "model"}, where=str(path))
+    assert spec.to_xml() == before
+    assert task.xml == taskfile.load(path).xml and task.model.nsensor == 2
+
+
+@pytest.mark.parametrize("name", tasks.names())
+def test_every_builtin_exported_and_loaded_back_is_the_same_model(name, tmp_path: Path):
+    """The built-in path (spec edited in Python) and the file path (XML read back) compile alike."""
+    builtin = tasks.load(name)
+    text, xml = taskfile.export_task(builtin, f"{name}.xml")
+    (tmp_path / f"{name}.xml").write_text(xml)
+    (tmp_path / f"{name}.toml").write_text(text)
+    loaded = taskfile.load(tmp_path / f"{name}.toml")
+    assert loaded.xml == builtin.xml
+    assert loaded.to_json(seed=1) == builtin.to_json(seed=1)
+
+
+def test_an_actuator_on_a_missing_joint_is_a_compile_error():
+    # MjSpec.copy() drops such an actuator silently; the message must still be MuJoCo's.
+    spec = mujoco.MjSpec.from_string(PENDULUM_XML.replace('joint="hinge" gear', 'joint="hinje" gear'))
+    config = {"horizon": 10, "cost": {"control": 1.0}}
+    with pytest.raises(TaskError, match="the model does not compile: .*'hinje'"):
+        build_task(spec, config, where="W")
