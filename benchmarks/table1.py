@@ -30,11 +30,11 @@ import mujoco
 import mujoco.rollout
 import numpy as np
 
-from d2c import tasks
+from d2c import rundir, tasks
 from d2c.evaluate import simulate
 from d2c.policy import Policy
 from d2c.system import MujocoSystem
-from d2c.train import TrainConfig, initial_controls, train, write_run
+from d2c.train import TrainConfig, initial_controls, train
 
 # Table I of the paper (training seconds, D2C open / closed loop) and the
 # authors' D2C 2.0 logs (facts.md sections 1 and 2); None: not reported.
@@ -99,7 +99,7 @@ def run_one(name: str, method: str, seed: int, threads: int, gd_cap: float, work
     load_before = os.getloadavg()
     result = train(task, TrainConfig(task=name, method=method, seed=seed, threads=threads), callback=cap)
     load_after = os.getloadavg()
-    out = write_run(workdir / f"{name}-{method}", task, result, seed)
+    out = rundir.write(workdir / f"{name}-{method}", task, result.policy, result.summary, seed)
     s = result.summary
     total = s["open_loop_seconds"] + s["closed_loop_seconds"]
     floor = rollout_floor(task, s["physics_steps"], s["threads"])

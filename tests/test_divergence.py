@@ -12,7 +12,7 @@ from conftest import d2c
 from d2c import taskfile
 from d2c.checkpoint import Checkpointer, decode
 from d2c.fileio import write_npz
-from d2c.train import TrainConfig, train
+from d2c.train import TrainConfig, checkpoint_meta, train
 
 # |u| > 0.5 drives qacc past 1e10, where MuJoCo declares the simulation unstable
 # and resets it; |u| < 0.5 is a well-behaved (if very fast) sliding mass.
@@ -91,7 +91,7 @@ def test_ilqr_rejects_diverging_candidates_and_their_linearisations(blowup: Path
 def test_checkpoints_hold_no_nan(blowup: Path) -> None:
     task = taskfile.load(blowup / "blowup.toml")
     config = TrainConfig(task="blowup", max_iterations=15)
-    ckpt = Checkpointer(blowup / "ck", task, config, min_seconds=0)  # every iteration
+    ckpt = Checkpointer(blowup / "ck", checkpoint_meta(task, config), min_seconds=0)  # every iteration
     seen = []
 
     def check(state: dict) -> None:

@@ -8,16 +8,16 @@ import mujoco
 import numpy as np
 import pytest
 
-from d2c import Policy, tasks
+from d2c import Policy, rundir, tasks
 from d2c.evaluate import evaluate, parse_levels
-from d2c.train import TrainConfig, train, write_run
+from d2c.train import TrainConfig, train
 
 
 @pytest.fixture(scope="module")
 def pendulum_run(tmp_path_factory):
     task = tasks.load("pendulum")
     result = train(task, TrainConfig(task="pendulum", seed=0, threads=2))
-    out = write_run(tmp_path_factory.mktemp("runs") / "pendulum", task, result, seed=0)
+    out = rundir.write(tmp_path_factory.mktemp("runs") / "pendulum", task, result.policy, result.summary, seed=0)
     return task, result, out
 
 

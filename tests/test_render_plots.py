@@ -7,10 +7,10 @@ from conftest import png_size
 from PIL import Image
 from typer.testing import CliRunner
 
-from d2c import tasks
+from d2c import rundir, tasks
 from d2c.cli import app
 from d2c.plots import plot_cost_history, plot_noise, plot_training
-from d2c.train import TrainConfig, train, write_run
+from d2c.train import TrainConfig, train
 
 runner = CliRunner()
 
@@ -20,7 +20,7 @@ def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "pendulum"
     task = tasks.load("pendulum")
     result = train(task, TrainConfig(task="pendulum", max_iterations=15))
-    write_run(out, task, result, seed=0)
+    rundir.write(out, task, result.policy, result.summary, seed=0)
     return out
 
 

@@ -12,9 +12,10 @@ import pytest
 from conftest import EXAMPLES, d2c, d2c_popen
 
 from d2c import taskfile
-from d2c.checkpoint import CHECKPOINT_FILE, decode, encode
+from d2c.checkpoint import decode, encode
 from d2c.fileio import write_npz
-from d2c.train import TrainConfig, train
+from d2c.rundir import CHECKPOINT_FILE
+from d2c.train import TrainConfig, checkpoint_meta, train
 
 ITERATIONS = "40"
 
@@ -146,7 +147,7 @@ def test_checkpoints_are_throttled_and_flushed(tmp_path: Path) -> None:
     from d2c.checkpoint import Checkpointer
 
     task = taskfile.load(EXAMPLES / "free_body.toml")
-    ckpt = Checkpointer(tmp_path / "run", task, TrainConfig(task="fb"), min_seconds=60.0)
+    ckpt = Checkpointer(tmp_path / "run", checkpoint_meta(task, TrainConfig(task="fb")), min_seconds=60.0)
     for it in (1, 2, 3):
         ckpt({"iteration": it, "u": np.full(3, float(it))})
     assert checkpoint_iteration(tmp_path / "run") == 1 and ckpt.writes == 1  # the first is written at once

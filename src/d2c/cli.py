@@ -7,7 +7,9 @@ and exit code 2 (no traceback); set D2C_DEBUG=1 to see the traceback.
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 from typing import Optional
 
@@ -28,15 +30,16 @@ def _fail(message: str, code: int = 2) -> "typer.Exit":
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
+    from d2c.checkpoint import CheckpointError
     from d2c.identify import identify_ltv  # noqa: F401  (import errors surface here, not later)
-    from d2c.policy import RunDirError
+    from d2c.rundir import RunDirError
     from d2c.system import SimulationDiverged
     from d2c.task import TaskError
     from d2c.train import TrainError
     from d2c.baselines.ddpg import MissingBaselines
     from d2c.render import RenderError
 
-    return (TaskError, RunDirError, TrainError, SimulationDiverged, ValueError, FileNotFoundError, PermissionError,
+    return (TaskError, RunDirError, CheckpointError, TrainError, SimulationDiverged, ValueError, FileNotFoundError, PermissionError,
             MissingBaselines, RenderError)
 
 
@@ -51,7 +54,7 @@ def _run(fn, *args, **kwargs):
     except Exception as exc:
         if os.environ.get("D2C_DEBUG"):
             raise
-        from d2c.checkpoint import Interrupted
+        from d2c.train import Interrupted
 
         if isinstance(exc, Interrupted):
             raise _fail(str(exc), code=130)
@@ -60,6 +63,34 @@ def _run(fn, *args, **kwargs):
         if not known:
             msg = f"{type(exc).__name__}: {msg} (unexpected; rerun with D2C_DEBUG=1 for the traceback and report it)"
         raise _fail(msg)
+
+
+class StopOnSigint:
+    """Turn the first Ctrl-C into a request (``requested``) to stop after the next checkpoint.
+
+    A second Ctrl-C raises KeyboardInterrupt at once (the last checkpoint stays
+    valid). Signal handlers belong to the main thread; elsewhere this does nothing.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._old = None
+
+    def _handler(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        sys.stderr.write("\nd2c: stopping after the current iteration is checkpointed (Ctrl-C again to abort now)\n")
+        sys.stderr.flush()
+
+    def __enter__(self) -> "StopOnSigint":
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
 
 
 def load_task(name_or_path: str):
@@ -147,8 +178,8 @@ def train_cmd(
     """Train a D2C policy: open loop, identification, LQR; write the run directory."""
 
     def body():
-        from d2c.checkpoint import run
-        from d2c.train import TrainConfig
+        from d2c import rundir
+        from d2c.train import TrainConfig, train_to_dir
 
         if threads is not None and threads < 1:
             raise ValueError(f"--threads must be >= 1, got {threads}")
@@ -175,8 +206,9 @@ def train_cmd(
             bars[0].set_postfix(cost=f"{cost:.6g}", refresh=False)
 
         try:
-            result = run(t, config, out, resume=resume, overwrite=overwrite, callback=progress,
-                         checkpoint_seconds=checkpoint_seconds)
+            with StopOnSigint() as sigint:
+                result = train_to_dir(t, config, out, resume=resume, overwrite=overwrite, callback=progress,
+                                      checkpoint_seconds=checkpoint_seconds, stop=lambda: sigint.requested)
         finally:
             if bars:
                 bars[0].close()
@@ -184,8 +216,8 @@ def train_cmd(
         if plot:
             from d2c.plots import plot_cost_history
 
-            plot_cost_history(s["cost_history"], out / "cost.png", title=f"{t.name}: D2C open-loop cost ({method})")
-            typer.echo(f"-> {out / 'cost.png'}")
+            plot_cost_history(s["cost_history"], rundir.cost_plot_path(out), title=f"{t.name}: D2C open-loop cost ({method})")
+            typer.echo(f"-> {rundir.cost_plot_path(out)}")
         typer.echo(
             f"{t.name}: cost {s['initial_cost']:.6g} -> {s['final_cost']:.6g}, terminal error {s['terminal_error']:.4g}, "
             f"open loop {s['open_loop_seconds']:.2f} s ({s['iterations']} it), closed loop {s['closed_loop_seconds']:.2f} s, "
@@ -213,50 +245,32 @@ def evaluate_cmd(
     """Terminal error vs process noise, closed loop and open loop; writes DIR/evaluation.json."""
 
     def body():
-        import numpy as np
-
-        from d2c import fileio
+        from d2c import fileio, rundir
         from d2c.evaluate import evaluate, parse_levels
-        from d2c.policy import Policy
+        from d2c.system import MujocoSystem
 
         if runs < 1:
             raise ValueError(f"--runs must be >= 1, got {runs}")
         levels = parse_levels(noise)
-        policy = Policy.load(run_dir)
-        task, info = _task_from_run(run_dir)
-        from d2c.system import MujocoSystem
-
+        policy, task, _ = rundir.load(run_dir)
         with MujocoSystem(policy.model, policy.substeps, nthread=threads) as system:
-            res = evaluate(system, policy, task.cost, np.asarray(info["x0"]), levels, runs, seed)
-        fileio.write_json(run_dir / "evaluation.json", res)
+            res = evaluate(system, policy, task.cost, task.x0, levels, runs, seed)
+        fileio.write_json(rundir.evaluation_path(run_dir), res)
         typer.echo(f"{'noise':>6}  {'closed loop mean':>16}  {'std':>9}  {'open loop mean':>14}  {'std':>9}")
         for e in res["levels"]:
             c, o = e["closed_loop"], e["open_loop"]
             fmt = lambda v: "diverged" if v is None else f"{v:.4g}"  # noqa: E731
             typer.echo(f"{e['noise']:>6.3g}  {fmt(c['mean']):>16}  {fmt(c['std']):>9}  {fmt(o['mean']):>14}  {fmt(o['std']):>9}")
-        typer.echo(f"-> {run_dir / 'evaluation.json'}")
+        typer.echo(f"-> {rundir.evaluation_path(run_dir)}")
         if plot:
             from d2c.plots import noise_curve, plot_noise
 
             curves = {"D2C closed loop": noise_curve(res, "closed_loop"), "D2C open loop": noise_curve(res, "open_loop")}
-            plot_noise(curves, run_dir / "noise.png", title=f"{info.get('name', run_dir.name)}: terminal error vs process noise",
+            plot_noise(curves, rundir.noise_plot_path(run_dir), title=f"{task.name}: terminal error vs process noise",
                        runs=runs)
-            typer.echo(f"-> {run_dir / 'noise.png'}")
+            typer.echo(f"-> {rundir.noise_plot_path(run_dir)}")
 
     _run(body)
-
-
-def _task_from_run(run_dir: Path):
-    """The Task of a finished run, rebuilt from its task.json and model.xml, and the task.json."""
-    import mujoco
-
-    from d2c.policy import MODEL_FILE, TASK_FILE, read_json
-    from d2c.task import build_task
-
-    info = read_json(run_dir / TASK_FILE)
-    spec = mujoco.MjSpec.from_file(str(run_dir / MODEL_FILE))
-    # The cost sensors already in model.xml are stripped by build_task, which adds them once.
-    return build_task(spec, dict(info["config"]), where=str(run_dir / TASK_FILE)), info
 
 
 @app.command("compare")
@@ -346,17 +360,16 @@ def render_cmd(
     """Render the policy's closed-loop rollout headless (MUJOCO_GL=egl) to a GIF or MP4."""
 
     def body():
-
-        from d2c.policy import Policy
+        from d2c import rundir
+        from d2c.compare import D2C_RUN
         from d2c.render import FORMATS, render_run
 
         if out.suffix.lower() not in FORMATS:
             raise ValueError(f"--out {out}: give a .gif or .mp4 file name")
         src = run_dir
-        if not (run_dir / "policy.npz").is_file() and (run_dir / "d2c" / "policy.npz").is_file():
-            src = run_dir / "d2c"
-        policy = Policy.load(src)
-        t, _ = _task_from_run(src)
+        if not rundir.is_finished(run_dir) and rundir.is_finished(run_dir / D2C_RUN):
+            src = run_dir / D2C_RUN  # a 'd2c compare' directory
+        policy, t, _ = rundir.load(src)
         res = render_run(t, policy, out, noise=noise, seed=seed, camera=camera, width=width, height=height,
                          nominal=nominal)
         typer.echo(f"{res['frames']} frames at {res['fps']:.3g} fps ({res['seconds']:.2f} s) -> {out}")

@@ -31,7 +31,6 @@ u_max = max |ubar| of the D2C nominal for all three curves and the same draws
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 import time
@@ -42,7 +41,7 @@ from typing import Any, Callable
 import mujoco
 import numpy as np
 
-from d2c import fileio
+from d2c import fileio, rundir
 from d2c.baselines.ddpg import DDPGConfig
 from d2c.task import Task
 
@@ -56,6 +55,8 @@ PAPER_TABLE = {
     "swimmer6": {"system": "6-link swimmer", "open_loop": 3585.4, "closed_loop": 16.4, "ddpg": "15797.2 (failed)"},
 }
 
+# The D2C run directory inside a comparison directory ('d2c render DIR' looks there too).
+D2C_RUN = "d2c"
 LOOPS = {"d2c_closed_loop": "D2C closed loop", "d2c_open_loop": "D2C open loop", "ddpg": "DDPG"}
 
 
@@ -77,14 +78,6 @@ class CompareConfig:
     threads: int | None = None
     retrain_ddpg: bool = False
     d2c_max_iterations: int | None = None
-
-
-def task_digest(task: Task) -> str:
-    """Fingerprint of everything about a task that training depends on."""
-    h = hashlib.sha256()
-    h.update(task.xml.encode())
-    h.update(json.dumps(task.to_json(), sort_keys=True).encode())
-    return h.hexdigest()
 
 
 def _read_json(path: Path) -> dict | None:
@@ -128,7 +121,7 @@ def run_d2c(task: Task, config: CompareConfig, out: Path, log: Callable[[str], A
     """Train D2C (default method), write DIR/d2c, evaluate its noise curves."""
     from d2c.evaluate import evaluate
     from d2c.plots import plot_cost_history
-    from d2c.train import TrainConfig, train, write_run
+    from d2c.train import TrainConfig, train
 
     train_config = TrainConfig(task=config.task, seed=config.seed, threads=config.threads,
                                max_iterations=config.d2c_max_iterations)
@@ -140,15 +133,15 @@ def run_d2c(task: Task, config: CompareConfig, out: Path, log: Callable[[str], A
 
     result = train(task, train_config, callback=callback)
     s = result.summary
-    run_dir = write_run(out / "d2c", task, result, config.seed)
-    plot_cost_history(s["cost_history"], run_dir / "cost.png", title=f"{task.name}: D2C open-loop cost ({s['method']})")
+    run_dir = rundir.write(out / D2C_RUN, task, result.policy, s, config.seed)
+    plot_cost_history(s["cost_history"], rundir.cost_plot_path(run_dir), title=f"{task.name}: D2C open-loop cost ({s['method']})")
     log(f"D2C ({s['method']}): open loop {s['open_loop_seconds']:.3g} s ({s['iterations']} it), "
         f"closed loop {s['closed_loop_seconds']:.3g} s, cost {s['final_cost']:.6g}, "
         f"terminal error {s['terminal_error']:.4g} -> {run_dir}")
     levels = np.asarray(config.levels, dtype=float)
     with task.system(config.threads) as system:
         evaluation = evaluate(system, result.policy, task.cost, task.x0, levels, config.noise_runs, config.seed)
-    fileio.write_json(run_dir / "evaluation.json", evaluation)
+    fileio.write_json(rundir.evaluation_path(run_dir), evaluation)
     final = float(s["final_cost"])
     times = [t for _, t, _ in stamps]
     costs = [c for _, _, c in stamps]
@@ -164,7 +157,7 @@ def run_d2c(task: Task, config: CompareConfig, out: Path, log: Callable[[str], A
         "final_cost": final,
         "converged_cost": final,
         "terminal_error": s["terminal_error"],
-        "run_dir": "d2c",
+        "run_dir": D2C_RUN,
         "training": {
             "iteration": [i for i, _, _ in stamps],
             "seconds": times,
@@ -184,7 +177,7 @@ def run_ddpg(task: Task, config: CompareConfig, out: Path, u_max: float, log: Ca
     from d2c.evaluate import evaluate
 
     ddir = out / "ddpg"
-    settings = {"task": task.name, "task_digest": task_digest(task), "ddpg": asdict(config.ddpg)}
+    settings = {"task": task.name, "task_digest": rundir.task_fingerprint(task), "ddpg": asdict(config.ddpg)}
     old = _read_json(ddir / "summary.json")
     reusable = (
         old is not None and old.get("settings") == settings and (ddir / "model.zip").is_file()

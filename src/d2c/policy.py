@@ -1,19 +1,18 @@
-"""The closed-loop D2C policy and its run-directory format.
+"""The closed-loop D2C policy: a nominal trajectory with time-varying linear feedback.
 
 u_t = clip(ubar_t + K_t (x_t (-) xbar_t), low, high), held for ``substeps``
 physics steps, where (-) is the tangent-space difference of :mod:`d2c.system`.
 
-A run directory holds ``policy.npz`` (u_nominal (T, nu), x_nominal (T+1, nq+nv),
-K (T, nu, nx), A (T, nx, nx), B (T, nx, nu), control_low, control_high (nu,),
-substeps ()), ``model.xml``, ``task.json`` and ``summary.json``. nx = 2 nv: K, A
-and B act on tangent-space deviations (which differ from nq + nv with free or
-ball joints, whose quaternions have 4 numbers but 3 degrees of freedom).
-While training, it holds only ``checkpoint.npz`` (see :mod:`d2c.checkpoint`).
+Its arrays (:meth:`Policy.arrays`, stored as a run directory's policy.npz by
+:mod:`d2c.rundir`): u_nominal (T, nu), x_nominal (T+1, nq+nv), K (T, nu, nx),
+A (T, nx, nx), B (T, nx, nu), control_low, control_high (nu,), substeps ().
+nx = 2 nv: K, A and B act on tangent-space deviations (which differ from
+nq + nv with free or ball joints, whose quaternions have 4 numbers but 3
+degrees of freedom).
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,14 +21,7 @@ import numpy as np
 
 from d2c.system import MujocoSystem
 
-POLICY_FILE = "policy.npz"
-MODEL_FILE = "model.xml"
-TASK_FILE = "task.json"
-SUMMARY_FILE = "summary.json"
-
-
-class RunDirError(ValueError):
-    """A run directory is missing or does not hold a usable policy."""
+ARRAY_NAMES = ("u_nominal", "x_nominal", "K", "A", "B", "control_low", "control_high", "substeps")
 
 
 @dataclass
@@ -68,6 +60,7 @@ class Policy:
 
     # ------------------------------------------------------------------ io
     def arrays(self) -> dict[str, np.ndarray]:
+        """The arrays that define the policy, by the names of :data:`ARRAY_NAMES`."""
         return {
             "u_nominal": self.u_nominal,
             "x_nominal": self.x_nominal,
@@ -80,33 +73,8 @@ class Policy:
         }
 
     @classmethod
-    def load(cls, run_dir: str | Path) -> "Policy":
-        """Load the policy of a run directory (with its model, for tangent-space differences)."""
-        run_dir = Path(run_dir)
-        path = run_dir / POLICY_FILE
-        if not run_dir.is_dir():
-            raise RunDirError(f"{run_dir} is not a directory; give the --out directory of a finished 'd2c train'")
-        if not path.is_file():
-            if (run_dir / "checkpoint.npz").is_file():
-                raise RunDirError(
-                    f"{run_dir} holds no {POLICY_FILE}: its training was interrupted; finish it with "
-                    f"'d2c train TASK --out {run_dir} --resume'"
-                )
-            raise RunDirError(f"{run_dir} holds no {POLICY_FILE}; train first with 'd2c train TASK --out {run_dir}'")
-        try:
-            with np.load(path) as z:
-                arrays = {k: z[k] for k in z.files}
-        except Exception as exc:
-            raise RunDirError(f"{path} cannot be read ({exc}); retrain with 'd2c train ... --out {run_dir} --overwrite'") from None
-        missing = {"u_nominal", "x_nominal", "K", "A", "B", "control_low", "control_high", "substeps"} - set(arrays)
-        if missing:
-            raise RunDirError(f"{path} lacks {', '.join(sorted(missing))}; retrain with --overwrite")
-        model = None
-        if (run_dir / MODEL_FILE).is_file():
-            try:
-                model = mujoco.MjModel.from_xml_path(str(run_dir / MODEL_FILE))
-            except Exception as exc:
-                raise RunDirError(f"{run_dir / MODEL_FILE} does not load: {exc}".replace("\n", " ")) from None
+    def from_arrays(cls, arrays: dict[str, np.ndarray], model: mujoco.MjModel | None = None) -> "Policy":
+        """The policy of :meth:`arrays` (``model`` gives tangent-space differences)."""
         return cls(
             u_nominal=arrays["u_nominal"],
             x_nominal=arrays["x_nominal"],
@@ -119,11 +87,10 @@ class Policy:
             model=model,
         )
 
+    @classmethod
+    def load(cls, run_dir: str | Path) -> "Policy":
+        """The policy of a finished run directory: :func:`d2c.rundir.load_policy`."""
+        # Imported here: d2c.rundir builds on this module, not the other way round.
+        from d2c.rundir import load_policy
 
-def read_json(path: Path) -> dict:
-    try:
-        return json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise RunDirError(f"{path} is missing; the run directory is incomplete, retrain with --overwrite") from None
-    except json.JSONDecodeError as exc:
-        raise RunDirError(f"{path} is not valid JSON ({exc}); retrain with --overwrite") from None
+        return load_policy(run_dir)

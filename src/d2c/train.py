@@ -1,4 +1,4 @@
-"""The D2C pipeline (the paper's Algorithm 1) and the run directory it writes.
+"""The D2C pipeline (the paper's Algorithm 1), and training into a run directory.
 
 1. open loop: optimise ubar for the noiseless system (``d2c.optimize``);
 2. identification: fit A_t, B_t around the nominal (``d2c.identify``). The
@@ -7,6 +7,14 @@
    Sec. IV-B around the final nominal) and is reused instead of repeated;
 3. closed loop: time-varying LQR gains K_t on (A_t, B_t) (``d2c.lqr``).
 
+:func:`train` runs the three steps in memory. :func:`train_to_dir` is ``d2c
+train --out DIR``: it checks DIR (:func:`d2c.rundir.check_out`), resumes from
+its checkpoint if asked (refusing one of another task or other options),
+checkpoints while the optimiser runs (:class:`d2c.checkpoint.Checkpointer`),
+stops cleanly when asked to (``stop``, e.g. the CLI's Ctrl-C flag), and
+publishes the finished run directory (:func:`d2c.rundir.write`), which drops
+the checkpoint.
+
 BLAS is limited to one thread for the whole pipeline: the numerics are many
 small batched solves, and idle OpenBLAS threads spinning on the two cores the
 rollout threads use would slow the rollouts down (oversubscription).
@@ -14,7 +22,6 @@ rollout threads use would slow the rollouts down (oversubscription).
 
 from __future__ import annotations
 
-import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -23,13 +30,13 @@ from typing import Any, Callable
 import mujoco
 import numpy as np
 
-from d2c import fileio
+from d2c import checkpoint, rundir
 from d2c.identify import collect_perturbations, identify_ltv
 from d2c.lqr import tvlqr
 from threadpoolctl import threadpool_limits
 
 from d2c.optimize import OpenLoopResult, gd, ilqr
-from d2c.policy import MODEL_FILE, POLICY_FILE, SUMMARY_FILE, TASK_FILE, Policy
+from d2c.policy import Policy
 from d2c.task import Task
 
 METHODS = ("ilqr", "ilqr-model", "gd")
@@ -40,6 +47,10 @@ DEFAULT_ID_SIGMA = 1e-6
 
 class TrainError(RuntimeError):
     """Training cannot go on; the message says why and what to change."""
+
+
+class Interrupted(TrainError):
+    """Training stopped on request (``stop``, Ctrl-C) after writing a checkpoint."""
 
 
 @dataclass
@@ -181,21 +192,154 @@ def train(
     return TrainResult(policy=policy, open_loop=result, summary=summary)
 
 
-def write_run(out: str | Path, task: Task, result: TrainResult, seed: int) -> Path:
-    """Write a complete run directory atomically: it appears whole or not at all."""
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    staging = fileio.make_staging_dir(out)
+# ------------------------------------------------------- into a run directory
+# Options that do not change a single number of the result (rollouts are
+# identical on any number of threads), or that name the task by path (the
+# fingerprint compares the task itself).
+_FREE_OPTIONS = {"threads", "task"}
+
+
+def _comparable(config: TrainConfig) -> dict[str, Any]:
+    return {k: v for k, v in asdict(config).items() if k not in _FREE_OPTIONS}
+
+
+def checkpoint_meta(task: Task, config: TrainConfig) -> dict[str, Any]:
+    """What a checkpoint stores besides the optimiser state: enough to refuse a resume
+    that would not continue the same run."""
+    return {"method": config.method, "config": _comparable(config), "fingerprint": rundir.task_fingerprint(task),
+            "task": task.name}
+
+
+def resume_command(config: TrainConfig, out: Path) -> str:
+    """The ``d2c train`` command line that resumes a run with the same options."""
+    parts = ["d2c", "train", config.task, "--out", str(out), "--resume"]
+    defaults = TrainConfig(task=config.task)
+    for k, v in asdict(config).items():
+        if k in ("task", "threads") or v == getattr(defaults, k):
+            continue
+        parts += [f"--{k.replace('_', '-')}", str(v)]
+    return " ".join(parts)
+
+
+def _resume_state(path: Path, task: Task, config: TrainConfig, out: Path) -> dict[str, Any]:
+    """The optimiser state of checkpoint ``path``, if it was written for this task and these options."""
+    meta, state = checkpoint.decode(path)
+    if meta.get("fingerprint") != rundir.task_fingerprint(task):
+        raise TrainError(
+            f"{path} was written for a different task or model than {config.task!r}; resume with the same task "
+            "(and unchanged model file), or start over with --overwrite"
+        )
+    saved, now = meta.get("config", {}), _comparable(config)
+    for k in sorted(set(saved) | set(now)):
+        if saved.get(k) != now.get(k):
+            flag = "--" + k.replace("_", "-")
+            raise TrainError(
+                f"{path} was written with {flag} {saved.get(k)}, not {now.get(k)}; resume with the same options "
+                f"({resume_command(TrainConfig(**{**asdict(config), **saved}), out)}) or start over with --overwrite"
+            )
+    return state
+
+
+def _checkpoint_iteration(path: Path) -> Any:
     try:
-        fileio.write_npz(staging / POLICY_FILE, result.policy.arrays())
-        fileio.write_text(staging / MODEL_FILE, task.xml)
-        fileio.write_json(staging / TASK_FILE, task.to_json(seed))
-        fileio.write_json(staging / SUMMARY_FILE, result.summary)
-        # The new folder replaces the old one whole: the training checkpoint and
-        # any files of a run being overwritten (e.g. a stale evaluation.json) go
-        # with it, in the same rename that publishes the finished run.
-        fileio.publish_dir(staging, out)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    return out
+        return checkpoint.decode(path)[1].get("iteration", "?")
+    except checkpoint.CheckpointError:
+        return "?"
+
+
+class MujocoWarnings:
+    """Collect MuJoCo's warnings (e.g. "simulation is unstable") instead of printing them.
+
+    A candidate step that diverges is expected and rejected; MuJoCo would print
+    one warning per diverged rollout, hundreds over a run. They are counted into
+    the summary instead, and the CLI prints one line about them. MuJoCo's
+    warning callback is process-wide state: while this is entered, warnings of
+    every thread in the process land here, and leaving restores the previous
+    callback (so it nests, but two trainings in parallel threads share one count).
+    """
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.first: str | None = None
+        self._old: Any = None
+
+    def _handler(self, message: str) -> None:
+        self.count += 1
+        if self.first is None:
+            self.first = " ".join(str(message).split())
+
+    def __enter__(self) -> "MujocoWarnings":
+        self._old = mujoco.get_mju_user_warning()
+        mujoco.set_mju_user_warning(self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        mujoco.set_mju_user_warning(self._old)
+
+
+def train_to_dir(
+    task: Task,
+    config: TrainConfig,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    callback: Callable[[int, float, dict], Any] | None = None,
+    checkpoint_seconds: float = 1.0,
+    stop: Callable[[], bool] | None = None,
+) -> TrainResult:
+    """Train into the run directory ``out`` with checkpoints; see the module docstring.
+
+    ``stop()`` is asked after every iteration; once it is true, training stops
+    after that iteration is checkpointed. A KeyboardInterrupt (a second Ctrl-C)
+    stops at once, keeping the last checkpoint written.
+
+    Raises:
+        RunDirError: ``out`` conflicts with --resume/--overwrite.
+        TrainError: the checkpoint is of another task or other options, or training failed.
+        Interrupted: ``stop()`` or KeyboardInterrupt; the message says how to resume.
+    """
+    out = Path(out)
+    if resume and overwrite:
+        raise TrainError("--resume and --overwrite contradict each other; give one of them")
+    found = rundir.check_out(out, resume=resume, overwrite=overwrite, iteration_of=_checkpoint_iteration)
+    state = _resume_state(found, task, config, out) if found is not None else None
+    ckpt = checkpoint.Checkpointer(out, checkpoint_meta(task, config), checkpoint_seconds)
+    ckpt.remove_leftovers(stale=overwrite)
+    requested = stop if stop is not None else (lambda: False)
+
+    def resume_hint() -> str:
+        return f"checkpoint at iteration {ckpt.iteration} in {ckpt.path}; resume with: {resume_command(config, out)}"
+
+    def step(it: int, cost: float, info: dict) -> Any:
+        # Raised from the callback, i.e. after the optimiser handed over this iteration's state.
+        if requested():
+            ckpt.flush()
+            raise Interrupted(f"interrupted; {resume_hint()}")
+        return callback(it, cost, info) if callback is not None else None
+
+    with MujocoWarnings() as warnings:
+        try:
+            result = train(task, config, callback=step, checkpoint=ckpt, resume=state)
+        except Interrupted:
+            if ckpt.writes == 0 and state is None:
+                raise Interrupted("interrupted before the first checkpoint; nothing to resume, start again") from None
+            raise
+        except KeyboardInterrupt:
+            ckpt.flush()  # the last finished iteration (the one in progress is lost)
+            if ckpt.iteration is None and state is None:
+                raise
+            raise Interrupted(f"interrupted; {resume_hint()}") from None
+        except BaseException:
+            # A failure that is not an interruption would recur on resume.
+            if state is None:
+                ckpt.discard()
+            raise
+        if requested():
+            ckpt.flush()
+            raise Interrupted(f"interrupted after the open loop; {resume_hint()}")
+    result.summary["mujoco_warnings"] = warnings.count
+    result.summary["first_mujoco_warning"] = warnings.first
+    result.summary["resumed_from_iteration"] = int(state["iteration"]) if state is not None else None
+    rundir.write(out, task, result.policy, result.summary, config.seed)  # replaces the checkpoint too
+    return result
