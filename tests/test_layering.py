@@ -165,7 +165,8 @@ def test_no_module_imports_a_higher_layer() -> None:
             continue
         if (src, dst) in ALLOWED_UPWARD and kinds == {"function"}:
             continue
-        wrong.append(f"{src} (layer {layer_of(src)}) imports {dst} (layer {layer_of(dst)}) [{', '.join(sorted(kinds))}]")
+        how = ", ".join(sorted(kinds))
+        wrong.append(f"{src} (layer {layer_of(src)}) imports {dst} (layer {layer_of(dst)}) [{how}]")
     assert not wrong, "\n".join(wrong)
 
 

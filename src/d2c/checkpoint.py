@@ -79,7 +79,9 @@ def decode(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
             f"{path} cannot be read ({type(exc).__name__}: {exc}); start over with --overwrite"
         ) from None
     if doc.get("format") != FORMAT:
-        raise CheckpointError(f"{path} has checkpoint format {doc.get('format')!r}, this d2c writes {FORMAT}; start over with --overwrite")
+        raise CheckpointError(
+            f"{path} has checkpoint format {doc.get('format')!r}, this d2c writes {FORMAT}; start over with --overwrite"
+        )
     return doc, state
 
 

@@ -39,8 +39,8 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from d2c.baselines.ddpg import MissingBaselines
     from d2c.render import RenderError
 
-    return (TaskError, RunDirError, CheckpointError, TrainError, SimulationDiverged, ValueError, FileNotFoundError, PermissionError,
-            MissingBaselines, RenderError)
+    return (TaskError, RunDirError, CheckpointError, TrainError, SimulationDiverged, ValueError, FileNotFoundError,
+            PermissionError, MissingBaselines, RenderError)
 
 
 def _run(fn, *args, **kwargs):
@@ -97,15 +97,9 @@ def load_task(name_or_path: str):
     """A built-in task by name, or a TOML task file by path."""
     from d2c import taskfile, tasks
 
-    if looks_like_task_file(name_or_path):
+    if taskfile.looks_like_path(name_or_path):
         return taskfile.load(name_or_path)
     return tasks.load(name_or_path)
-
-
-def looks_like_task_file(arg: str) -> bool:
-    from d2c import taskfile
-
-    return taskfile.looks_like_path(arg)
 
 
 @app.command("tasks")
@@ -216,7 +210,8 @@ def train_cmd(
         if plot:
             from d2c.plots import plot_cost_history
 
-            plot_cost_history(s["cost_history"], rundir.cost_plot_path(out), title=f"{t.name}: D2C open-loop cost ({method})")
+            plot_cost_history(s["cost_history"], rundir.cost_plot_path(out),
+                              title=f"{t.name}: D2C open-loop cost ({method})")
             typer.echo(f"-> {rundir.cost_plot_path(out)}")
         typer.echo(
             f"{t.name}: cost {s['initial_cost']:.6g} -> {s['final_cost']:.6g}, terminal error {s['terminal_error']:.4g}, "

@@ -134,7 +134,8 @@ def run_d2c(task: Task, config: CompareConfig, out: Path, log: Callable[[str], A
     result = train(task, train_config, callback=callback)
     s = result.summary
     run_dir = rundir.write(out / D2C_RUN, task, result.policy, s, config.seed)
-    plot_cost_history(s["cost_history"], rundir.cost_plot_path(run_dir), title=f"{task.name}: D2C open-loop cost ({s['method']})")
+    plot_cost_history(s["cost_history"], rundir.cost_plot_path(run_dir),
+                      title=f"{task.name}: D2C open-loop cost ({s['method']})")
     log(f"D2C ({s['method']}): open loop {s['open_loop_seconds']:.3g} s ({s['iterations']} it), "
         f"closed loop {s['closed_loop_seconds']:.3g} s, cost {s['final_cost']:.6g}, "
         f"terminal error {s['terminal_error']:.4g} -> {run_dir}")

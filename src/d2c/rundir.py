@@ -151,7 +151,9 @@ def load_policy(run_dir: str | Path) -> Policy:
         with np.load(path) as z:
             arrays = {k: z[k] for k in z.files}
     except Exception as exc:
-        raise RunDirError(f"{path} cannot be read ({exc}); retrain with 'd2c train ... --out {run_dir} --overwrite'") from None
+        raise RunDirError(
+            f"{path} cannot be read ({exc}); retrain with 'd2c train ... --out {run_dir} --overwrite'"
+        ) from None
     missing = set(ARRAY_NAMES) - set(arrays)
     if missing:
         raise RunDirError(f"{path} lacks {', '.join(sorted(missing))}; retrain with --overwrite")
