@@ -22,7 +22,7 @@ import mujoco
 import numpy as np
 
 from d2c import fileio, tasks
-from d2c.optimize import gd
+from d2c.optimize import Problem, gd, solve
 from d2c.train import initial_controls
 
 MILESTONES = (0.3, 0.2, 0.15, 0.1)
@@ -49,7 +49,8 @@ def run(name: str, cap: float, goal: float, threads: int, seed: int) -> dict:
         return last.get("error", np.inf) < goal or time.perf_counter() - t0 > cap
 
     with task.system(threads) as system:
-        res = gd.optimize(task, system, u0, gd.GDOptions(max_iterations=10**7), rng, callback, checkpoint=checkpoint)
+        res = solve(gd, Problem.from_task(task, system), u0, gd.GDOptions(max_iterations=10**7), rng, callback,
+                    checkpoint=checkpoint)
     return {"task": name, "horizon": task.horizon, "control_dt": task.control_dt, "cap_seconds": cap, "goal": goal,
             "solved": last["error"] < goal, "final": last, "milestones": reached, "stop_reason": res.message}
 

@@ -125,12 +125,12 @@ def test_no_array_with_nan_is_ever_written(tmp_path: Path) -> None:
 
 def test_gd_undoes_a_diverged_step_and_slows_down(blowup: Path) -> None:
     # A learning rate so large that Adam's first steps leave the stable region.
-    from d2c.optimize import gd
+    from d2c.optimize import Problem, gd, solve
 
     task = taskfile.load(blowup / "blowup.toml")
     with task.system(nthread=1) as system:
-        res = gd.optimize(task, system, np.zeros((task.horizon, 1)), gd.GDOptions(learning_rate=0.6, max_iterations=40),
-                          np.random.default_rng(0))
+        res = solve(gd, Problem.from_task(task, system), np.zeros((task.horizon, 1)),
+                    gd.GDOptions(learning_rate=0.6, max_iterations=40), np.random.default_rng(0))
     assert res.diverged_rollouts > 0
     assert all(b <= a for a, b in zip(res.history, res.history[1:]))
     assert np.all(np.isfinite(res.u)) and np.max(np.abs(res.u)) < 0.5

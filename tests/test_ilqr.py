@@ -11,7 +11,7 @@ import pytest
 from d2c import tasks
 from d2c.lqr import box_qp, ilqr_backward, tvlqr
 from d2c.model_derivatives import transition_jacobians
-from d2c.optimize import ilqr
+from d2c.optimize import Problem, ilqr, solve
 from d2c.task import build_task
 from d2c.train import initial_controls
 
@@ -53,7 +53,7 @@ def run(task, options, seed=0, **kwargs):
     rng = np.random.default_rng(seed)
     rng_init, rng_open = (np.random.default_rng(s) for s in rng.bit_generator.seed_seq.spawn(2))
     with task.system(2) as system:
-        return ilqr.optimize(task, system, initial_controls(task, rng_init), options, rng_open, **kwargs)
+        return solve(ilqr, Problem.from_task(task, system), initial_controls(task, rng_init), options, rng_open, **kwargs)
 
 
 # ------------------------------------------------------------------ pure math
@@ -285,8 +285,8 @@ def test_checkpoint_resume_is_bit_identical():
     mid = states[3]
     # Resume in a fresh generator whose state is the checkpoint's (as after a restart).
     with task.system(2) as system:
-        resumed = ilqr.optimize(task, system, np.zeros((task.horizon, task.nu)), options, np.random.default_rng(123),
-                                resume=mid)
+        resumed = solve(ilqr, Problem.from_task(task, system), np.zeros((task.horizon, task.nu)), options,
+                        np.random.default_rng(123), resume=mid)
     for name in ("u", "x", "full", "sensordata"):
         np.testing.assert_array_equal(getattr(resumed, name), getattr(whole, name))
     assert resumed.history == whole.history

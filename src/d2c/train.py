@@ -25,6 +25,7 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from types import ModuleType
 from typing import Any, Callable
 
 import mujoco
@@ -35,7 +36,8 @@ from d2c.identify import collect_perturbations, identify_ltv
 from d2c.lqr import tvlqr
 from threadpoolctl import threadpool_limits
 
-from d2c.optimize import OpenLoopResult, gd, ilqr
+from d2c import optimize
+from d2c.optimize import OpenLoopResult, Problem, gd, ilqr
 from d2c.policy import Policy
 from d2c.task import Task
 
@@ -111,6 +113,39 @@ def identify_around(task: Task, system, full: np.ndarray, u: np.ndarray, rng: np
     return identify_ltv(dX, dU, dXn)
 
 
+def method_options(config: TrainConfig) -> tuple[ModuleType, Any]:
+    """The optimiser module and its options for ``config.method`` and the options given."""
+    if config.method not in METHODS:
+        raise TrainError(f"unknown method {config.method!r}; choose one of {', '.join(METHODS)}")
+    if config.method == "gd":
+        opts: Any = gd.GDOptions()
+        if config.learning_rate is not None:
+            opts.learning_rate = config.learning_rate
+    else:
+        opts = ilqr.ILQROptions(derivatives="model" if config.method == "ilqr-model" else "rollouts")
+        if config.id_samples is not None:
+            opts.id_samples = config.id_samples
+        if config.id_sigma is not None:
+            opts.id_sigma = config.id_sigma
+    if config.max_iterations is not None:
+        opts.max_iterations = config.max_iterations
+    return (gd if config.method == "gd" else ilqr), opts
+
+
+def feedback_design(task: Task, system, result: OpenLoopResult, config: TrainConfig,
+                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Steps 2 and 3 around the final nominal: (K, A, B, identification rollouts)."""
+    if result.A is not None and result.B is not None:
+        # The optimiser's linearisation of the final nominal: no second identification.
+        A, B, id_rollouts = result.A, result.B, 0
+    else:
+        sigma = config.id_sigma if config.id_sigma is not None else DEFAULT_ID_SIGMA
+        A, B = identify_around(task, system, result.full, result.u, rng, config.id_samples, sigma)
+        id_rollouts = 2 * (config.id_samples or task.nx + task.nu) * task.horizon
+    K, _ = tvlqr(A, B, task.feedback.Q, task.feedback.R, task.feedback.QT)
+    return K, A, B, id_rollouts
+
+
 def train(
     task: Task,
     config: TrainConfig,
@@ -120,52 +155,27 @@ def train(
 ) -> TrainResult:
     """Run D2C on ``task``: open loop, identification, LQR. Deterministic given config.seed.
 
-    ``checkpoint`` and ``resume`` are handed to the open-loop optimiser (see the
-    contract in :mod:`d2c.optimize`); the stages after it draw from their own
-    seeded streams, so a resumed run ends with the same policy bit for bit.
+    ``checkpoint`` and ``resume`` are handed to the open-loop optimiser (see
+    :func:`d2c.optimize.solve`); the stages after it draw from their own seeded
+    streams, so a resumed run ends with the same policy bit for bit.
     """
-    if config.method not in METHODS:
-        raise TrainError(f"unknown method {config.method!r}; choose one of {', '.join(METHODS)}")
+    method, opts = method_options(config)
     rng = np.random.default_rng(config.seed)
     # Separate streams, so changing one stage's sample count leaves the others alone.
     rng_init, rng_open, rng_id = (np.random.default_rng(s) for s in rng.bit_generator.seed_seq.spawn(3))
     with task.system(config.threads) as system, threadpool_limits(limits=1, user_api="blas"):
         u0 = initial_controls(task, rng_init)
         t0 = time.perf_counter()
-        if config.method == "gd":
-            opts = gd.GDOptions()
-            if config.max_iterations is not None:
-                opts.max_iterations = config.max_iterations
-            if config.learning_rate is not None:
-                opts.learning_rate = config.learning_rate
-            result = gd.optimize(task, system, u0, opts, rng_open, callback, checkpoint=checkpoint, resume=resume)
-        else:
-            opts = ilqr.ILQROptions(derivatives="model" if config.method == "ilqr-model" else "rollouts")
-            if config.max_iterations is not None:
-                opts.max_iterations = config.max_iterations
-            if config.id_samples is not None:
-                opts.id_samples = config.id_samples
-            if config.id_sigma is not None:
-                opts.id_sigma = config.id_sigma
-            result = ilqr.optimize(task, system, u0, opts, rng_open, callback, checkpoint=checkpoint, resume=resume)
+        result = optimize.solve(method, Problem.from_task(task, system), u0, opts, rng_open, callback,
+                                checkpoint=checkpoint, resume=resume)
         t1 = time.perf_counter()
-        if result.A is not None and result.B is not None:
-            # The optimiser's linearisation of the final nominal: no second identification.
-            A, B = result.A, result.B
-            id_rollouts = id_steps = 0
-        else:
-            sigma = config.id_sigma if config.id_sigma is not None else DEFAULT_ID_SIGMA
-            A, B = identify_around(task, system, result.full, result.u, rng_id, config.id_samples, sigma)
-            samples = config.id_samples or task.nx + task.nu
-            id_rollouts = 2 * samples * task.horizon
-            id_steps = id_rollouts * task.substeps
-        K, _ = tvlqr(A, B, task.feedback.Q, task.feedback.R, task.feedback.QT)
+        K, A, B, id_rollouts = feedback_design(task, system, result, config, rng_id)
         t2 = time.perf_counter()
+        threads = system.nthread
     policy = Policy(
         u_nominal=result.u, x_nominal=result.x, K=K, A=A, B=B,
         control_low=task.control_low, control_high=task.control_high, substeps=task.substeps, model=task.model,
     )
-    terminal_error = float(task.cost.terminal_error(result.x[-1], result.sensordata[-1]))
     summary = {
         "task": task.name,
         "method": config.method,
@@ -179,13 +189,13 @@ def train(
         "open_loop_rollouts": result.rollouts,
         "diverged_rollouts": result.diverged_rollouts,
         "identification_rollouts": id_rollouts,
-        "physics_steps": result.physics_steps + id_steps,
+        "physics_steps": result.physics_steps + id_rollouts * task.substeps,
         "identification_reused": id_rollouts == 0,
         "initial_cost": result.history[0],
         "final_cost": result.cost,
-        "terminal_error": terminal_error,
+        "terminal_error": float(task.cost.terminal_error(result.x[-1], result.sensordata[-1])),
         "cost_history": result.history,
-        "threads": system.nthread,
+        "threads": threads,
         "mujoco_version": mujoco.__version__,
         "config": asdict(config),
     }

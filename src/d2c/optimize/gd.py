@@ -211,10 +211,3 @@ def step(problem: Problem, state: GDState, options: GDOptions) -> GDState:
     """One iteration from ``state`` (a new state; ``state`` is left as it was)."""
     return serve(problem.system, step_steps(problem, state, options))
 
-
-def optimize(task, system, u_init, options, rng, callback=None, checkpoint=None, resume=None):
-    """Compatibility shim for d2c.train while it moves to d2c.optimize.solve (removed at merge)."""
-    from d2c import optimize as _opt
-
-    return _opt.solve(__import__("sys").modules[__name__], Problem.from_task(task, system), u_init, options, rng,
-                      callback, checkpoint, resume)

@@ -303,10 +303,3 @@ def step(problem: Problem, state: ILQRState, options: ILQROptions) -> ILQRState:
 
 
 
-
-def optimize(task, system, u_init, options, rng, callback=None, checkpoint=None, resume=None):
-    """Compatibility shim for d2c.train while it moves to d2c.optimize.solve (removed at merge)."""
-    from d2c import optimize as _opt
-
-    return _opt.solve(__import__("sys").modules[__name__], Problem.from_task(task, system), u_init, options, rng,
-                      callback, checkpoint, resume)
