@@ -23,12 +23,14 @@ from __future__ import annotations
 import copy
 import os
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import mujoco
 import mujoco.rollout
 import numpy as np
 
-from d2c.feedback_rollout import FeedbackRollout
+if TYPE_CHECKING:
+    from d2c.feedback_rollout import FeedbackRollout
 
 FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
@@ -295,7 +297,12 @@ class MujocoSystem:
             :mod:`d2c.feedback_rollout`.
         """
         if self._feedback is None:
-            self._feedback = FeedbackRollout(self)
+            # Imported here: numba, libmujoco's C symbols and the compiled kernel
+            # load on the first closed loop, not with this module.
+            from d2c.feedback_rollout import FeedbackRollout
+
+            self._feedback = FeedbackRollout(self.model, self.substeps, self.nthread, self.nq, self.nv, self.nstate,
+                                             self._qpos_at, self._qvel_at, self.has_quaternions)
         full, u, sens, warned = self._feedback(initial_full, u_ff, K, x_ref, low, high)
         diverged = self._diverged(full[:, 0, 0], full[:, 1:, 0], self.control_dt, full, sens) | warned
         return Rollouts(x=self.state_of(full), sensordata=sens, full=full, diverged=diverged), u
