@@ -11,17 +11,24 @@ The pieces, each a small module:
 - ``d2c.train`` / ``d2c.evaluate``: the pipeline and the noise evaluation.
 """
 
-import os as _os
-import sys as _sys
+import importlib as _importlib
 
-# Offscreen rendering (d2c render) needs an OpenGL back-end chosen before mujoco
-# is first imported: EGL works headless on Linux. MUJOCO_GL, if set, wins.
-if _sys.platform.startswith("linux"):
-    _os.environ.setdefault("MUJOCO_GL", "egl")
-
-from d2c.identify import identify_ltv  # noqa: E402
-from d2c.lqr import tvlqr  # noqa: E402
-from d2c.policy import Policy  # noqa: E402
+# Loaded on first access (PEP 562), so that importing d2c loads no simulator,
+# compiles no kernel and leaves the process environment alone: each module
+# brings in mujoco, numba, ... when it is itself imported.
+_LAZY = {"identify_ltv": "d2c.identify", "tvlqr": "d2c.lqr", "Policy": "d2c.policy"}
 
 __version__ = "0.1.0"
 __all__ = ["identify_ltv", "tvlqr", "Policy", "__version__"]
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        value = getattr(_importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'd2c' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))

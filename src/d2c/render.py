@@ -10,8 +10,8 @@ The nominal trajectory (the noiseless open loop the feedback tracks) is drawn
 as a translucent orange "ghost" when it helps, i.e. when there is noise (by
 default; ``nominal=True/False`` forces it).
 
-Rendering is offscreen with OpenGL through EGL (``MUJOCO_GL=egl``, which d2c
-sets on Linux unless MUJOCO_GL is already set). On Debian/Ubuntu EGL needs
+Rendering is offscreen with OpenGL through EGL (``MUJOCO_GL=egl``, which
+rendering sets on Linux unless MUJOCO_GL is already set). On Debian/Ubuntu EGL needs
 ``libegl1`` and a driver, e.g. ``libegl-mesa0 libgl1-mesa-dri`` (software
 rendering works). MP4 needs ``imageio-ffmpeg`` (a core dependency).
 
@@ -23,8 +23,10 @@ by name.
 
 from __future__ import annotations
 
+import importlib
 import io
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -86,6 +88,32 @@ def _camera(task: Task, states: np.ndarray, name: str | None):
     return name
 
 
+def _select_gl_backend() -> None:
+    """Make ``mujoco.Renderer`` use the OpenGL back-end MUJOCO_GL names, EGL on Linux if unset.
+
+    mujoco reads MUJOCO_GL once, when it is first imported, and binds its
+    ``GLContext`` to that back-end (GLFW if unset, which needs a display). d2c
+    does not set the variable at import, so mujoco has usually made that choice
+    before a video is rendered; setting the variable here and re-running the
+    choice (a reload of mujoco's gl_context module, which only reads the
+    variable and binds ``GLContext``, looked up by each new Renderer) makes
+    headless rendering work whatever was imported first. Call it before the
+    first Renderer: a failed GLFW context spoils a later EGL one.
+    """
+    if sys.platform.startswith("linux"):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        from mujoco.rendering.classic import gl_context
+    except ImportError:  # another mujoco layout: the choice made at its import stands
+        return
+    wanted = os.environ.get("MUJOCO_GL", "").lower().strip()
+    if getattr(gl_context, "_MUJOCO_GL", None) != wanted:
+        try:
+            importlib.reload(gl_context)
+        except (ImportError, RuntimeError) as exc:  # e.g. an invalid MUJOCO_GL
+            raise RenderError(f"cannot select the OpenGL back-end MUJOCO_GL={wanted!r} ({exc})") from None
+
+
 def rollout_controls(task: Task, policy: Policy, noise: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """One run at noise level ``noise``: controls (T, nu) and control-step states (T+1, nq+nv)."""
     rng = np.random.default_rng(seed)
@@ -123,6 +151,7 @@ def render_frames(task: Task, policy: Policy, noise: float = 0.0, seed: int = 0,
         mujoco.mj_setState(m, data, system.full_state(task.x0), FULL)
         mujoco.mj_forward(m, data)
     cam = _camera(task, np.concatenate([xs, policy.x_nominal]), camera)
+    _select_gl_backend()
     try:
         renderer = mujoco.Renderer(m, height=height, width=width)
     except Exception as exc:

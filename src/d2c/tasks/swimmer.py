@@ -19,6 +19,7 @@ Terminal error: nose-to-target distance in (x, y).
 from __future__ import annotations
 
 import os
+import sys
 
 import mujoco
 
@@ -48,7 +49,12 @@ def config(n_links: int, horizon: int, control_dt: float, name: str) -> dict:
 
 
 def swimmer_spec(n_links: int, timestep: float) -> mujoco.MjSpec:
-    os.environ.setdefault("MUJOCO_GL", "egl")  # the suite imports a renderer on import
+    # Importing the suite imports dm_control's renderer, which picks its OpenGL
+    # back-end then, from MUJOCO_GL: unset, it tries GLFW first, which warns
+    # "DISPLAY environment variable is missing" on a headless machine (a build
+    # of the model renders nothing). EGL, as d2c render uses, if MUJOCO_GL is unset.
+    if sys.platform.startswith("linux"):
+        os.environ.setdefault("MUJOCO_GL", "egl")
     from dm_control.suite import swimmer as suite_swimmer
 
     xml, assets = suite_swimmer.get_model_and_assets(n_links)
