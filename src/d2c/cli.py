@@ -11,11 +11,14 @@ import sys
 from pathlib import Path
 from typing import Optional
 
-# One BLAS thread: the rollouts already use every core, and a multi-threaded
-# OpenBLAS fighting them for 2 shared cores made a 240 x 240 QR 27x slower
-# (0.14 s instead of 5 ms, measured). Set before numpy is first imported.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+# No BLAS thread variables (OPENBLAS_NUM_THREADS, ...) here: OpenBLAS reads them
+# once, when numpy first loads it, so setting them would work only if nothing
+# had imported numpy before this module. The BLAS work that fights the rollouts
+# for the cores (identification and LQR: a 240 x 240 QR 27x slower with 2
+# threads on 2 shared cores) runs in d2c.train under threadpool_limits(1), which
+# acts on the loaded library; the rest of the CLI does no BLAS work worth a
+# thread (evaluation and the line search run in a numba kernel, DDPG sets
+# torch's threads itself).
 
 import typer
 
