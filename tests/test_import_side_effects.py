@@ -10,7 +10,8 @@ from conftest import SRC
 from PIL import Image
 
 from d2c import tasks
-from d2c.train import TrainConfig, train, write_run
+from d2c import rundir
+from d2c.train import TrainConfig, train
 
 _BLAS_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -80,7 +81,8 @@ def test_train_runs_blas_on_one_thread_without_the_environment_variables():
 
 def test_render_without_mujoco_gl(tmp_path):
     task = tasks.load("pendulum")
-    write_run(tmp_path / "run", task, train(task, TrainConfig(task="pendulum", max_iterations=3)), seed=0)
+    result = train(task, TrainConfig(task="pendulum", max_iterations=3))
+    rundir.write(tmp_path / "run", task, result.policy, result.summary, seed=0)
     gif = tmp_path / "v.gif"
     out = subprocess.run(
         [sys.executable, "-m", "d2c.cli", "render", str(tmp_path / "run"), "--out", str(gif), "--width", "64",

@@ -13,7 +13,6 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-import pytest
 
 PKG = Path(__file__).resolve().parents[1] / "src" / "d2c"
 
@@ -39,11 +38,6 @@ UNLISTED_LAYER = 9  # a module not named above sits with evaluate, envs, ...
 # cannot take part in an import-time circle (checked below).
 ALLOWED_UPWARD = {
     ("d2c.policy", "d2c.rundir"): "Policy.load(dir), the README's one-liner, delegates to rundir.load_policy",
-}
-# Module-level arrows left out of the circle check.
-CIRCLE_EXEMPT = {
-    # fixed on branch arch-capi (a TYPE_CHECKING import of MujocoSystem); remove at merge
-    ("d2c.feedback_rollout", "d2c.system"),
 }
 
 
@@ -224,10 +218,5 @@ def test_the_circle_finder_finds_circles() -> None:
 
 
 def test_no_import_circles_at_module_level() -> None:
-    circles = _circles(_module_level_edges() - CIRCLE_EXEMPT)
+    circles = _circles(_module_level_edges())
     assert not circles, circles
-
-
-@pytest.mark.xfail(strict=False, reason="system <-> feedback_rollout TYPE_CHECKING circle, fixed on branch arch-capi")
-def test_no_circle_between_system_and_feedback_rollout() -> None:
-    assert not _circles(_module_level_edges())

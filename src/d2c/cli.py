@@ -41,8 +41,9 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from d2c.train import TrainError
     from d2c.baselines.ddpg import MissingBaselines
     from d2c.render import RenderError
+    from d2c._mjcapi import MujocoABIError
 
-    return (TaskError, RunDirError, CheckpointError, TrainError, SimulationDiverged, ValueError, FileNotFoundError,
+    return (MujocoABIError, TaskError, RunDirError, CheckpointError, TrainError, SimulationDiverged, ValueError, FileNotFoundError,
             PermissionError, MissingBaselines, RenderError)
 
 
