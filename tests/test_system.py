@@ -120,6 +120,31 @@ def test_closed_loop_equals_python_feedback_loop(name):
         np.testing.assert_array_equal(system.rollout_full(full0, U).full, out.full)
 
 
+@pytest.mark.parametrize("name", ["cartpole", "free_body"])
+def test_closed_loop_with_several_laws_equals_one_call_per_law(name):
+    # group: trajectory i follows K[group[i]], x_ref[group[i]] (the line searches
+    # of several optimiser states in one call); the same numbers as separate calls.
+    task = _free_body_task() if name == "free_body" else tasks.load(name)
+    rng = np.random.default_rng(2)
+    T = task.horizon
+    with task.system(nthread=2) as system:
+        full0 = system.full_state(task.x0)
+        laws = []
+        for _ in range(3):
+            u_nom = task.clip(0.3 * task.control_high * rng.standard_normal((T, task.nu)))
+            laws.append((u_nom, system.rollout_full(full0, u_nom[None]).x[0, :T],
+                         0.3 * rng.standard_normal((T, task.nu, system.nx))))
+        group = np.array([2, 0, 1, 0, 2])
+        u_ff = np.stack([laws[g][0] for g in group]) + 0.1 * rng.standard_normal((5, T, task.nu))
+        out, U = system.closed_loop(full0, u_ff, np.stack([k for _, _, k in laws]), np.stack([x for _, x, _ in laws]),
+                                    task.control_low, task.control_high, group=group)
+        for i, g in enumerate(group):
+            one, U1 = system.closed_loop(full0, u_ff[i : i + 1], laws[g][2], laws[g][1], task.control_low,
+                                         task.control_high)
+            np.testing.assert_array_equal(out.full[i], one.full[0])
+            np.testing.assert_array_equal(U[i], U1[0])
+
+
 def test_closed_loop_flags_divergence_per_trajectory():
     xml = """<mujoco><option timestep="0.5"/><worldbody><body><joint name="j" type="hinge" stiffness="1e6"/>
     <geom size="0.1" mass="0.01"/></body></worldbody>

@@ -41,7 +41,8 @@ _int = types.int64
 # made, on the first FeedbackRollout, not inside its first timed call.
 _SIGNATURE = types.void(
     types.uintp, types.uintp[::1], types.uintp[::1], types.uintp[::1], _int, _int, _int, _int, _int, _int, _int,
-    _int, types.boolean, _mat, _arr3, _arr3, _mat, _vec, _vec, _arr3, _arr3, _arr3, types.boolean[::1],
+    _int, types.boolean, _mat, _arr3, types.float64[:, :, :, ::1], _arr3, types.int64[::1], _vec, _vec, _arr3, _arr3,
+    _arr3, types.boolean[::1],
 )
 
 
@@ -67,11 +68,12 @@ def compile_kernel(cache_key: str):
     # (The kernel is this function's body, hence its length.)
     @numba.njit(_SIGNATURE, cache=True, nogil=True, parallel=True)
     def kernel(model, datas, sensors, warnings, full_spec, ctrl_spec, warning_bytes, substeps, qpos_at, qvel_at,
-               nq, nv, quaternions, full0, u_ff, K, x_ref, low, high, full_out, u_out, sens_out, warned):
+               nq, nv, quaternions, full0, u_ff, K, x_ref, group, low, high, full_out, u_out, sens_out, warned):
         cache_key  # noqa: B018 (a closure variable for numba's cache key, see above)
         n, horizon, nu = u_ff.shape
         for p in numba.prange(n):
             i = np.int64(p)
+            g = group[i]  # whose gains and reference trajectory i follows
             d = datas[i]
             nsens = sens_out.shape[2]
             dx = np.empty(2 * nv)  # per trajectory: rows of one shared array would share cache lines
@@ -84,17 +86,17 @@ def compile_kernel(cache_key: str):
                 row = full_out[i, t]
                 if t < horizon:
                     if quaternions:
-                        mj_differentiatePos(model, dx.ctypes.data, 1.0, x_ref[t].ctypes.data,
+                        mj_differentiatePos(model, dx.ctypes.data, 1.0, x_ref[g, t].ctypes.data,
                                             row[qpos_at:].ctypes.data)
                     else:
                         for j in range(nq):
-                            dx[j] = row[qpos_at + j] - x_ref[t, j]
+                            dx[j] = row[qpos_at + j] - x_ref[g, t, j]
                     for j in range(nv):
-                        dx[nv + j] = row[qvel_at + j] - x_ref[t, nq + j]
+                        dx[nv + j] = row[qvel_at + j] - x_ref[g, t, nq + j]
                     for a in range(nu):
                         v = u_ff[i, t, a]
                         for j in range(2 * nv):
-                            v += K[t, a, j] * dx[j]
+                            v += K[g, t, a, j] * dx[j]
                         u_out[i, t, a] = min(max(v, low[a]), high[a])
                     mj_setState(model, d, u_out[i, t].ctypes.data, ctrl_spec)
                 if stopped:
@@ -155,7 +157,7 @@ class FeedbackRollout:
 
     def __call__(
         self, full0: np.ndarray, u_ff: np.ndarray, K: np.ndarray | None, x_ref: np.ndarray,
-        low: np.ndarray, high: np.ndarray,
+        low: np.ndarray, high: np.ndarray, group: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Run the law of the module docstring.
 
@@ -165,6 +167,9 @@ class FeedbackRollout:
             K: (T, nu, 2 nv) gains, or None (open loop, still clipped).
             x_ref: (T, nq+nv) states the feedback is relative to.
             low, high: (nu,) control limits.
+            group: (n,) indices into a stack of laws: then K is (G, T, nu, 2 nv)
+                and x_ref (G, T, nq+nv), and trajectory i follows law group[i]
+                (several optimiser states' line searches in one call).
 
         Returns:
             full (n, T+1, nstate), the controls applied u (n, T, nu), the
@@ -177,11 +182,18 @@ class FeedbackRollout:
         if nu != self.nu:
             raise ValueError(f"u_ff must have shape (n, T, {self.nu}), got {u_ff.shape}")
         nq, nv, nx = self.nq, self.nv, 2 * self.nv
-        K = np.zeros((horizon, nu, nx)) if K is None else np.ascontiguousarray(K, dtype=float)
+        if group is None:
+            K = None if K is None else np.asarray(K, dtype=float)[None]
+            x_ref, group = np.asarray(x_ref, dtype=float)[None], np.zeros(n, dtype=np.int64)
+        group = np.ascontiguousarray(group, dtype=np.int64)
         x_ref = np.ascontiguousarray(x_ref, dtype=float)
-        if K.shape != (horizon, nu, nx) or x_ref.shape != (horizon, nq + nv):
-            raise ValueError(f"K must be ({horizon}, {nu}, {nx}) and x_ref ({horizon}, {nq + nv}); "
-                             f"got {K.shape} and {x_ref.shape}")
+        laws = x_ref.shape[0]
+        K = np.zeros((laws, horizon, nu, nx)) if K is None else np.ascontiguousarray(K, dtype=float)
+        if K.shape != (laws, horizon, nu, nx) or x_ref.shape != (laws, horizon, nq + nv):
+            raise ValueError(f"K must be ({horizon}, {nu}, {nx}) and x_ref ({horizon}, {nq + nv}) (or stacks of "
+                             f"them with group); got {K.shape} and {x_ref.shape}")
+        if group.shape != (n,) or (n and (group.min() < 0 or group.max() >= laws)):
+            raise ValueError(f"group must be ({n},) indices below {laws}")
         full0 = np.array(np.broadcast_to(np.asarray(full0, dtype=float), (n, self.nstate)), order="C")
         self._ensure(n)
         full = np.empty((n, horizon + 1, self.nstate))
@@ -194,7 +206,7 @@ class FeedbackRollout:
         try:
             self._kernel(_mjcapi.address(self.model), self._addresses, self._sensors, self._warnings, api.full,
                          api.ctrl, api.warning_bytes, self.substeps, self.qpos_at, self.qvel_at, nq, nv,
-                         self.has_quaternions, full0, u_ff, K, x_ref, np.ascontiguousarray(low, dtype=float),
+                         self.has_quaternions, full0, u_ff, K, x_ref, group, np.ascontiguousarray(low, dtype=float),
                          np.ascontiguousarray(high, dtype=float), full, u, sens, warned)
         finally:
             numba.set_num_threads(previous)

@@ -287,7 +287,7 @@ class MujocoSystem:
 
     def closed_loop(
         self, initial_full: np.ndarray, u_ff: np.ndarray, K: np.ndarray | None, x_ref: np.ndarray,
-        low: np.ndarray, high: np.ndarray,
+        low: np.ndarray, high: np.ndarray, group: np.ndarray | None = None,
     ) -> tuple[Rollouts, np.ndarray]:
         """Rollouts under u_t = clip(u_ff[i, t] + K_t (x_t (-) x_ref_t), low, high).
 
@@ -295,6 +295,8 @@ class MujocoSystem:
             initial_full: (N, nstate) or (nstate,) initial full states.
             u_ff: (N, T, nu) feedforward controls; K: (T, nu, nx) gains or None
                 (open loop); x_ref: (T, nq+nv); low, high: (nu,) limits.
+            group: (N,) law indices; then K (G, T, nu, nx) and x_ref (G, T, nq+nv)
+                are stacks and rollout i follows K[group[i]], x_ref[group[i]].
 
         Returns:
             The rollouts (as :meth:`rollout_full` with ``check=False``) and the
@@ -308,7 +310,7 @@ class MujocoSystem:
 
             self._feedback = FeedbackRollout(self.model, self.substeps, self.nthread, self.nq, self.nv, self.nstate,
                                              self._qpos_at, self._qvel_at, self.has_quaternions)
-        full, u, sens, warned = self._feedback(initial_full, u_ff, K, x_ref, low, high)
+        full, u, sens, warned = self._feedback(initial_full, u_ff, K, x_ref, low, high, group)
         diverged = self._diverged(full[:, 0, 0], full[:, 1:, 0], self.control_dt, full, sens) | warned
         return Rollouts(x=self.state_of(full), sensordata=sens, full=full, diverged=diverged), u
 

@@ -40,8 +40,13 @@ def _answer_one_step(system: MujocoSystem, reqs: list[OneStep]) -> list[StepResu
 
 
 def _answer_closed_loop(system: MujocoSystem, reqs: list[ClosedLoop]) -> list[tuple[Rollouts, np.ndarray]]:
-    # TODO(grouped kernel): one compiled call with a gain and reference per request
-    return [r.run(system) for r in reqs]
+    sizes = [r.u_ff.shape[0] for r in reqs]
+    horizon = reqs[0].u_ff.shape[1]
+    K = np.stack([np.zeros((horizon, system.nu, system.nx)) if r.K is None else r.K for r in reqs])
+    full0 = np.concatenate([np.broadcast_to(np.atleast_2d(r.full0), (n, system.nstate)) for r, n in zip(reqs, sizes)])
+    out, U = system.closed_loop(full0, np.concatenate([r.u_ff for r in reqs]), K, np.stack([r.x_ref for r in reqs]),
+                                reqs[0].low, reqs[0].high, group=np.repeat(np.arange(len(reqs)), sizes))
+    return list(zip(_split_rollouts(out, sizes), np.split(U, np.cumsum(sizes)[:-1])))
 
 
 def _key(request: Any) -> tuple:
