@@ -42,9 +42,6 @@ Callback = Callable[[int, float, dict], "bool | None"]
 # checkpoint(state dict) after every iteration; the dict resumes the run exactly.
 Checkpoint = Callable[[dict], None]
 
-_STATES: dict[ModuleType, type] = {ilqr: ilqr.ILQRState, gd: gd.GDState}
-
-
 def result(state: Any) -> OpenLoopResult:
     """The OpenLoopResult of a state (gd's: its best iterate)."""
     return OpenLoopResult(
@@ -65,7 +62,7 @@ def solve(
     cost, info)`` (checkpoint first, so a stop requested by the callback, e.g.
     Ctrl-C, leaves a state that resumes as if nothing had happened).
     """
-    state = method.init(problem, u0, options, rng) if resume is None else from_dict(_STATES[method], resume)
+    state = method.init(problem, u0, options, rng) if resume is None else from_dict(method.State, resume)
     while not state.done:
         new = method.step(problem, state, options)
         advanced = new.iteration > state.iteration

@@ -96,6 +96,9 @@ class GDState:
     message: str = ""
 
 
+State = GDState  # the protocol's name for it
+
+
 def info(problem: Problem, state: GDState) -> dict[str, Any]:
     """What a progress callback reports about the last iteration."""
     return {"lr": state.lr, "diverged": state.diverged}

@@ -147,6 +147,9 @@ class ILQRState:
         return Counts(self.rollouts, self.physics_steps, self.diverged)
 
 
+State = ILQRState  # the protocol's name for it
+
+
 def info(problem: Problem, state: ILQRState) -> dict[str, Any]:
     """What a progress callback reports about the last iteration."""
     return {"alpha": state.last_alpha, "mu": state.mu, "predicted": state.predicted, "clamped": state.clamped,
