@@ -240,31 +240,40 @@ def evaluate_cmd(
     seed: int = typer.Option(0, help="Seed of the noise."),
     threads: Optional[int] = typer.Option(None, help="Rollout threads (default: all cores)."),
     plot: bool = typer.Option(False, "--plot", help="Also draw the noise curves to DIR/noise.png."),
+    replan: Optional[str] = typer.Option(None, "--replan", metavar="MODE",
+                                         help="Add a replanning curve: threshold (replan when the state drifts) or always."),
+    replan_threshold: float = typer.Option(1.0, help="--replan threshold: the LQR-weighted deviation sqrt(dx'P dx) that triggers a replan."),
+    replan_iterations: int = typer.Option(3, help="Model-free iLQR iterations per replan."),
 ) -> None:
-    """Terminal error vs process noise, closed loop and open loop; writes DIR/evaluation.json."""
+    """Terminal error vs process noise, closed loop, open loop (and replanning); writes DIR/evaluation.json."""
 
     def body():
         from d2c import fileio, rundir
-        from d2c.evaluate import evaluate, parse_levels
+        from d2c.evaluate import evaluate, parse_levels, table_lines
+        from d2c.replan import ReplanOptions
         from d2c.system import MujocoSystem
 
         if runs < 1:
             raise ValueError(f"--runs must be >= 1, got {runs}")
         levels = parse_levels(noise)
+        options = None
+        if replan is not None:
+            options = ReplanOptions(mode=replan, threshold=replan_threshold, iterations=replan_iterations)
+            options.check()
         policy, task, _ = rundir.load(run_dir)
         with MujocoSystem(policy.model, policy.substeps, nthread=threads) as system:
-            res = evaluate(system, policy, task.cost, task.x0, levels, runs, seed)
+            res = evaluate(system, policy, task.cost, task.x0, levels, runs, seed,
+                           replan=None if options is None else (task, options))
         fileio.write_json(rundir.evaluation_path(run_dir), res)
-        typer.echo(f"{'noise':>6}  {'closed loop mean':>16}  {'std':>9}  {'open loop mean':>14}  {'std':>9}")
-        for e in res["levels"]:
-            c, o = e["closed_loop"], e["open_loop"]
-            fmt = lambda v: "diverged" if v is None else f"{v:.4g}"  # noqa: E731
-            typer.echo(f"{e['noise']:>6.3g}  {fmt(c['mean']):>16}  {fmt(c['std']):>9}  {fmt(o['mean']):>14}  {fmt(o['std']):>9}")
+        for line in table_lines(res):
+            typer.echo(line)
         typer.echo(f"-> {rundir.evaluation_path(run_dir)}")
         if plot:
             from d2c.plots import noise_curve, plot_noise
 
             curves = {"D2C closed loop": noise_curve(res, "closed_loop"), "D2C open loop": noise_curve(res, "open_loop")}
+            if options is not None:
+                curves["D2C replanning"] = noise_curve(res, "replanning")
             plot_noise(curves, rundir.noise_plot_path(run_dir), title=f"{task.name}: terminal error vs process noise",
                        runs=runs)
             typer.echo(f"-> {rundir.noise_plot_path(run_dir)}")

@@ -8,6 +8,9 @@ one compiled batch (see :meth:`d2c.system.MujocoSystem.closed_loop`).
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Any
+
 import numpy as np
 
 from d2c.cost import Cost
@@ -72,6 +75,7 @@ def simulate(
 def evaluate(
     system: MujocoSystem, policy: Policy, cost: Cost, x0: np.ndarray, levels: np.ndarray, runs: int, seed: int = 0,
     u_max: float | None = None, loops: tuple[str, ...] = ("closed_loop", "open_loop"),
+    replan: tuple[Any, Any] | None = None,
 ) -> dict:
     """Terminal error statistics per noise level, closed and open loop.
 
@@ -80,7 +84,11 @@ def evaluate(
     (:class:`d2c.baselines.ddpg.ActorPolicy`). ``u_max`` (default max |ubar|)
     sets the noise scale, so curves of different policies can share a D2C
     nominal's; ``loops`` picks "closed_loop" and/or "open_loop". The same seed
-    draws the same noise for every policy.
+    draws the same noise for every policy. ``replan``: (task, ReplanOptions)
+    adds a third loop, "replanning" (:mod:`d2c.replan`, told the noise model of
+    each level), on the same draws (common random numbers), and the wall time
+    per replan, "replanning_seconds_per_step" (median, p95 over the batches of
+    replans, each batch's time divided by its size).
     """
     rng = np.random.default_rng(seed)
     horizon, nu = policy.horizon, len(policy.control_low)
@@ -97,6 +105,13 @@ def evaluate(
         xs, sens, div = simulate(system, policy, x0, noise, feedback=fb)
         err = cost.terminal_error(xs[:, -1], sens).reshape(len(levels), runs)
         stats[name] = (err, div.reshape(len(levels), runs))
+    replans = None
+    if replan is not None:
+        err, div, replans, seconds = _replanning(system, policy, replan, x0, levels, w, u_max)
+        stats["replanning"] = (err, div)
+        result["replanning_options"] = dataclasses.asdict(replan[1])
+        result["replanning_seconds_per_step"] = (
+            {"median": float(np.median(seconds)), "p95": float(np.percentile(seconds, 95))} if seconds else None)
     for i, eps in enumerate(levels):
         entry = {"noise": float(eps)}
         for name, (err, div) in stats.items():
@@ -107,5 +122,38 @@ def evaluate(
                 "median": float(np.median(ok)) if ok.size else None,
                 "diverged": int(div[i].sum()),
             }
+        if replans is not None:
+            entry["replanning"]["replans_per_run"] = float(replans[i].mean())
         result["levels"].append(entry)
     return result
+
+
+def _replanning(system: MujocoSystem, policy: Policy, replan: tuple[Any, Any], x0: np.ndarray, levels: np.ndarray,
+                w: np.ndarray, u_max: float):
+    """Terminal errors (L, runs), diverged (L, runs), replans (L, runs) and seconds per replan of the replanner."""
+    from d2c.replan import Replanner, run_episodes
+
+    task, options = replan
+    err, div, replans, seconds = [], [], [], []
+    for i, eps in enumerate(levels):
+        opts = dataclasses.replace(options, noise_std=float(eps) * u_max)
+        ep = run_episodes(Replanner(task, policy, opts, system=system), float(eps) * u_max * w[i], x0=x0)
+        err.append(task.cost.terminal_error(ep.x[:, -1], ep.sensordata))
+        div.append(ep.diverged)
+        replans.append(ep.replans)
+        seconds += ep.replan_seconds
+    return np.array(err), np.array(div), np.array(replans), seconds
+
+
+def table_lines(result: dict) -> list[str]:
+    """The per-level table ``d2c evaluate`` prints (mean and std of each loop)."""
+    loops = [k for k in ("closed_loop", "open_loop", "replanning") if k in result["levels"][0]]
+    names = {"closed_loop": "closed loop", "open_loop": "open loop", "replanning": "replanning"}
+    fmt = lambda v: "diverged" if v is None else f"{v:.4g}"  # noqa: E731
+    lines = [f"{'noise':>6}" + "".join(f"  {names[k] + ' mean':>16}  {'std':>9}" for k in loops)]
+    for e in result["levels"]:
+        lines.append(f"{e['noise']:>6.3g}" + "".join(f"  {fmt(e[k]['mean']):>16}  {fmt(e[k]['std']):>9}" for k in loops))
+    seconds = result.get("replanning_seconds_per_step")
+    if seconds:
+        lines.append(f"replanning: median {1e3 * seconds['median']:.3g} ms per replan (p95 {1e3 * seconds['p95']:.3g} ms)")
+    return lines

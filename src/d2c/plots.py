@@ -17,7 +17,8 @@ import numpy as np
 
 from d2c import fileio
 
-COLORS = {"D2C closed loop": "tab:blue", "D2C open loop": "tab:green", "DDPG": "tab:red", "D2C": "tab:blue"}
+COLORS = {"D2C closed loop": "tab:blue", "D2C open loop": "tab:green", "D2C replanning": "tab:purple", "DDPG": "tab:red",
+          "D2C": "tab:blue"}
 
 
 def _figure(width: float = 6.4, height: float = 4.4):

@@ -1,0 +1,252 @@
+"""Replanning: D2C as model predictive control, for noise the linear feedback cannot absorb.
+
+The LQR feedback of a D2C policy is valid near its nominal. A :class:`Replanner`
+watches the measured state x_t; when its deviation from the current plan is
+large (mode ``threshold``: sqrt(dx' P_t dx) > threshold, with P_t the LQR
+cost-to-go of the plan, i.e. the deviation measured by what the feedback
+design says it costs) or at every step (mode ``always``), it re-solves the rest
+of the horizon from x_t: a new :class:`d2c.optimize.Problem` with x0 = the
+measured full state and horizon T - t, warm-started from the plan's tail, with
+``iterations`` model-free iLQR steps on the simulator, and new LQR gains around
+the new nominal (its last identification, as in training). Between replans
+the plan's LQR feedback runs. The replanner only ever sees x_t, never future
+noise.
+
+``window`` (optional) replans over a fixed number of steps W instead of the
+shrinking rest of the horizon, for tasks that should keep running past T: the
+plan covers min(W, T_end - t) steps and its last state gets the task's terminal
+cost (the receding-horizon form; MuJoCo MPC does the same).
+
+:func:`run_episodes` runs many noisy episodes in lockstep: the controls of all
+runs at step t in one vector operation, one batched simulator call per step,
+and the replans of all runs that need one at step t advanced together
+(:func:`d2c.optimize.batch.serve_many`: their rollouts share batched calls).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from typing import Any, Generator
+
+import numpy as np
+
+from d2c.lqr import tvlqr
+from d2c.optimize import Problem, ilqr
+from d2c.optimize.batch import serve_many
+from d2c.optimize.problem import serve
+from d2c.policy import Policy
+from d2c.system import MujocoSystem
+
+MODES = ("threshold", "always")
+
+
+@dataclass
+class ReplanOptions:
+    """When and how to replan.
+
+    mode: ``threshold`` (replan when sqrt(dx' P_t dx) > threshold) or ``always``.
+    threshold: the deviation that triggers a replan (mode threshold), >= 0.
+    iterations: model-free iLQR iterations per replan, >= 1.
+    window: plan length in steps (None: the rest of the horizon).
+    noise_std: the known process noise, std of what is added to every control
+        (0: none). With noise, replans keep their nominal controls ``margin``
+        noise stds inside the limits: the feedback keeps room to act, and the
+        clipping of the noise no longer biases the applied control (a nominal
+        at +limit gets E[clip(limit + n)] < limit).
+    margin: see noise_std.
+    """
+
+    mode: str = "threshold"
+    threshold: float = 1.0
+    iterations: int = 3
+    window: int | None = None
+    noise_std: float = 0.0
+    margin: float = 0.5
+
+    def check(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"--replan {self.mode!r} is not a replanning mode; use one of {', '.join(MODES)}")
+        if not (isinstance(self.threshold, (int, float)) and np.isfinite(self.threshold) and self.threshold >= 0):
+            raise ValueError(f"--replan-threshold must be a finite number >= 0, got {self.threshold}")
+        if not (isinstance(self.iterations, int) and self.iterations >= 1):
+            raise ValueError(f"--replan-iterations must be a whole number >= 1, got {self.iterations}")
+        if not (np.isfinite(self.noise_std) and self.noise_std >= 0 and np.isfinite(self.margin) and self.margin >= 0):
+            raise ValueError("noise_std and margin must be finite and >= 0")
+        if self.window is not None and not (isinstance(self.window, int) and self.window >= 1):
+            raise ValueError(f"--replan-window must be a whole number >= 1, got {self.window}")
+
+
+@dataclass
+class Plan:
+    """A nominal from step ``start`` on: u (L, nu), x (L+1, nq+nv), K (L, nu, nx), P (L+1, nx, nx),
+    and its linearisation A (L, nx, nx), B (L, nx, nu)."""
+
+    start: int
+    u: np.ndarray
+    x: np.ndarray
+    K: np.ndarray
+    P: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+
+    def at(self, t: int) -> int:
+        return t - self.start
+
+    def covers(self, t: int) -> bool:
+        return 0 <= t - self.start < self.u.shape[0]
+
+
+def policy_plan(policy: Policy, feedback: Any) -> Plan:
+    """The trained policy as the plan at t = 0 (its gains, and the cost-to-go of its LQR design)."""
+    _, P = tvlqr(policy.A, policy.B, feedback.Q, feedback.R, feedback.QT)
+    return Plan(start=0, u=policy.u_nominal, x=policy.x_nominal, K=policy.K, P=P, A=policy.A, B=policy.B)
+
+
+class Replanner:
+    """Replanning controller over a trained policy; see the module docstring.
+
+    Args:
+        task: the task the policy was trained on (cost, limits, feedback weights, horizon).
+        policy: the trained policy (its plan at t = 0).
+        options: :class:`ReplanOptions`.
+        system: the simulator to plan on (default: a new one of the task).
+        seed: seed of the replans' perturbations (each replan draws from its own
+            stream, keyed on (seed, run, t), so results do not depend on batching).
+    """
+
+    def __init__(self, task: Any, policy: Policy, options: ReplanOptions | None = None,
+                 system: MujocoSystem | None = None, seed: int = 0, ilqr_options: ilqr.ILQROptions | None = None):
+        self.task, self.policy = task, policy
+        self.options = options or ReplanOptions()
+        self.options.check()
+        self.system = system if system is not None else task.system(1)
+        self.seed = seed
+        self.ilqr_options = dataclasses.replace(ilqr_options or ilqr.ILQROptions(),
+                                                max_iterations=self.options.iterations)
+        self.initial_plan = policy_plan(policy, task.feedback)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new episode from the trained plan."""
+        self.plan = self.initial_plan
+        self.replans = 0
+
+    # ------------------------------------------------------------ decisions
+    def deviation(self, plan: Plan, t: int, x: np.ndarray) -> np.ndarray:
+        """sqrt(dx' P_t dx) of states x (..., nq+nv) from the plan at t."""
+        k = plan.at(t)
+        dx = self.system.diff(x, plan.x[k])
+        return np.sqrt(np.maximum(np.einsum("...i,ij,...j->...", dx, plan.P[k], dx), 0.0))
+
+    def wants_replan(self, plan: Plan, t: int, x: np.ndarray) -> np.ndarray:
+        """(...,) True where a replan at step t is due (never at t = 0: the trained plan starts there)."""
+        if t == 0 or t >= self.task.horizon:
+            return np.zeros(np.shape(x)[:-1], dtype=bool)
+        if not plan.covers(t):
+            return np.ones(np.shape(x)[:-1], dtype=bool)
+        if self.options.mode == "always":
+            return np.ones(np.shape(x)[:-1], dtype=bool)
+        return self.deviation(plan, t, x) > self.options.threshold
+
+    def control(self, plan: Plan, t: int, x: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
+        """u_t = clip(plan u + K (x (-) plan x) + noise)."""
+        k = plan.at(t)
+        u = plan.u[k] + np.einsum("ij,...j->...i", plan.K[k], self.system.diff(x, plan.x[k]))
+        if noise is not None:
+            u = u + noise
+        return np.clip(u, self.task.control_low, self.task.control_high)
+
+    # -------------------------------------------------------------- replans
+    def _problem(self, t: int, full: np.ndarray) -> Problem:
+        end = self.task.horizon if self.options.window is None else min(self.task.horizon, t + self.options.window)
+        low, high = self.task.control_low, self.task.control_high
+        m = np.minimum(self.options.margin * self.options.noise_std, 0.45 * (high - low))
+        return Problem(system=self.system, cost=self.task.cost, x0=full, horizon=end - t, control_low=low + m,
+                       control_high=high - m)
+
+    def _warm_start(self, plan: Plan, t: int, horizon: int) -> np.ndarray:
+        """The plan's controls from t on, held at its last control where it ends before t + horizon."""
+        k = plan.at(t)
+        tail = plan.u[max(0, k):]
+        if tail.shape[0] >= horizon:
+            return tail[:horizon].copy()
+        last = plan.u[-1] if tail.shape[0] == 0 else tail[-1]
+        return np.concatenate([tail, np.broadcast_to(last, (horizon - tail.shape[0], plan.u.shape[1]))])
+
+    def replan_steps(self, plan: Plan, t: int, full: np.ndarray, run: int = 0) -> Generator[Any, Any, Plan]:
+        """The generator of one replan from full state ``full`` at step t (a new plan)."""
+        problem = self._problem(t, full)
+        rng = np.random.default_rng([self.seed, run, t])
+        # Identified afresh around the warm start: starting from the plan's own A_t, B_t (one identification
+        # fewer) made the first step poor (cart-pole, 15 runs: 1.35 / 2.13 vs 0.94 / 1.17 at 10 / 25 % noise).
+        state = yield from ilqr.init_steps(problem, self._warm_start(plan, t, problem.horizon), self.ilqr_options, rng)
+        while not state.done:
+            state = yield from ilqr.step_steps(problem, state, self.ilqr_options)
+        fb = self.task.feedback
+        K, P = tvlqr(state.A, state.B, fb.Q, fb.R, fb.QT)
+        return Plan(start=t, u=state.u, x=state.x, K=K, P=P, A=state.A, B=state.B)
+
+    def act(self, t: int, x: np.ndarray) -> np.ndarray:
+        """The control at step t for the measured state x (nq+nv,) of one episode (replans if due)."""
+        x = np.asarray(x, dtype=float)
+        if bool(self.wants_replan(self.plan, t, x)):
+            full = self.system.full_state(x)
+            full[0] = t * self.system.control_dt  # the simulation time of step t
+            self.plan = serve(self.system, self.replan_steps(self.plan, t, full))
+            self.replans += 1
+        return self.control(self.plan, t, x)
+
+
+@dataclass
+class Episodes:
+    """Outcome of :func:`run_episodes`: x (N, T+1, nq+nv), the controls applied u (N, T, nu), sensordata at x_T (N, nsensordata),
+    diverged (N,), replans (N,) per run, replan_seconds: wall time per replan, one entry per batch of replans
+    (the batch's time divided by its size)."""
+
+    x: np.ndarray
+    u: np.ndarray
+    sensordata: np.ndarray
+    diverged: np.ndarray
+    replans: np.ndarray
+    replan_seconds: list[float]
+
+
+def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None = None) -> Episodes:
+    """Noisy episodes under the replanner, all runs in lockstep.
+
+    noise: (N, T, nu) already scaled, added to every control before clipping
+    (as in :func:`d2c.evaluate.evaluate`, so the same draws give the LQR's and
+    the replanner's curves common random numbers).
+    """
+    rp, system = replanner, replanner.system
+    n, horizon, _ = noise.shape
+    full = np.repeat(system.full_state(rp.task.x0 if x0 is None else x0)[None], n, axis=0)
+    xs = np.empty((n, horizon + 1, system.nq + system.nv))
+    xs[:, 0] = system.state_of(full)
+    plans = [rp.initial_plan] * n
+    replans = np.zeros(n, dtype=int)
+    diverged = np.zeros(n, dtype=bool)
+    seconds: list[float] = []
+    sens = np.empty((n, system.nsensordata))
+    us = np.empty((n, horizon, system.nu))
+    for t in range(horizon):
+        x = xs[:, t]
+        due = [i for i in range(n) if not diverged[i] and rp.wants_replan(plans[i], t, x[i])]
+        if due:
+            t0 = time.perf_counter()
+            new = serve_many(system, [rp.replan_steps(plans[i], t, full[i], run=i) for i in due], errors="return")
+            seconds.append((time.perf_counter() - t0) / len(due))
+            for i, plan in zip(due, new):
+                if isinstance(plan, Exception):  # a replan from a diverging state: keep the old plan
+                    continue
+                plans[i] = plan
+                replans[i] += 1
+        u = us[:, t] = np.stack([rp.control(plans[i], t, x[i], noise[i, t]) for i in range(n)])
+        out = system.rollout_full(full, u[:, None, :], check=False)
+        full = out.full[:, 1]
+        xs[:, t + 1] = out.x[:, 1]
+        sens = out.sensordata[:, 1]
+        diverged |= out.diverged
+    return Episodes(x=xs, u=us, sensordata=sens, diverged=diverged, replans=replans, replan_seconds=seconds)

@@ -1,0 +1,116 @@
+"""Replanning (d2c.replan) on the real simulator: exact without noise, the nominal from a state on it,
+better than the LQR under heavy noise, and its CLI options."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import d2c
+
+from d2c import tasks
+from d2c.evaluate import evaluate
+from d2c.replan import Replanner, ReplanOptions, run_episodes
+from d2c.train import TrainConfig, train
+
+
+@pytest.fixture(scope="module")
+def trained():
+    out = {}
+    for name in ("pendulum", "cartpole"):
+        task = tasks.load(name)
+        out[name] = (task, train(task, TrainConfig(task=name, threads=2)).policy)
+    return out
+
+
+@pytest.mark.parametrize("name", ["pendulum", "cartpole"])
+def test_without_noise_nothing_is_replanned_and_the_nominal_is_reproduced_bit_for_bit(trained, name):
+    task, policy = trained[name]
+    with task.system(2) as system:
+        ep = run_episodes(Replanner(task, policy, ReplanOptions(mode="threshold", threshold=0.0), system=system),
+                          np.zeros((3, task.horizon, task.nu)))
+    assert ep.replans.sum() == 0 and not ep.diverged.any()
+    for i in range(3):
+        np.testing.assert_array_equal(ep.x[i], policy.x_nominal)
+        np.testing.assert_array_equal(ep.u[i], np.clip(policy.u_nominal, task.control_low, task.control_high))
+
+
+def test_a_replan_from_a_state_on_the_nominal_returns_the_nominal(trained):
+    task, policy = trained["cartpole"]
+    with task.system(2) as system:
+        rp = Replanner(task, policy, ReplanOptions(mode="always", iterations=5), system=system)
+        t = 8
+        rp.act(t, policy.x_nominal[t])
+        plan = rp.plan
+    assert rp.replans == 1 and plan.start == t
+    tail_cost = float(task.cost.total(policy.x_nominal[t:], policy.u_nominal[t:],
+                                      system.sensors(policy.x_nominal[t:])))
+    new_cost = float(task.cost.total(plan.x, plan.u, system.sensors(plan.x)))
+    assert new_cost <= tail_cost * (1 + 1e-9)  # iLQR never accepts an increase
+    assert new_cost >= 0.98 * tail_cost  # and the tail of an optimum is (nearly) optimal already
+    # iLQR at its tolerance polishes the tail a little, it does not move to another trajectory
+    np.testing.assert_allclose(plan.x, policy.x_nominal[t:], atol=0.1 * np.abs(policy.x_nominal).max())
+
+
+def test_replanning_beats_the_lqr_at_high_noise_with_the_same_draws(trained):
+    task, policy = trained["cartpole"]
+    levels = np.array([0.5])
+    with task.system(2) as system:
+        res = evaluate(system, policy, task.cost, task.x0, levels, 8, seed=3,
+                       replan=(task, ReplanOptions(mode="always", iterations=3)))
+    e = res["levels"][0]
+    assert e["replanning"]["mean"] < 0.8 * e["closed_loop"]["mean"], e
+    assert e["replanning"]["replans_per_run"] == task.horizon - 1
+    assert res["replanning_seconds_per_step"]["median"] > 0
+
+
+def test_act_gives_the_episode_of_run_episodes(trained):
+    task, policy = trained["pendulum"]
+    noise = 0.5 * float(np.max(np.abs(policy.u_nominal))) * np.random.default_rng(0).standard_normal((1, task.horizon, 1))
+    with task.system(1) as system:
+        opts = ReplanOptions(mode="threshold", threshold=0.5, iterations=2)
+        ep = run_episodes(Replanner(task, policy, opts, system=system), noise)
+        rp = Replanner(task, policy, opts, system=system)
+        full = system.full_state(task.x0)
+        for t in range(task.horizon):
+            u = np.clip(rp.act(t, system.state_of(full)) - rp.control(rp.plan, t, system.state_of(full))
+                        + rp.control(rp.plan, t, system.state_of(full), noise[0, t]), task.control_low, task.control_high)
+            full = system.rollout_full(full, u[None, None]).full[0, 1]
+    assert rp.replans == ep.replans[0] > 0
+    np.testing.assert_array_equal(system.state_of(full), ep.x[0, -1])
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("replan") / "run"
+    r = d2c("train", "pendulum", "--out", str(out), "-q")
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_evaluate_with_replanning_writes_the_schema(run_dir):
+    r = d2c("evaluate", str(run_dir), "--noise", "0,0.5", "--runs", "4", "--replan", "threshold", "--plot")
+    assert r.returncode == 0, r.stderr
+    res = json.loads((run_dir / "evaluation.json").read_text())
+    for e in res["levels"]:
+        assert set(e["replanning"]) == {"mean", "std", "median", "diverged", "replans_per_run"}
+    assert res["levels"][0]["replanning"]["replans_per_run"] == 0.0
+    assert set(res["replanning_seconds_per_step"]) == {"median", "p95"}
+    assert "replanning mean" in r.stdout and (run_dir / "noise.png").is_file()
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--replan", "sometimes"], "not a replanning mode"),
+    (["--replan", "always", "--replan-iterations", "0"], "--replan-iterations"),
+    (["--replan", "threshold", "--replan-threshold", "-0.5"], "--replan-threshold"),
+])
+def test_bad_replanning_options_are_one_line_errors_and_write_nothing(run_dir, args, needle):
+    before = (run_dir / "evaluation.json").read_bytes() if (run_dir / "evaluation.json").exists() else None
+    r = d2c("evaluate", str(run_dir), "--runs", "2", *args)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("d2c: error: ") and needle in lines[0], r.stderr
+    after = (run_dir / "evaluation.json").read_bytes() if (run_dir / "evaluation.json").exists() else None
+    assert after == before
