@@ -122,3 +122,15 @@ def test_compare_cli_small(tmp_path):
     assert "DDPG" in result.stdout and "| inverted pendulum (measured) |" in result.stdout
     rec = json.loads((out / "comparison.json").read_text())
     assert rec["ddpg"]["env_steps"] == 90 and rec["ddpg"]["config"]["seconds"] == 60
+
+
+def test_compare_with_replanning_adds_the_third_d2c_curve(tmp_path):
+    out = tmp_path / "c"
+    result = runner.invoke(app, ["compare", "pendulum", "--ddpg-steps", "90", "--noise", "0,0.5", "--noise-runs", "3",
+                                 "--max-iterations", "20", "--replan", "threshold", "--out", str(out), "--quiet"])
+    assert result.exit_code == 0, result.stderr
+    rec = json.loads((out / "comparison.json").read_text())
+    curve = rec["noise"]["d2c_replanning"]
+    # without noise nothing is replanned: the closed loop exactly
+    assert len(curve["mean"]) == 2 and curve["mean"][0] == rec["noise"]["d2c_closed_loop"]["mean"][0]
+    assert "D2C replanning" in (out / "table.md").read_text()

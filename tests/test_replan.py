@@ -114,3 +114,17 @@ def test_bad_replanning_options_are_one_line_errors_and_write_nothing(run_dir, a
     assert len(lines) == 1 and lines[0].startswith("d2c: error: ") and needle in lines[0], r.stderr
     after = (run_dir / "evaluation.json").read_bytes() if (run_dir / "evaluation.json").exists() else None
     assert after == before
+
+
+def test_render_with_replan_runs_the_replanner(trained, tmp_path, run_dir):
+    from d2c.render import rollout_controls
+
+    task, policy = trained["pendulum"]
+    u_lqr, x_lqr = rollout_controls(task, policy, 0.5, 0)
+    u_rp, x_rp = rollout_controls(task, policy, 0.5, 0, replan=ReplanOptions(mode="always"))
+    np.testing.assert_array_equal(x_rp[0], x_lqr[0])
+    assert not np.array_equal(x_rp, x_lqr) and u_rp.shape == u_lqr.shape
+    r = d2c("render", str(run_dir), "--out", str(tmp_path / "rp.gif"), "--noise", "0.5", "--replan", "threshold",
+            "--width", "64", "--height", "48")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "rp.gif").stat().st_size > 0

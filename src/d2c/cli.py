@@ -281,6 +281,17 @@ def evaluate_cmd(
     _run(body)
 
 
+def _replan_options(mode: str | None):
+    """ReplanOptions for --replan MODE (checked), or None."""
+    if mode is None:
+        return None
+    from d2c.replan import ReplanOptions
+
+    options = ReplanOptions(mode=mode)
+    options.check()
+    return options
+
+
 @app.command("compare")
 def compare_cmd(
     task: str = typer.Argument(..., help="Built-in task name (see 'd2c tasks') or path to a .toml task file."),
@@ -299,6 +310,7 @@ def compare_cmd(
     threads: Optional[int] = typer.Option(None, help="Rollout threads for D2C and the noise runs (default: all cores)."),
     max_iterations: Optional[int] = typer.Option(None, help="D2C open-loop iteration cap (default: the method's own)."),
     retrain_ddpg: bool = typer.Option(False, "--retrain-ddpg", help="Train DDPG again even if DIR holds a finished training of the same settings."),
+    replan: Optional[str] = typer.Option(None, "--replan", metavar="MODE", help="Add D2C's replanning curve (threshold or always)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Train D2C and DDPG on TASK; write comparison.json, Fig. 1 and 2 (PNG) and table.md to DIR."""
@@ -322,7 +334,8 @@ def compare_cmd(
         ddpg.check()
         levels = [float(v) for v in parse_levels(noise)]
         config = CompareConfig(task=task, ddpg=ddpg, levels=levels, noise_runs=noise_runs, seed=seed, threads=threads,
-                               retrain_ddpg=retrain_ddpg, d2c_max_iterations=max_iterations)
+                               retrain_ddpg=retrain_ddpg, d2c_max_iterations=max_iterations,
+                               replan=_replan_options(replan))
         from tqdm import tqdm
 
         bar = None
@@ -364,6 +377,7 @@ def render_cmd(
     width: int = typer.Option(480, help="Frame width in pixels."),
     height: int = typer.Option(360, help="Frame height in pixels."),
     nominal: Optional[bool] = typer.Option(None, "--nominal/--no-nominal", help="Draw the nominal trajectory as a ghost (default: when noise > 0)."),
+    replan: Optional[str] = typer.Option(None, "--replan", metavar="MODE", help="Run the replanning controller (threshold or always), as in 'd2c evaluate --replan'."),
 ) -> None:
     """Render the policy's closed-loop rollout headless (MUJOCO_GL=egl) to a GIF or MP4."""
 
@@ -377,9 +391,15 @@ def render_cmd(
         src = run_dir
         if not rundir.is_finished(run_dir) and rundir.is_finished(run_dir / D2C_RUN):
             src = run_dir / D2C_RUN  # a 'd2c compare' directory
+        options = None
+        if replan is not None:
+            from d2c.replan import ReplanOptions
+
+            options = ReplanOptions(mode=replan)
+            options.check()
         policy, t, _ = rundir.load(src)
         res = render_run(t, policy, out, noise=noise, seed=seed, camera=camera, width=width, height=height,
-                         nominal=nominal)
+                         nominal=nominal, replan=options)
         typer.echo(f"{res['frames']} frames at {res['fps']:.3g} fps ({res['seconds']:.2f} s) -> {out}")
 
     _run(body)

@@ -57,7 +57,8 @@ PAPER_TABLE = {
 
 # The D2C run directory inside a comparison directory ('d2c render DIR' looks there too).
 D2C_RUN = "d2c"
-LOOPS = {"d2c_closed_loop": "D2C closed loop", "d2c_open_loop": "D2C open loop", "ddpg": "DDPG"}
+LOOPS = {"d2c_closed_loop": "D2C closed loop", "d2c_open_loop": "D2C open loop", "d2c_replanning": "D2C replanning",
+         "ddpg": "DDPG"}
 
 
 @dataclass
@@ -78,6 +79,7 @@ class CompareConfig:
     threads: int | None = None
     retrain_ddpg: bool = False
     d2c_max_iterations: int | None = None
+    replan: Any = None  # d2c.replan.ReplanOptions: add D2C's replanning curve
 
 
 def _read_json(path: Path) -> dict | None:
@@ -141,7 +143,8 @@ def run_d2c(task: Task, config: CompareConfig, out: Path, log: Callable[[str], A
         f"terminal error {s['terminal_error']:.4g} -> {run_dir}")
     levels = np.asarray(config.levels, dtype=float)
     with task.system(config.threads) as system:
-        evaluation = evaluate(system, result.policy, task.cost, task.x0, levels, config.noise_runs, config.seed)
+        evaluation = evaluate(system, result.policy, task.cost, task.x0, levels, config.noise_runs, config.seed,
+                              replan=None if config.replan is None else (task, config.replan))
     fileio.write_json(rundir.evaluation_path(run_dir), evaluation)
     final = float(s["final_cost"])
     times = [t for _, t, _ in stamps]
@@ -296,13 +299,14 @@ def table_markdown(task: Task, d2c: dict, ddpg: dict, noise: dict) -> str:
         + f". DDPG ran {_fmt(ddpg.get('steps_per_second'), 3)} env steps/s.",
     ]
     levels = noise["levels"]
+    loops = [k for k in LOOPS if k in noise]
     picks = [i for i, eps in enumerate(levels) if any(abs(eps - p) < 1e-9 for p in (0.0, 0.1, 0.25, 0.5, 1.0))]
     if picks:
         lines += ["", f"Terminal error, mean ± std over {noise['runs']} runs, noise in % of u_max = {noise['u_max']:.4g}:",
-                  "", "| noise | " + " | ".join(LOOPS.values()) + " |", "|---" * (len(LOOPS) + 1) + "|"]
+                  "", "| noise | " + " | ".join(LOOPS[k] for k in loops) + " |", "|---" * (len(loops) + 1) + "|"]
         for i in picks:
             cells = []
-            for key in LOOPS:
+            for key in loops:
                 m, sd = noise[key]["mean"][i], noise[key]["std"][i]
                 sd = 0.0 if sd is not None and sd <= 1e-12 * max(1.0, abs(m or 0.0)) else sd
                 cells.append("diverged" if m is None else f"{m:.3g} ± {sd:.2g}")
@@ -350,6 +354,9 @@ def compare(config: CompareConfig, out: str | Path, log: Callable[[str], Any] = 
         "d2c_open_loop": _curve(d2c_eval, "open_loop"),
         "ddpg": _curve(ddpg_eval, "closed_loop"),
     }
+    if "replanning" in d2c_eval["levels"][0]:
+        noise["d2c_replanning"] = _curve(d2c_eval, "replanning")
+        noise["replanning_seconds_per_step"] = d2c_eval.get("replanning_seconds_per_step")
     record = {
         "task": task.name,
         "description": task.description,
@@ -367,7 +374,7 @@ def compare(config: CompareConfig, out: str | Path, log: Callable[[str], Any] = 
     curves = {
         LOOPS[k]: (lv, np.array([np.nan if v is None else v for v in noise[k]["mean"]]),
                    np.array([np.nan if v is None else v for v in noise[k]["std"]]))
-        for k in LOOPS
+        for k in LOOPS if k in noise
     }
     plot_noise(curves, out / "fig2_noise.png", title=f"{task.name}: terminal error vs process noise",
                runs=config.noise_runs)

@@ -29,6 +29,7 @@ import os
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -114,12 +115,27 @@ def _select_gl_backend() -> None:
             raise RenderError(f"cannot select the OpenGL back-end MUJOCO_GL={wanted!r} ({exc})") from None
 
 
-def rollout_controls(task: Task, policy: Policy, noise: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """One run at noise level ``noise``: controls (T, nu) and control-step states (T+1, nq+nv)."""
+def rollout_controls(task: Task, policy: Policy, noise: float, seed: int,
+                     replan: Any = None) -> tuple[np.ndarray, np.ndarray]:
+    """One run at noise level ``noise``: controls (T, nu) and control-step states (T+1, nq+nv).
+
+    replan: ReplanOptions to run the replanning controller (:mod:`d2c.replan`) instead of the policy's LQR.
+    """
     rng = np.random.default_rng(seed)
     u_max = float(np.max(np.abs(policy.u_nominal)))
     w = rng.standard_normal((1, policy.horizon, task.nu))
     scaled = noise * u_max * w
+    if replan is not None:
+        import dataclasses
+
+        from d2c.replan import Replanner, run_episodes
+
+        with task.system(nthread=1) as system:
+            opts = dataclasses.replace(replan, noise_std=noise * u_max)
+            ep = run_episodes(Replanner(task, policy, opts, system=system), scaled)
+        if ep.diverged[0]:
+            raise ValueError(f"the rollout at noise {noise:g} diverged; try a lower --noise or another --seed")
+        return ep.u[0], ep.x[0]
     with task.system(nthread=1) as system:
         xs, _, diverged = simulate(system, policy, task.x0, scaled, feedback=True)
     if diverged[0]:
@@ -130,7 +146,7 @@ def rollout_controls(task: Task, policy: Policy, noise: float, seed: int) -> tup
 
 def render_frames(task: Task, policy: Policy, noise: float = 0.0, seed: int = 0, camera: str | None = None,
                   width: int = 480, height: int = 360, max_fps: float = 50.0, nominal: bool | None = None,
-                  caption: bool = True) -> tuple[list[np.ndarray], float]:
+                  caption: bool = True, replan: Any = None) -> tuple[list[np.ndarray], float]:
     """Frames (H, W, 3 uint8) of one closed-loop run and the frame rate."""
     if width < 16 or height < 16 or width > 4096 or height > 4096:
         raise ValueError(f"frame size {width}x{height} must be between 16 and 4096 pixels per side")
@@ -138,7 +154,7 @@ def render_frames(task: Task, policy: Policy, noise: float = 0.0, seed: int = 0,
         raise ValueError(f"--noise must be a finite number >= 0, got {noise}")
     m = task.model
     show_nominal = noise > 0 if nominal is None else bool(nominal)
-    u, xs = rollout_controls(task, policy, noise, seed)
+    u, xs = rollout_controls(task, policy, noise, seed, replan)
     dt = float(m.opt.timestep)
     stride = max(1, int(np.ceil((1.0 / dt) / max_fps)))
     fps = 1.0 / (dt * stride)
@@ -260,12 +276,14 @@ def write_video(frames: list[np.ndarray], fps: float, out: str | Path) -> Path:
 
 
 def render_run(task: Task, policy: Policy, out: str | Path, noise: float = 0.0, seed: int = 0,
-               camera: str | None = None, width: int = 480, height: int = 360, nominal: bool | None = None) -> dict:
+               camera: str | None = None, width: int = 480, height: int = 360, nominal: bool | None = None,
+               replan: Any = None) -> dict:
     """Render one run of ``policy`` on ``task`` to ``out`` (.gif or .mp4)."""
     out = Path(out)
     if out.suffix.lower() not in FORMATS:
         raise ValueError(f"--out {out}: give a .gif or .mp4 file name")
     max_fps = 25.0 if out.suffix.lower() == ".gif" else 50.0
-    frames, fps = render_frames(task, policy, noise, seed, camera, width, height, max_fps=max_fps, nominal=nominal)
+    frames, fps = render_frames(task, policy, noise, seed, camera, width, height, max_fps=max_fps, nominal=nominal,
+                                replan=replan)
     write_video(frames, fps, out)
     return {"frames": len(frames), "fps": fps, "seconds": len(frames) / fps, "out": str(out)}
