@@ -59,7 +59,7 @@ class ReplanOptions:
     """
 
     mode: str = "threshold"
-    threshold: float = 1.0
+    threshold: float = 0.3
     iterations: int = 3
     window: int | None = None
     noise_std: float = 0.0

@@ -1,0 +1,137 @@
+"""Replanning against the LQR closed loop and DDPG: terminal error vs process noise, and replan speed.
+
+For each task: train D2C (default command), then on the same noise draws
+(common random numbers, :func:`d2c.evaluate.evaluate`) the LQR closed loop, the
+open loop and the replanning controller (mode ``--mode``), at noise 0-100 % in
+steps of 5 %, ``--runs`` runs per level; DDPG's curve is read from the
+committed comparison (benchmarks/results/compare-TASK/comparison.json, the same
+u_max and noise definition). Speed: the median wall time of one replan in mode
+``always`` (batched over ``--speed-runs`` runs, each batch's time divided by
+its size) against the control step, and the wall time of the whole
+evaluation.
+
+    PYTHONPATH=src python benchmarks/replan.py                       # pendulum, cartpole, swimmer3
+    PYTHONPATH=src python benchmarks/replan.py --tasks cartpole --runs 20
+
+Writes benchmarks/results/replan.json and replan.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from d2c import fileio, tasks
+from d2c.evaluate import evaluate, parse_levels
+from d2c.replan import ReplanOptions
+from d2c.train import TrainConfig, train
+
+RESULTS = Path(__file__).parent / "results"
+# swimmer3 is measured at one level (its target), the others over the whole range.
+LEVELS = {"pendulum": "0:1:0.05", "cartpole": "0:1:0.05", "swimmer3": "0.5"}
+
+
+def ddpg_curve(name: str) -> dict | None:
+    path = RESULTS / f"compare-{name}" / "comparison.json"
+    if not path.is_file():
+        return None
+    noise = json.loads(path.read_text())["noise"]
+    return {"levels": noise["levels"], "mean": noise["ddpg"]["mean"], "u_max": noise["u_max"]}
+
+
+def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, iterations: int, threshold: float) -> dict:
+    task = tasks.load(name)
+    result = train(task, TrainConfig(task=name, threads=threads))
+    policy = result.policy
+    levels = parse_levels(LEVELS[name])
+    options = ReplanOptions(mode=mode, threshold=threshold, iterations=iterations)
+    with task.system(threads) as system:
+        t0 = time.perf_counter()
+        ev = evaluate(system, policy, task.cost, task.x0, levels, runs, seed=0, replan=(task, options))
+        seconds = time.perf_counter() - t0
+        speed_level = np.array([0.5])
+        sp = evaluate(system, policy, task.cost, task.x0, speed_level, speed_runs, seed=1,
+                      replan=(task, ReplanOptions(mode="always", iterations=iterations)), loops=())
+    ddpg = ddpg_curve(name)
+    rows = []
+    for e in ev["levels"]:
+        row = {"noise": e["noise"], "lqr": e["closed_loop"]["mean"], "open_loop": e["open_loop"]["mean"],
+               "replanning": e["replanning"]["mean"], "replanning_std": e["replanning"]["std"],
+               "replans_per_run": e["replanning"]["replans_per_run"], "diverged": e["replanning"]["diverged"],
+               "ddpg": None}
+        if ddpg is not None:
+            match = [m for lv, m in zip(ddpg["levels"], ddpg["mean"]) if abs(lv - e["noise"]) < 1e-9]
+            row["ddpg"] = match[0] if match else None
+        rows.append(row)
+    per_replan = sp["replanning_seconds_per_step"]
+    return {
+        "task": name, "horizon": task.horizon, "control_dt": task.control_dt, "u_max": ev["u_max"],
+        "ddpg_u_max": ddpg["u_max"] if ddpg else None, "train_seconds": result.summary["open_loop_seconds"],
+        "options": ev["replanning_options"], "runs": runs, "levels": rows, "evaluation_seconds": seconds,
+        "replan_seconds_threshold_mode": ev["replanning_seconds_per_step"],
+        "replan_seconds_always": per_replan,
+        "replan_fraction_of_control_step": per_replan["median"] / task.control_dt if per_replan else None,
+        "wins_vs_lqr": all(r["replanning"] <= r["lqr"] for r in rows if r["replanning"] is not None),
+        "wins_vs_ddpg": all(r["ddpg"] is None or r["replanning"] <= r["ddpg"] for r in rows),
+    }
+
+
+def markdown(records: list[dict], meta: dict) -> str:
+    out = [f"# Replanning vs LQR vs DDPG ({meta['mode']} mode, {meta['iterations']} iLQR iterations per replan)", ""]
+    for r in records:
+        out += [f"## {r['task']} ({r['runs']} runs per level, u_max {r['u_max']:.4g})", "",
+                "| noise | LQR | open loop | replanning | DDPG (committed) | replans per run |", "|---|---|---|---|---|---|"]
+        fmt = lambda v: "–" if v is None else f"{v:.3g}"  # noqa: E731
+        for row in r["levels"]:
+            out.append(f"| {100 * row['noise']:g} % | {fmt(row['lqr'])} | {fmt(row['open_loop'])} | "
+                       f"**{fmt(row['replanning'])}** | {fmt(row['ddpg'])} | {row['replans_per_run']:.1f} |")
+        a = r["replan_seconds_always"]
+        out += ["", f"Evaluation wall time {r['evaluation_seconds']:.1f} s; one replan (mode always, batched): median "
+                f"{1e3 * a['median']:.3g} ms, p95 {1e3 * a['p95']:.3g} ms = {100 * r['replan_fraction_of_control_step']:.3g} % "
+                f"of the {r['control_dt']:g} s control step. Replanning <= LQR at every level: {r['wins_vs_lqr']}; "
+                f"<= DDPG at every level: {r['wins_vs_ddpg']}.", ""]
+    out.append(f"Machine: {meta['machine']}; load average at start {meta['load_start']:.2f}, at end {meta['load_end']:.2f}. "
+               f"Command: `{meta['command']}`.")
+    return "\n".join(out) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tasks", nargs="*", default=list(LEVELS))
+    parser.add_argument("--mode", default="threshold")
+    parser.add_argument("--threshold", type=float, default=ReplanOptions.threshold)
+    parser.add_argument("--iterations", type=int, default=ReplanOptions.iterations)
+    parser.add_argument("--runs", type=int, default=100)
+    parser.add_argument("--speed-runs", type=int, default=20)
+    parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args()
+    load_start = os.getloadavg()[0]
+    records = []
+    for name in args.tasks:
+        rec = run_task(name, args.mode, args.runs, args.speed_runs, args.threads, args.iterations, args.threshold)
+        records.append(rec)
+        print(f"{name}: evaluation {rec['evaluation_seconds']:.1f} s, replan median "
+              f"{1e3 * rec['replan_seconds_always']['median']:.3g} ms; <= LQR everywhere: {rec['wins_vs_lqr']}, "
+              f"<= DDPG everywhere: {rec['wins_vs_ddpg']}", flush=True)
+    meta = {"mode": args.mode, "iterations": args.iterations, "threshold": args.threshold,
+            "machine": f"{os.cpu_count()} cores, {platform.platform()}, mujoco {mujoco.__version__}",
+            "load_start": load_start, "load_end": os.getloadavg()[0],
+            "command": "PYTHONPATH=src python benchmarks/replan.py " + " ".join(
+                f"--{k.replace('_', '-')} {' '.join(v) if isinstance(v, list) else v}" for k, v in vars(args).items()
+                if k != "out")}
+    args.out.mkdir(parents=True, exist_ok=True)
+    fileio.write_json(args.out / "replan.json", {"meta": meta, "tasks": records})
+    fileio.write_text(args.out / "replan.md", markdown(records, meta))
+    print(f"-> {args.out / 'replan.md'}")
+
+
+if __name__ == "__main__":
+    main()
