@@ -3,7 +3,7 @@
 Needs the optional extra: ``pip install torch==2.13.0`` (the CPU build) *first*,
 then ``pip install 'd2c[baselines]'`` (stable-baselines3, gymnasium).
 
-Defaults as the authors ran it (facts.md section 3): actor and critic 400-300
+Defaults as the authors ran it (the D2C paper's Section V): actor and critic 400-300
 ReLU, Adam with learning rate 1e-3, Ornstein-Uhlenbeck exploration noise
 (theta 0.15, sigma 0.3 of the half-range, dt = the control step); the rest are
 SB3's DDPG defaults (replay buffer 1e6, batch 256, tau 0.005, gamma 0.99, one
@@ -57,7 +57,7 @@ def require_baselines() -> None:
 
 @dataclass
 class DDPGConfig:
-    """DDPG settings; every field can be changed, the defaults follow facts.md section 3.
+    """DDPG settings; every field can be changed, the defaults follow the authors' settings.
 
     seconds / steps: wall-clock and env-step budgets (None: no such limit; one must be set).
     reward_scale: None for 1 / (cost of the mid-range-control episode).

@@ -8,7 +8,7 @@ the paper's models: one physics step per control step), the torque limits are
 Cost as the authors': 9 on the nose-to-target (x, y) error per step, 900 at the
 end, R = 0.01 I. The start is at rest at the origin; random initial controls
 (30 % of the limit) break the symmetry that makes zero controls a stationary
-point (facts.md section 7).
+point (measured: at rest the first-order effect of the joint torques on the position is about zero).
 
 Goals: the 6-link swimmer goes to (0.6, -0.6). The 3-link swimmer cannot reach
 that point in 8 s at +-10 (it gets ~0.78 m from rest with a good gait, the point
