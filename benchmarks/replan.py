@@ -36,6 +36,8 @@ from d2c.train import TrainConfig, train
 RESULTS = Path(__file__).parent / "results"
 # swimmer3 is measured at one level (its target), the others over the whole range.
 LEVELS = {"pendulum": "0:1:0.05", "cartpole": "0:1:0.05", "swimmer3": "0.5"}
+# a swimmer replan re-solves up to 800 steps: replan at most every 25 steps (0.25 s), the LQR in between
+MIN_INTERVAL = {"swimmer3": 25}
 
 
 def ddpg_curve(name: str) -> dict | None:
@@ -51,14 +53,15 @@ def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, ite
     result = train(task, TrainConfig(task=name, threads=threads))
     policy = result.policy
     levels = parse_levels(LEVELS[name])
-    options = ReplanOptions(mode=mode, threshold=threshold, iterations=iterations)
+    options = ReplanOptions(mode=mode, threshold=threshold, iterations=iterations, min_interval=MIN_INTERVAL.get(name, 1))
     with task.system(threads) as system:
         t0 = time.perf_counter()
         ev = evaluate(system, policy, task.cost, task.x0, levels, runs, seed=0, replan=(task, options))
         seconds = time.perf_counter() - t0
         speed_level = np.array([0.5])
         sp = evaluate(system, policy, task.cost, task.x0, speed_level, speed_runs, seed=1,
-                      replan=(task, ReplanOptions(mode="always", iterations=iterations)), loops=())
+                      replan=(task, ReplanOptions(mode="always", iterations=iterations,
+                                                  min_interval=MIN_INTERVAL.get(name, 1))), loops=())
     ddpg = ddpg_curve(name)
     rows = []
     for e in ev["levels"]:

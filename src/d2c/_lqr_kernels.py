@@ -196,6 +196,9 @@ def _add_tmul_vec(c: np.ndarray, X: np.ndarray, v: np.ndarray, out: np.ndarray) 
         out[i] = s
 
 
+# One compiled loop over t, longer than d2c's other functions on purpose: the Q blocks and the
+# box-QP are helper kernels already; what is left is the value update, kept inline so the loop
+# over t stays one function without array round trips per step.
 @njit(types.Tuple((types.int64, types.int64, types.float64, types.float64))(
       _a3, _a3, _m, _a3, _m, _a3, _a3, types.float64, types.boolean, _m, _m, _m, _m, _a3, _a3), cache=True, nogil=True)
 def _backward(A: np.ndarray, B: np.ndarray, lx: np.ndarray, lxx: np.ndarray, lu: np.ndarray, luu: np.ndarray,

@@ -244,6 +244,7 @@ def evaluate_cmd(
                                          help="Add a replanning curve: threshold (replan when the state drifts) or always."),
     replan_threshold: float = typer.Option(0.3, help="--replan threshold: the LQR-weighted deviation sqrt(dx'P dx) that triggers a replan."),
     replan_iterations: int = typer.Option(3, help="Model-free iLQR iterations per replan."),
+    replan_min_interval: int = typer.Option(1, help="Control steps at least between two replans of a run."),
 ) -> None:
     """Terminal error vs process noise, closed loop, open loop (and replanning); writes DIR/evaluation.json."""
 
@@ -258,7 +259,8 @@ def evaluate_cmd(
         levels = parse_levels(noise)
         options = None
         if replan is not None:
-            options = ReplanOptions(mode=replan, threshold=replan_threshold, iterations=replan_iterations)
+            options = ReplanOptions(mode=replan, threshold=replan_threshold, iterations=replan_iterations,
+                                    min_interval=replan_min_interval)
             options.check()
         policy, task, _ = rundir.load(run_dir)
         with MujocoSystem(policy.model, policy.substeps, nthread=threads) as system:

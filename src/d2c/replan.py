@@ -56,6 +56,8 @@ class ReplanOptions:
         clipping of the noise no longer biases the applied control (a nominal
         at +limit gets E[clip(limit + n)] < limit).
     margin: see noise_std.
+    min_interval: control steps at least between two replans of a run (the
+        long-horizon swimmers: a replan costs about as much as a training).
     """
 
     mode: str = "threshold"
@@ -64,6 +66,7 @@ class ReplanOptions:
     window: int | None = None
     noise_std: float = 0.0
     margin: float = 0.5
+    min_interval: int = 1
 
     def check(self) -> None:
         if self.mode not in MODES:
@@ -74,6 +77,8 @@ class ReplanOptions:
             raise ValueError(f"--replan-iterations must be a whole number >= 1, got {self.iterations}")
         if not (np.isfinite(self.noise_std) and self.noise_std >= 0 and np.isfinite(self.margin) and self.margin >= 0):
             raise ValueError("noise_std and margin must be finite and >= 0")
+        if not (isinstance(self.min_interval, int) and self.min_interval >= 1):
+            raise ValueError(f"--replan-min-interval must be a whole number >= 1, got {self.min_interval}")
         if self.window is not None and not (isinstance(self.window, int) and self.window >= 1):
             raise ValueError(f"--replan-window must be a whole number >= 1, got {self.window}")
 
@@ -146,6 +151,8 @@ class Replanner:
             return np.zeros(np.shape(x)[:-1], dtype=bool)
         if not plan.covers(t):
             return np.ones(np.shape(x)[:-1], dtype=bool)
+        if t - plan.start < self.options.min_interval:
+            return np.zeros(np.shape(x)[:-1], dtype=bool)
         if self.options.mode == "always":
             return np.ones(np.shape(x)[:-1], dtype=bool)
         return self.deviation(plan, t, x) > self.options.threshold
