@@ -97,20 +97,8 @@ def perturbation_directions(rng: np.random.Generator, n: int, dim: int, kind: st
     return np.concatenate(blocks, axis=0) * np.sqrt(dim)
 
 
-def collect_perturbations(
-    system: MujocoSystem,
-    full_nominal: np.ndarray,
-    u_nominal: np.ndarray,
-    *,
-    rng: np.random.Generator,
-    samples: int | None = None,
-    sigma_x: float = 1e-6,
-    sigma_u: float | np.ndarray = 1e-6,
-    control_low: np.ndarray | None = None,
-    control_high: np.ndarray | None = None,
-    kind: str = "orthogonal",
-    central: bool = True,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def collect_perturbations(system: MujocoSystem, full_nominal: np.ndarray, u_nominal: np.ndarray,
+                          **options) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Perturbation data around a nominal trajectory, by central or forward differences.
 
     Central (default): for every sample n and step t, the simulator is started at
@@ -129,7 +117,7 @@ def collect_perturbations(
     inside the box by 4 sigma (and du clipped to 4 sigma), so MuJoCo's control
     clamping never halves the identified B_t.
 
-    Args:
+    Args (the keyword ones are :func:`plan_perturbations`'s):
         system: the simulator.
         full_nominal: (T+1, nstate) full physics states of the nominal.
         u_nominal: (T, nu) nominal controls.
@@ -145,9 +133,7 @@ def collect_perturbations(
         Uses 2 N T (central) or (N + 1) T (forward) one-step rollouts, each of
         ``substeps`` physics steps (no sensors are evaluated).
     """
-    plan = plan_perturbations(system, full_nominal, u_nominal, rng=rng, samples=samples, sigma_x=sigma_x,
-                              sigma_u=sigma_u, control_low=control_low, control_high=control_high, kind=kind,
-                              central=central)
+    plan = plan_perturbations(system, full_nominal, u_nominal, **options)
     return plan.finish(system, system.step(plan.starts, plan.controls))
 
 
