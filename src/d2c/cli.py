@@ -242,7 +242,7 @@ def evaluate_cmd(
     plot: bool = typer.Option(False, "--plot", help="Also draw the noise curves to DIR/noise.png."),
     replan: Optional[str] = typer.Option(None, "--replan", metavar="MODE",
                                          help="Add a replanning curve: threshold (replan when the state drifts) or always."),
-    replan_threshold: float = typer.Option(0.3, help="--replan threshold: the LQR-weighted deviation sqrt(dx'P dx) that triggers a replan."),
+    replan_threshold: float = typer.Option(1.0, help="--replan threshold: the LQR-weighted deviation sqrt(dx'P dx) that triggers a replan."),
     replan_iterations: int = typer.Option(3, help="Model-free iLQR iterations per replan."),
     replan_min_interval: int = typer.Option(1, help="Control steps at least between two replans of a run."),
 ) -> None:

@@ -61,7 +61,7 @@ class ReplanOptions:
     """
 
     mode: str = "threshold"
-    threshold: float = 0.3
+    threshold: float = 1.0
     iterations: int = 3
     window: int | None = None
     noise_std: float = 0.0
