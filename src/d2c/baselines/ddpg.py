@@ -232,6 +232,8 @@ def train_ddpg(task: Task, config: DDPGConfig, progress: Callable[[dict], Any] |
         seed=config.seed, device="cpu", verbose=0,
     )
 
+    # Defined in here (which makes this function long): SB3 is an optional extra, imported only
+    # when training, and its callback base class with it.
     class Budget(BaseCallback):
         def __init__(self) -> None:
             super().__init__()
