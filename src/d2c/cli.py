@@ -372,6 +372,22 @@ def render_cmd(
     _run(body)
 
 
+@app.command("sweep")
+def sweep_cmd(
+    sweep_file: Path = typer.Argument(..., help="Sweep file (TOML): [grid] task/method/seed lists, [train], [evaluate]."),
+    out: Path = typer.Option(..., "--out", "-o", help="Sweep folder: runs/, sweep.json, sweep.md, noise figures."),
+    address: Optional[str] = typer.Option(None, help="Ray cluster to run on (default: RAY_ADDRESS, else a local Ray)."),
+    cpus: Optional[int] = typer.Option(None, help="CPUs of the local Ray instance (default: all cores)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Train (and evaluate) every task x method x seed as Ray jobs; rerun to resume (needs d2c[distributed])."""
+    from d2c.sweep.runner import main as sweep_main
+
+    code = _run(sweep_main, sweep_file, out, address=address, cpus=cpus, quiet=quiet)
+    if code:
+        raise typer.Exit(code)
+
+
 # Typer (0.29) vendors its own click; find its UsageError through a public subclass.
 _UsageError = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "UsageError")
 
