@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import secrets
+import socket
 import subprocess
 import sys
 import time
@@ -143,6 +144,21 @@ def test_out_must_be_new_empty_or_a_sweep_folder(sweep_dir: Path) -> None:
     assert r.returncode == 2 and "--cpus sizes a local Ray instance" in r.stderr
 
 
+def test_an_address_where_nothing_listens_fails_fast(sweep_dir: Path) -> None:
+    pytest.importorskip("ray")
+    with socket.socket() as sock:  # a port that was free a moment ago
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "d2c.cli", "sweep", "sweep.toml", "--out", "out", "--address",
+                        f"127.0.0.1:{port}"], cwd=sweep_dir, env=ray_env(sweep_dir), capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "cannot connect to the Ray cluster" in r.stderr and "nothing answers at" in r.stderr
+    assert time.monotonic() - t0 < 60  # not ray.init's ten minutes of retries
+    assert not (sweep_dir / "out").exists()
+
+
 def test_the_grid_names_and_commands_of_the_jobs(sweep_dir: Path) -> None:
     sweep = load_sweep(sweep_dir / "sweep.toml")
     assert [j.name for j in sweep.jobs] == ["pendulum-ilqr-s0", "pendulum-ilqr-s1", "my-pendulum-ilqr-s0",
@@ -188,6 +204,11 @@ def test_a_job_that_fails_returns_its_one_line_error(sweep_dir: Path) -> None:
 
 # ------------------------------------------------------------- a local Ray instance
 def test_a_local_sweep_trains_evaluates_records_and_skips_what_is_done(sweep_dir: Path) -> None:
+    pytest.importorskip("ray")
+    # The workers run this checkout's source, like the CLI tests: warm its numba cache the same way
+    # (the test process may import an installed copy, whose cache is another one).
+    r = d2c("train", "pendulum", "--out", "warm", "--max-iterations", "2", "-q", cwd=sweep_dir)
+    assert r.returncode == 0, r.stderr
     text = GOOD.replace('task = ["pendulum", "task.toml"]', 'task = ["pendulum", "task.toml", "cartpole"]')
     # 4 perturbations per step: enough for the pendulums (nx + nu = 3), too few for the cart-pole (5)
     (sweep_dir / "sweep.toml").write_text(text.replace("threads = 1", "threads = 1\nid_samples = 4"))
@@ -265,3 +286,10 @@ def test_plan_resumes_from_a_checkpoint_and_reevaluates_changed_settings(sweep_d
     (out / "runs" / jobs[1].name / "checkpoint.npz").write_bytes(b"")  # interrupted
     assert plan(sweep, out) == {jobs[0].name: "evaluate", jobs[1].name: "resume", jobs[2].name: "train",
                                 jobs[3].name: "train"}
+
+
+def test_the_paper_sweep_file_is_valid() -> None:
+    sweep = load_sweep(Path(__file__).resolve().parents[1] / "benchmarks" / "sweep-paper.toml")
+    assert len(sweep.jobs) == 20 and {j.task.name for j in sweep.jobs} == {"pendulum", "cartpole", "swimmer3",
+                                                                           "swimmer6"}
+    assert len(sweep.evaluate.levels) == 21 and sweep.evaluate.runs == 100

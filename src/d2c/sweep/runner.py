@@ -192,7 +192,6 @@ def run_sweep(sweep: Sweep, out: str | Path, *, address: str | None = None, cpus
         # Ray binds its ports on the machine's network address.
         os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     ray = require_ray() if todo else None
-    token = _prepare_out(out)
     old = _read_json(out / SWEEP_JSON) or {}
     previous = {j.get("name"): j for j in old.get("jobs", []) if isinstance(j, dict)}
     session: dict[str, Any] = {"t0": time.perf_counter(), "started": datetime.now(timezone.utc).isoformat(),
@@ -208,6 +207,7 @@ def run_sweep(sweep: Sweep, out: str | Path, *, address: str | None = None, cpus
     if todo:
         with ray_session(ray, address, cpus, sweep.train.threads) as cluster_cpus:
             session["cluster_cpus"] = cluster_cpus
+            token = _prepare_out(out)  # only now: a refused start leaves no folder behind
             specs = {j.name: job_spec(j, sweep, out, token, states[j.name]) for j in todo}
             _execute(ray, sweep, out, todo, specs, records, save, quiet)
     doc = save()
@@ -270,6 +270,26 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
+def _preflight(address: str, where: str) -> None:
+    """Fail fast when nothing listens at the address: ray.init retries a dead one for over ten minutes."""
+    import socket
+
+    try:  # the host:port ray.init will dial (Ray rewrites "auto", RAY_ADDRESS and localhost)
+        from ray._private.services import canonicalize_bootstrap_address
+
+        target = canonicalize_bootstrap_address(address) or address
+    except Exception as exc:  # noqa: BLE001 - e.g. "auto" with no cluster running here
+        raise SweepError(f"cannot {where}: {_first_line(exc)}; start it with 'ray start --head' or give its address") from None
+    host, _, port = target.rpartition(":")
+    if not host or not port.isdigit():
+        return  # not host:port (e.g. ray://...): leave it to ray.init
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=10).close()
+    except OSError as exc:
+        raise SweepError(f"cannot {where}: nothing answers at {target} ({exc.strerror or exc}); start the cluster "
+                         "('ray start --head' on its head node) or check the address") from None
+
+
 @contextlib.contextmanager
 def ray_session(ray, address: str | None, cpus: int | None, threads: int) -> Iterator[float]:
     """ray.init (a local instance, or the cluster at ``address``), checked to fit a job; yields the cluster's CPUs."""
@@ -289,6 +309,7 @@ def ray_session(ray, address: str | None, cpus: int | None, threads: int) -> Ite
         where = f"connect to the Ray cluster at {address}"
         hint = ("check the address ('ray status' on the head node) and that this machine has the cluster's "
                 "token (~/.ray/auth_token, or RAY_AUTH_TOKEN_PATH)")
+        _preflight(address, where)
     try:
         ray.init(**kwargs)
     except Exception as exc:
