@@ -155,7 +155,7 @@ def test_an_address_where_nothing_listens_fails_fast(sweep_dir: Path) -> None:
                        timeout=120)
     assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
     assert "cannot connect to the Ray cluster" in r.stderr and "nothing answers at" in r.stderr
-    assert time.monotonic() - t0 < 60  # not ray.init's ten minutes of retries
+    assert time.monotonic() - t0 < 60  # not ray.init's minutes of retries
     assert not (sweep_dir / "out").exists()
 
 
@@ -236,6 +236,7 @@ def test_a_local_sweep_trains_evaluates_records_and_skips_what_is_done(sweep_dir
         assert job["status"] == "finished" and job["shared"] is True
         assert_same_policy(out / job["run_dir"], ref)  # 1 thread in the sweep, all cores serially
         assert job["numba"]["compiled"] == 0 and job["numba"]["cache_hits"] > 0  # the kernels came from the cache
+        assert job["threads_used"] == {"numba": 1, "blas": 1}  # capped to the job's one CPU
         assert job["summary"]["final_cost"] == json.loads((ref / "summary.json").read_text())["final_cost"]
         assert [e["noise"] for e in job["evaluation"]["levels"]] == [0.0, 0.25, 0.5]
     assert "cannot determine" in by_name["cartpole-ilqr-s1"]["error"]

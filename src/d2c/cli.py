@@ -374,13 +374,13 @@ def render_cmd(
 
 @app.command("sweep")
 def sweep_cmd(
-    sweep_file: Path = typer.Argument(..., help="Sweep file (TOML): [grid] task/method/seed lists, [train], [evaluate]."),
+    sweep_file: Path = typer.Argument(..., help="Sweep file (TOML): grid table (task, method, seed lists), train and evaluate tables."),
     out: Path = typer.Option(..., "--out", "-o", help="Sweep folder: runs/, sweep.json, sweep.md, noise figures."),
     address: Optional[str] = typer.Option(None, help="Ray cluster to run on (default: RAY_ADDRESS, else a local Ray)."),
     cpus: Optional[int] = typer.Option(None, help="CPUs of the local Ray instance (default: all cores)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
-    """Train (and evaluate) every task x method x seed as Ray jobs; rerun to resume (needs d2c[distributed])."""
+    """Train (and evaluate) every task x method x seed as Ray jobs; rerun to resume (needs Ray: the distributed extra)."""
     from d2c.sweep.runner import main as sweep_main
 
     code = _run(sweep_main, sweep_file, out, address=address, cpus=cpus, quiet=quiet)

@@ -64,6 +64,7 @@ def run_job(spec: dict[str, Any]) -> dict[str, Any]:
         with _capped(spec["threads"]), job_lock(runs / f".{name}.lock", run) as waited:
             t0 += waited  # a job's time is its own work, not the wait for an earlier worker
             record["lock_wait_seconds"] = waited
+            record["threads_used"] = _threads_now()
             if not shared and spec.get("files"):
                 publish_files(spec["files"], run)  # a finished run to evaluate again, sent by the driver
             ckpt = rundir.checkpoint_path(run)
@@ -244,6 +245,15 @@ def _capped(threads: int) -> Iterator[None]:
             yield
     finally:
         numba.set_num_threads(previous)
+
+
+def _threads_now() -> dict[str, int]:
+    """numba's and BLAS's thread caps as the job sees them (a record that the caps hold)."""
+    import numba
+    from threadpoolctl import threadpool_info
+
+    blas = [p["num_threads"] for p in threadpool_info() if p.get("user_api") == "blas"]
+    return {"numba": numba.get_num_threads(), "blas": max(blas, default=0)}
 
 
 def numba_cache_stats() -> dict[str, Any]:

@@ -143,7 +143,7 @@ def _record(job: Job, sweep: Sweep, out: Path, status: str, result: dict[str, An
                            "status": status, "error": None, "run_dir": f"{RUNS_DIR}/{job.name}",
                            "commands": job.commands(sweep.train, sweep.evaluate, run), "reused": False}
     timing = ("seconds", "train_seconds", "evaluate_seconds", "node", "ray_node", "pid", "shared", "numba",
-              "lock_wait_seconds")
+              "lock_wait_seconds", "threads_used")
     if result is not None:
         rec["error"] = result.get("error")
         rec.update({k: result.get(k) for k in timing})
@@ -191,6 +191,10 @@ def run_sweep(sweep: Sweep, out: str | Path, *, address: str | None = None, cpus
         # A local instance stays on loopback: without this (read when ray is imported)
         # Ray binds its ports on the machine's network address.
         os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+        # Ray's memory monitor kills workers when the whole machine is at 95 % memory, whoever
+        # uses it: on a shared machine it killed these ~100 MB jobs over and over (measured)
+        # while another user's process held 21 GB. The kernel's OOM killer still guards.
+        os.environ.setdefault("RAY_memory_monitor_refresh_ms", "0")
     ray = require_ray() if todo else None
     old = _read_json(out / SWEEP_JSON) or {}
     previous = {j.get("name"): j for j in old.get("jobs", []) if isinstance(j, dict)}
@@ -271,7 +275,7 @@ def _first_line(exc: BaseException) -> str:
 
 
 def _preflight(address: str, where: str) -> None:
-    """Fail fast when nothing listens at the address: ray.init retries a dead one for over ten minutes."""
+    """Fail fast when nothing listens at the address: ray.init retries a dead one for many minutes."""
     import socket
 
     try:  # the host:port ray.init will dial (Ray rewrites "auto", RAY_ADDRESS and localhost)
