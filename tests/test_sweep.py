@@ -79,7 +79,8 @@ BAD = [
     ("[grid]\ntask = ['pendulum']\nseed = []\n", "[grid] seed is an empty list, so the grid has no jobs"),
     ("[grid]\ntask = []\n", "[grid] task is an empty list"),
     ("[grid]\ntask = ['pendulm']\n", "unknown task 'pendulm'; did you mean 'pendulum'"),
-    ("[grid]\ntask = ['pendulum']\n[train]\nmax_iteration = 5\n", "[train]: unknown key 'max_iteration'; did you mean 'max_iterations'"),
+    ("[grid]\ntask = ['pendulum']\n[train]\nmax_iteration = 5\n",
+     "[train]: unknown key 'max_iteration'; did you mean 'max_iterations'"),
     ("[grid]\ntask = ['pendulum']\n[train]\nthreads = 0\n", "[train] threads must be a whole number >= 1, got 0"),
     ("[grid]\ntask = ['pendulum']\n[train]\nthreads = '2'\n", "[train] threads must be a whole number >= 1, got '2'"),
     ("[grid]\ntask = ['pendulum']\n[train]\nseed = 3\n", "[train] seed is a grid key; list it in [grid]"),
@@ -93,7 +94,8 @@ BAD = [
     ("[gird]\ntask = ['pendulum']\n", "unknown table 'gird'; did you mean 'grid'"),
     ("task = ['pendulum']\n", "task belongs in the [grid] table"),
     ("[train]\nthreads = 1\n", "no [grid] table"),
-    ("[grid]\ntask = ['pendulum']\n[evaluate]\nnoise = '1:0:0.1'\n", "[evaluate] noise: '1:0:0.1' is not START:STOP:STEP"),
+    ("[grid]\ntask = ['pendulum']\n[evaluate]\nnoise = '1:0:0.1'\n",
+     "[evaluate] noise: '1:0:0.1' is not START:STOP:STEP"),
     ("[grid]\ntask = ['pendulum']\n[evaluate]\nthreads = 2\n", "set threads once, in [train]"),
     ("[grid]\ntask = ['pendulum']\n[evaluate]\nrun = 5\n", "did you mean 'runs'"),
     ("[grid\ntask = ['pendulum']\n", "TOML syntax error"),
@@ -128,7 +130,8 @@ def test_without_ray_the_command_says_how_to_install_it(sweep_dir: Path) -> None
     r = subprocess.run([sys.executable, "-c", code, "sweep", "sweep.toml", "--out", "out"], cwd=sweep_dir,
                        env=cli_env(), capture_output=True, text=True, timeout=120)
     assert r.returncode == 2, r.stderr
-    assert r.stderr == 'd2c: error: d2c sweep runs its jobs on Ray, which is not installed; pip install "d2c[distributed]"\n'
+    assert r.stderr == ('d2c: error: d2c sweep runs its jobs on Ray, which is not installed; '
+                        'pip install "d2c[distributed]"\n')
     assert not (sweep_dir / "out").exists()
 
 
@@ -229,7 +232,8 @@ def test_a_local_sweep_trains_evaluates_records_and_skips_what_is_done(sweep_dir
     doc = json.loads((out / "sweep.json").read_text())
     assert doc["counts"] == {"finished": 4, "failed": 2, "pending": 0, "reused": 0}
     assert doc["address"] == "local" and doc["cluster_cpus"] == 2
-    assert 0 < doc["wall_seconds"] <= wall and doc["job_seconds"] == pytest.approx(sum(j["seconds"] for j in doc["jobs"]))
+    assert 0 < doc["wall_seconds"] <= wall
+    assert doc["job_seconds"] == pytest.approx(sum(j["seconds"] for j in doc["jobs"]))
     by_name = {j["name"]: j for j in doc["jobs"]}
     for name, ref in refs.items():
         job = by_name[name]

@@ -1,4 +1,7 @@
-"""d2c sweep on a real two-node Ray cluster (tests/raycluster.py): identical policies, a killed driver, a killed worker."""
+"""d2c sweep on a real two-node Ray cluster (tests/raycluster.py).
+
+Identical policies to serial trainings, a killed driver, a killed worker.
+"""
 
 from __future__ import annotations
 

@@ -53,10 +53,14 @@ def markdown(doc: dict[str, Any]) -> str:
     c = doc["counts"]
     lines = [f"# Sweep {doc['sweep_file']}", ""]
     lines.append(f"{len(doc['jobs'])} jobs: {c['finished']} finished ({c['reused']} by an earlier invocation), "
-                 f"{c['failed']} failed, {c['pending']} pending. Last invocation: {doc['jobs_run']} jobs on "
-                 f"{doc['address']}" + (f" ({doc['cluster_cpus']:g} CPUs)" if doc.get("cluster_cpus") else "")
-                 + f", wall time {doc['wall_seconds']:.1f} s, job times sum to {doc['job_seconds']:.1f} s"
-                 + (f" ({doc['speedup']:.2f}x side by side)." if doc.get("speedup") else "."))
+                 f"{c['failed']} failed, {c['pending']} pending.")
+    lines += ["", "| invocation started | on | jobs run | wall time s | job times summed s | summed / wall |",
+              "|---|---|---|---|---|---|"]
+    for inv in doc.get("invocations", []):
+        cpus = f" ({inv['cluster_cpus']:g} CPUs)" if inv.get("cluster_cpus") else ""
+        ratio = f"{inv['job_seconds'] / inv['wall_seconds']:.2f}" if inv["jobs_run"] and inv["wall_seconds"] else "-"
+        lines.append(f"| {inv['started'][:19]} | {inv['address']}{cpus} | {inv['jobs_run']} | "
+                     f"{inv['wall_seconds']:.1f} | {inv['job_seconds']:.1f} | {ratio} |")
     lines += ["", "Mean ± std over the finished seeds. Time: open + closed loop of `d2c train` (the job's threads: "
               f"{doc['train']['threads']}).", "",
               "| task | method | seeds finished | time s | iterations | final cost | terminal error |",
@@ -66,7 +70,8 @@ def markdown(doc: dict[str, Any]) -> str:
         done = [j["summary"] for j in jobs if j["status"] == "finished"]
         lines.append(f"| {task} | {method} | {len(done)}/{len(jobs)} | "
                      f"{_pm([s.get('open_loop_seconds', 0) + s.get('closed_loop_seconds', 0) for s in done], '.3g')} | "
-                     f"{_pm([s.get('iterations') for s in done], '.4g')} | {_pm([s.get('final_cost') for s in done])} | "
+                     f"{_pm([s.get('iterations') for s in done], '.4g')} | "
+                     f"{_pm([s.get('final_cost') for s in done])} | "
                      f"{_pm([s.get('terminal_error') for s in done])} |")
     if doc.get("evaluate"):
         lines += _noise_table(doc, groups)

@@ -50,7 +50,8 @@ def main(sweep_file: str | Path, out: str | Path, address: str | None = None, cp
           f"wall {data['wall_seconds']:.1f} s, job times sum to {data['job_seconds']:.1f} s -> {out / 'sweep.md'}")
     if c["failed"]:
         first = next(j for j in data["jobs"] if j["status"] == "failed")
-        print(f"d2c: error: {c['failed']} of {len(data['jobs'])} jobs failed (first: {first['name']}: {first['error']}); "
+        print(f"d2c: error: {c['failed']} of {len(data['jobs'])} jobs failed "
+              f"(first: {first['name']}: {first['error']}); "
               f"see {out / SWEEP_JSON}, fix the cause and rerun the same command (finished jobs are kept)",
               file=sys.stderr)
         return 1
@@ -61,7 +62,8 @@ def require_ray():
     try:
         import ray
     except ImportError:
-        raise SweepError('d2c sweep runs its jobs on Ray, which is not installed; pip install "d2c[distributed]"') from None
+        raise SweepError('d2c sweep runs its jobs on Ray, which is not installed; '
+                         'pip install "d2c[distributed]"') from None
     return ray
 
 
@@ -103,7 +105,8 @@ def _check_reusable(run: Path, job: Job, sweep: Sweep) -> None:
     now = _config_dict(job, sweep)
     for k in sorted(set(saved) | set(now)):
         if saved.get(k) != now.get(k):
-            raise SweepError(f"{run} was trained with {k} = {saved.get(k)!r}, the sweep file now says {now.get(k)!r}; {fix}")
+            raise SweepError(f"{run} was trained with {k} = {saved.get(k)!r}, the sweep file now says "
+                             f"{now.get(k)!r}; {fix}")
 
 
 def job_spec(job: Job, sweep: Sweep, out: Path, token: str, state: str) -> dict[str, Any]:
@@ -116,7 +119,8 @@ def job_spec(job: Job, sweep: Sweep, out: Path, token: str, state: str) -> dict[
     return {"name": job.name, "task": job.task.payload(), "config": asdict(job.config(sweep.train)),
             "threads": sweep.train.threads, "checkpoint_seconds": sweep.train.checkpoint_seconds,
             "train_plot": sweep.train.plot, "out": str(out), "token": token, "files": files,
-            "evaluate": None if ev is None else {"levels": ev.levels, "runs": ev.runs, "seed": ev.seed, "plot": ev.plot}}
+            "evaluate": None if ev is None else {"levels": ev.levels, "runs": ev.runs, "seed": ev.seed,
+                                                 "plot": ev.plot}}
 
 
 def _prepare_out(out: Path) -> str:
@@ -283,7 +287,8 @@ def _preflight(address: str, where: str) -> None:
 
         target = canonicalize_bootstrap_address(address) or address
     except Exception as exc:  # noqa: BLE001 - e.g. "auto" with no cluster running here
-        raise SweepError(f"cannot {where}: {_first_line(exc)}; start it with 'ray start --head' or give its address") from None
+        raise SweepError(f"cannot {where}: {_first_line(exc)}; start it with 'ray start --head' "
+                         "or give its address") from None
     host, _, port = target.rpartition(":")
     if not host or not port.isdigit():
         return  # not host:port (e.g. ray://...): leave it to ray.init

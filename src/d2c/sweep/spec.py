@@ -193,7 +193,8 @@ def load_sweep(path: str | Path) -> Sweep:
         if other is not ref:
             same = "the same task" if other.fingerprint == ref.fingerprint else "two different tasks"
             raise SweepError(f"{where}: [grid] task {other.given!r} and {ref.given!r} are {same} named "
-                             f"{ref.label!r}; list it once, or give one of them another name (name = ... in its task file)")
+                             f"{ref.label!r}; list it once, or give one of them another name "
+                             "(name = ... in its task file)")
     return Sweep(path=path, tasks=refs, methods=methods, seeds=seeds, train=train, evaluate=evaluate)
 
 
