@@ -59,6 +59,7 @@ class LocalCluster:
         env["RAY_AUTH_TOKEN_PATH"] = str(self.token)
         env["RAY_USAGE_STATS_ENABLED"] = "0"
         env["RAY_memory_monitor_refresh_ms"] = "0"  # as d2c sweep does locally (docs/sweep.md)
+        env["RAY_TMPDIR"] = str(self.root)  # drivers too: nothing in /tmp/ray
         env["PYTHONPATH"] = str(SRC) + os.pathsep + env.get("PYTHONPATH", "")  # the workers import this checkout
         env["MUJOCO_GL"] = "egl"
         env.pop("RAY_ADDRESS", None)

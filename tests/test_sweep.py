@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import json
 import secrets
+import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -63,14 +65,17 @@ def sweep_dir(tmp_path: Path) -> Path:
     return tmp_path
 
 
-def ray_env(tmp: Path) -> dict[str, str]:
-    """The CLI's environment with a Ray token of its own (so ~/.ray is never written)."""
-    token = tmp / "ray-token"
+@pytest.fixture
+def ray_env():
+    """The CLI's environment with a Ray token and temp folder of its own (~/.ray, /tmp/ray untouched)."""
+    root = Path(tempfile.mkdtemp(prefix="d2cr-", dir="/tmp"))  # short: Ray's socket paths live under it
+    token = root / "token"
     token.write_text(secrets.token_hex(32))
     env = cli_env()
-    env.update(RAY_AUTH_TOKEN_PATH=str(token), RAY_USAGE_STATS_ENABLED="0")
+    env.update(RAY_AUTH_TOKEN_PATH=str(token), RAY_USAGE_STATS_ENABLED="0", RAY_TMPDIR=str(root))
     env.pop("RAY_ADDRESS", None)
-    return env
+    yield env
+    shutil.rmtree(root, ignore_errors=True)
 
 
 # ------------------------------------------------------------- the sweep file
@@ -147,14 +152,14 @@ def test_out_must_be_new_empty_or_a_sweep_folder(sweep_dir: Path) -> None:
     assert r.returncode == 2 and "--cpus sizes a local Ray instance" in r.stderr
 
 
-def test_an_address_where_nothing_listens_fails_fast(sweep_dir: Path) -> None:
+def test_an_address_where_nothing_listens_fails_fast(sweep_dir: Path, ray_env: dict[str, str]) -> None:
     pytest.importorskip("ray")
     with socket.socket() as sock:  # a port that was free a moment ago
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     t0 = time.monotonic()
     r = subprocess.run([sys.executable, "-m", "d2c.cli", "sweep", "sweep.toml", "--out", "out", "--address",
-                        f"127.0.0.1:{port}"], cwd=sweep_dir, env=ray_env(sweep_dir), capture_output=True, text=True,
+                        f"127.0.0.1:{port}"], cwd=sweep_dir, env=ray_env, capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
     assert "cannot connect to the Ray cluster" in r.stderr and "nothing answers at" in r.stderr
@@ -175,7 +180,11 @@ def test_the_grid_names_and_commands_of_the_jobs(sweep_dir: Path) -> None:
 
 
 # ------------------------------------------------------------- one job, no Ray
-def test_a_job_on_a_node_that_does_not_see_the_sweep_folder_sends_its_files_back(sweep_dir: Path) -> None:
+def test_a_job_on_a_node_that_does_not_see_the_sweep_folder_sends_its_files_back(sweep_dir: Path,
+                                                                                monkeypatch) -> None:
+    node_tmp = sweep_dir / "node-tmp"  # the node's own temporary folder
+    node_tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(node_tmp))
     sweep = load_sweep(sweep_dir / "sweep.toml")
     job = sweep.jobs[2]
     out = sweep_dir / "out"
@@ -185,6 +194,7 @@ def test_a_job_on_a_node_that_does_not_see_the_sweep_folder_sends_its_files_back
     record = run_job(spec)
     assert record["status"] == "finished" and record["shared"] is False, record
     assert not (out / "runs" / job.name).exists()  # written on the node, not here
+    assert list(node_tmp.iterdir()) == []  # and nothing left behind there
     assert {"policy.npz", "model.xml", "task.json", "summary.json", "evaluation.json"} <= set(record["files"])
     publish_files(record["files"], out / "runs" / job.name)
     ref = serial_train(str(sweep_dir / "task.toml"), sweep_dir / "ref", method="ilqr", seed=0)
@@ -206,7 +216,8 @@ def test_a_job_that_fails_returns_its_one_line_error(sweep_dir: Path) -> None:
 
 
 # ------------------------------------------------------------- a local Ray instance
-def test_a_local_sweep_trains_evaluates_records_and_skips_what_is_done(sweep_dir: Path) -> None:
+def test_a_local_sweep_trains_evaluates_records_and_skips_what_is_done(sweep_dir: Path,
+                                                                     ray_env: dict[str, str]) -> None:
     pytest.importorskip("ray")
     # The workers run this checkout's source, like the CLI tests: warm its numba cache the same way
     # (the test process may import an installed copy, whose cache is another one).
@@ -220,7 +231,7 @@ def test_a_local_sweep_trains_evaluates_records_and_skips_what_is_done(sweep_dir
         for seed in (0, 1):
             refs[f"{name}-ilqr-s{seed}"] = serial_train(arg, sweep_dir / f"ref-{name}-{seed}", seed=seed, id_samples=4)
 
-    env = ray_env(sweep_dir)
+    env = ray_env
     t0 = time.monotonic()
     r = subprocess.run([sys.executable, "-m", "d2c.cli", "sweep", "sweep.toml", "--out", "out", "--cpus", "2", "-q"],
                        cwd=sweep_dir, env=env, capture_output=True, text=True, timeout=300)

@@ -77,7 +77,7 @@ def run_job(spec: dict[str, Any]) -> dict[str, Any]:
                 log.event("evaluated", seconds=record["evaluate_seconds"])
         if not shared:
             record["files"] = {p.name: p.read_bytes() for p in sorted(run.iterdir()) if p.is_file()}
-            shutil.rmtree(run, ignore_errors=True)
+            _remove_local(runs, name)
         record["status"] = "finished"
     except Exception as exc:
         record["error"] = one_line(exc)
@@ -86,9 +86,18 @@ def run_job(spec: dict[str, Any]) -> dict[str, Any]:
     record["seconds"] = time.perf_counter() - t0
     record["numba"] = numba_cache_stats()
     record["ray_node"] = _ray_node()
-    if log is not None:
+    if log is not None and (record.get("shared") or record["status"] != "finished"):
         log.event("end", status=record["status"], seconds=record["seconds"])
     return record
+
+
+def _remove_local(runs: Path, name: str) -> None:
+    """Drop a node-local job (its files travel in the result); a failed one stays, to resume on a retry here."""
+    shutil.rmtree(runs / name, ignore_errors=True)
+    for leftover in (runs / f"{name}.log", runs / f".{name}.lock"):
+        leftover.unlink(missing_ok=True)
+    with contextlib.suppress(OSError):
+        runs.rmdir()  # the last job of this sweep on this node
 
 
 def _train(spec: dict[str, Any], run: Path) -> float:
