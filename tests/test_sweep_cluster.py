@@ -126,8 +126,9 @@ def test_a_killed_driver_leaves_finished_jobs_alone_on_rerun(cluster: LocalClust
     doc = json.loads((out / "sweep.json").read_text())
     # the killed driver recorded what it finished (sweep.json after every job)...
     assert len(doc["invocations"]) == 2 and doc["invocations"][0]["jobs_run"] >= 1
-    # ...but its finished jobs are known (a job of the dead driver's worker may finish after the kill, too)
-    assert set(done) <= {j["name"] for j in doc["jobs"] if j["reused"]} != set(names)
+    # ...and its finished jobs are reused. (Jobs a dead driver's workers were running may still finish
+    # after the kill, on a loaded machine even all of them: those are reused too, so no "some ran again".)
+    assert set(done) <= {j["name"] for j in doc["jobs"] if j["reused"]}
     for job in doc["jobs"]:
         assert_same_policy(out / job["run_dir"], refs(job["task"], job["seed"]))
 
