@@ -20,6 +20,8 @@ PAPER = {  # name: (horizon, control_dt, nx, nu, limit)
     "swimmer6": (900, 0.01, 16, 5, 20.0),
     "swimmer3-fine": (1600, 0.005, 10, 2, 10.0),
     "swimmer6-fine": (1500, 0.006, 16, 5, 20.0),
+    "acrobot": (1000, 0.01, 4, 1, 1.0),
+    "fish": (600, 0.02, 26, 5, 1.0),
 }
 
 

@@ -42,3 +42,5 @@ def load(name: str) -> Task:
 from d2c.tasks import pendulum  # noqa: E402,F401,I001
 from d2c.tasks import cartpole  # noqa: E402,F401
 from d2c.tasks import swimmer  # noqa: E402,F401
+from d2c.tasks import acrobot  # noqa: E402,F401
+from d2c.tasks import fish  # noqa: E402,F401
