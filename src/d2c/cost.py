@@ -18,6 +18,8 @@ entries, see :mod:`d2c.system`) and use the Gauss-Newton Hessian ``2 w J'J``.
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 from dataclasses import dataclass, field
 
 import mujoco
@@ -145,6 +147,37 @@ class Cost:
     def terminal_error(self, x_T: np.ndarray, sensordata_T: np.ndarray) -> np.ndarray:
         """The task's terminal error: norm of the terminal residuals (the paper's metric)."""
         return np.linalg.norm(self.terminal_residual(x_T, sensordata_T), axis=-1)
+
+    # ------------------------------------------------------ unwrapped goals
+    def goal_copies(self, x0: np.ndarray) -> list[dict[str, float]]:
+        """The ways to reach the wrapped joint targets from x0 without an extra turn.
+
+        A hinge target theta* is reached at every theta* + 2 pi k. For each hinge
+        term with a position weight: the nearest copy at or below the start angle
+        and the nearest at or above it (one copy if the start is on one). Returns
+        every combination, as {joint name: unwrapped target}, for
+        :meth:`with_targets` ([{}] when no term wraps).
+        """
+        choices = []
+        for j in self.joints:
+            if not (j.wrap and (j.running > 0 or j.terminal > 0)):
+                continue
+            theta = float(x0[j.qpos_adr])
+            below = j.target + 2.0 * np.pi * np.floor((theta - j.target) / (2.0 * np.pi))
+            above = j.target + 2.0 * np.pi * np.ceil((theta - j.target) / (2.0 * np.pi))
+            choices.append([(j.name, float(below))] + ([(j.name, float(above))] if above != below else []))
+        return [dict(c) for c in itertools.product(*choices)]
+
+    def with_targets(self, targets: dict[str, float]) -> "Cost":
+        """This cost with the named hinge terms unwrapped: a plain squared difference to the given angle.
+
+        Used as a first stage (:mod:`d2c.optimize.multistart`): a wrapped error has
+        a copy of the goal at every turn, and a local optimiser from a poor start
+        can end at a farther copy, paying running cost for an extra turn.
+        """
+        joints = [dataclasses.replace(j, wrap=False, target=targets[j.name]) if j.name in targets else j
+                  for j in self.joints]
+        return Cost(model=self.model, R=self.R, joints=joints, positions=list(self.positions))
 
     # ---------------------------------------------------------- derivatives
     def derivatives(
