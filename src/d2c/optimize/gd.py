@@ -210,6 +210,19 @@ def _plateau(s: dict, it: int, options: GDOptions) -> None:
             s["mom"][:] = 0.0
 
 
+def rebase(problem: Problem, state: GDState, options: GDOptions) -> GDState:
+    """``state``'s best iterate as the start of a run on ``problem`` (the same dynamics and start, another cost).
+
+    The iterate goes on from the best point with the new cost; Adam's moments and
+    the plateau count start afresh. No rollouts.
+    """
+    cost = float(problem.cost.total(state.x, state.best_u, state.sensordata))
+    return dataclasses.replace(
+        state, u=state.best_u, cost=cost, history=[cost], lr=options.learning_rate, last_progress=state.iteration,
+        mom=np.zeros_like(state.u), sec=np.zeros_like(state.u), done=False, converged=False, message="",
+    )
+
+
 def step(problem: Problem, state: GDState, options: GDOptions) -> GDState:
     """One iteration from ``state`` (a new state; ``state`` is left as it was)."""
     return serve(problem.system, step_steps(problem, state, options))

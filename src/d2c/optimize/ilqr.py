@@ -199,9 +199,12 @@ def init_steps(problem: Problem, u0: np.ndarray, options: ILQROptions,
     if AB is None:
         raise SimulationDiverged("the perturbed rollouts around the initial controls diverge; lower init_noise or "
                                  "the control limits, or reduce the model timestep", count=counts.diverged)
+    # No step yet: last_alpha = 0 keeps the full-step convergence test off, so
+    # last_decrease is never read; it is finite so that a state that never
+    # steps can still be checkpointed (a race checkpoints every start).
     return ILQRState(
         iteration=0, u=u, x=x, full=full, sensordata=sens, cost=cost, A=AB[0], B=AB[1], mu=options.mu_init,
-        mu_delta=1.0, k_warm=np.zeros_like(u), history=[cost], last_decrease=np.inf, last_alpha=0.0, last_mu=0.0,
+        mu_delta=1.0, k_warm=np.zeros_like(u), history=[cost], last_decrease=0.0, last_alpha=0.0, last_mu=0.0,
         predicted=0.0, clamped=0, rollouts=counts.rollouts, physics_steps=counts.physics_steps,
         diverged=counts.diverged, rng=rng,
     )
@@ -297,6 +300,20 @@ def step_steps(problem: Problem, state: ILQRState, options: ILQROptions) -> Gene
         cost=step.cost, A=step.A, B=step.B, mu=mu, mu_delta=delta, k_warm=bp.k, history=state.history + [step.cost],
         last_decrease=cost - step.cost, last_alpha=step.alpha, last_mu=last_mu, predicted=predicted,
         clamped=bp.clamped,
+    )
+
+
+def rebase(problem: Problem, state: ILQRState, options: ILQROptions) -> ILQRState:
+    """``state``'s nominal as the start of a run on ``problem`` (the same dynamics and start, another cost).
+
+    The trajectory and its linearisation carry over (they do not depend on the
+    cost); the cost, the history and the convergence tests start afresh, and the
+    regularisation starts again from mu_init. No rollouts.
+    """
+    cost = float(problem.cost.total(state.x, state.u, state.sensordata))
+    return dataclasses.replace(
+        state, cost=cost, history=[cost], mu=options.mu_init, mu_delta=1.0, last_decrease=0.0, last_alpha=0.0,
+        last_mu=0.0, predicted=0.0, done=False, converged=False, message="",
     )
 
 

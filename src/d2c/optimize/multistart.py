@@ -2,23 +2,34 @@
 
 A local method ends in the basin it starts in. Here N starts are advanced in
 lockstep (:func:`d2c.optimize.batch.serve_many`: their rollouts and
-identifications share batched simulator calls), and every ``rung`` iterations
-the worse half of the survivors is dropped (successive halving), until one
-start is left; it then runs on to convergence. A start that converges or stops
-early keeps its place in the race with its final cost. With N = 1 this is the
-plain single-start solve, bit for bit.
+identifications share batched simulator calls), and every ``rung`` rounds (a
+round is one iteration of every live start) the worse part of the survivors is
+dropped (successive halving, ``keep`` of them stay), until one start is left; it
+then runs on to convergence. A start that converges early keeps its place in
+the race with its final cost.
 
-The race state (every start's optimiser state, who is alive, the round) is a
-dict of arrays and scalars like an optimiser state, so multi-start runs are
-checkpointed and resumed bit for bit too.
+The race can run in *stages* (continuation): each stage gives every start its
+own :class:`~d2c.optimize.problem.Problem` (the same dynamics, another cost),
+and at the stage's last round every surviving start is carried over to the next
+stage's problem from where it is (``method.rebase``: the same trajectory and
+linearisation, the new cost). Costs are compared only within a stage. The last
+stage is the problem to solve; the best start on it wins.
+
+A start whose initial controls cannot be used (their rollout diverges) drops
+out before the first round and is reported in ``RaceState.failed``; the race
+fails only if every start does.
+
+The race state (every start's optimiser state, who is alive, the round, the
+stage) is a dict of arrays and plain values like an optimiser state, so
+multi-start runs are checkpointed and resumed bit for bit too.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import ModuleType
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -31,12 +42,28 @@ from d2c.optimize.state import from_dict, to_dict
 class RaceOptions:
     """How starts are raced.
 
-    rung: iterations between two eliminations.
+    rung: rounds between two eliminations.
     keep: fraction of the survivors kept at each elimination (at least one).
     """
 
     rung: int = 3
     keep: float = 0.5
+
+
+@dataclass
+class Stage:
+    """One stage of a race: a problem per start, and its length.
+
+    problems: the problem of every start (index as in the starts).
+    rounds: the round after which the next stage begins (None: once every live
+        start is done; the last stage always runs to the end).
+    eliminate: whether the rung eliminations happen during this stage (a stage
+        whose early costs do not predict its final ones should not race).
+    """
+
+    problems: Sequence[Problem]
+    rounds: int | None = None
+    eliminate: bool = True
 
 
 def survivors(costs: dict[int, float], keep: float) -> list[int]:
@@ -47,87 +74,139 @@ def survivors(costs: dict[int, float], keep: float) -> list[int]:
 
 @dataclass
 class RaceState:
-    """starts: every start's optimiser state; alive: indices still racing; round: rounds done."""
+    """The race after a round.
+
+    starts: every start's optimiser state (None for a failed start);
+    alive: indices still racing; round: rounds done; stage: the current stage;
+    eliminated_at: round at which each dropped start left;
+    failed: why a start could not begin; initial_costs: every start's initial
+    controls on the last stage's problem (the one to solve); stage_history:
+    every start's cost history in each stage it finished.
+    """
 
     starts: list[Any]
     alive: list[int]
-    round: int
-    eliminated_at: dict[int, int]
+    round: int = 0
+    stage: int = 0
+    eliminated_at: dict[int, int] = field(default_factory=dict)
+    failed: dict[int, str] = field(default_factory=dict)
+    initial_costs: dict[int, float] = field(default_factory=dict)
+    stage_history: dict[int, list[list[float]]] = field(default_factory=dict)
 
     @property
     def best(self) -> int:
         return min(self.alive, key=lambda i: (self.starts[i].cost, i))
 
     def to_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"race_round": self.round, "race_alive": list(self.alive), "race_starts": len(self.starts),
-                               "race_eliminated_at": {str(k): v for k, v in self.eliminated_at.items()}}
+        out: dict[str, Any] = {
+            "race_starts": len(self.starts), "race_alive": list(self.alive), "race_round": self.round,
+            "race_stage": self.stage, "race_eliminated_at": {str(k): v for k, v in self.eliminated_at.items()},
+            "race_failed": {str(k): v for k, v in self.failed.items()},
+            "race_initial_costs": {str(k): v for k, v in self.initial_costs.items()},
+            "race_stage_history": {str(k): [list(h) for h in v] for k, v in self.stage_history.items()},
+            # what a reader of any checkpoint looks for (d2c.train reports "checkpoint at iteration N")
+            "iteration": self.round, "cost": float(self.starts[self.best].cost),
+        }
         for i, s in enumerate(self.starts):
-            out.update({f"s{i}/{k}": v for k, v in to_dict(s).items()})
-        # the surviving best start's fields, unprefixed: what a single-start reader expects (iteration, cost, ...)
-        out.update(to_dict(self.starts[self.best]))
+            if s is not None:
+                out.update({f"s{i}/{k}": v for k, v in to_dict(s).items()})
         return out
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], state_type: type) -> "RaceState":
-        n = int(d["race_starts"])
-        starts = [from_dict(state_type, {k[len(f"s{i}/"):]: v for k, v in d.items() if k.startswith(f"s{i}/")})
-                  for i in range(n)]
+        failed = {int(k): str(v) for k, v in d["race_failed"].items()}
+        starts = [None if i in failed else
+                  from_dict(state_type, {k[len(f"s{i}/"):]: v for k, v in d.items() if k.startswith(f"s{i}/")})
+                  for i in range(int(d["race_starts"]))]
         return cls(starts=starts, alive=[int(i) for i in d["race_alive"]], round=int(d["race_round"]),
-                   eliminated_at={int(k): int(v) for k, v in d["race_eliminated_at"].items()})
+                   stage=int(d["race_stage"]), eliminated_at={int(k): int(v) for k, v in d["race_eliminated_at"].items()},
+                   failed=failed, initial_costs={int(k): float(v) for k, v in d["race_initial_costs"].items()},
+                   stage_history={int(k): [[float(c) for c in h] for h in v]
+                                  for k, v in d["race_stage_history"].items()})
 
 
-def init(method: ModuleType, problem: Problem, u0s: list[np.ndarray], options: Any,
-         rngs: list[np.random.Generator]) -> RaceState:
-    """Every start at iteration 0 (rolled out and linearised together)."""
-    states = serve_many(problem.system, [method.init_steps(problem, u, options, r) for u, r in zip(u0s, rngs)])
-    return RaceState(starts=states, alive=list(range(len(states))), round=0, eliminated_at={})
+def init(method: ModuleType, stages: Sequence[Stage], u0s: Sequence[np.ndarray], options: Any,
+         rngs: Sequence[np.random.Generator]) -> RaceState:
+    """Every start at iteration 0 (rolled out and linearised together); failed starts are set aside."""
+    problems = stages[0].problems
+    system = problems[0].system
+    results = serve_many(system, [method.init_steps(p, u, options, r) for p, u, r in zip(problems, u0s, rngs)],
+                         errors="return")
+    failed = {i: str(r) for i, r in enumerate(results) if isinstance(r, Exception)}
+    if len(failed) == len(results):
+        raise results[0]
+    starts = [None if i in failed else r for i, r in enumerate(results)]
+    initial = {i: float(stages[-1].problems[i].cost.total(s.x, s.u, s.sensordata))
+               for i, s in enumerate(starts) if s is not None}
+    return RaceState(starts=starts, alive=[i for i in range(len(starts)) if i not in failed], failed=failed,
+                     initial_costs=initial)
 
 
-def step(method: ModuleType, problem: Problem, race: RaceState, options: Any, race_options: RaceOptions) -> RaceState:
-    """One round: an iteration of every live start (batched), then an elimination if a rung is complete."""
+def _stage_over(stages: Sequence[Stage], race: RaceState, starts: list[Any], rnd: int) -> bool:
+    stage = stages[race.stage]
+    if race.stage == len(stages) - 1:
+        return False
+    return (stage.rounds is not None and rnd >= stage.rounds) or all(starts[i].done for i in race.alive)
+
+
+def step(method: ModuleType, stages: Sequence[Stage], race: RaceState, options: Any,
+         race_options: RaceOptions) -> RaceState:
+    """One round: an iteration of every live start (batched), an elimination if a rung is complete,
+    and the move to the next stage at the end of one."""
+    problems = stages[race.stage].problems
     live = [i for i in race.alive if not race.starts[i].done]
-    new = serve_many(problem.system, [method.step_steps(problem, race.starts[i], options) for i in live])
+    new = serve_many(problems[0].system, [method.step_steps(problems[i], race.starts[i], options) for i in live])
     starts = list(race.starts)
     for i, s in zip(live, new):
         starts[i] = s
     alive, eliminated = list(race.alive), dict(race.eliminated_at)
     rnd = race.round + 1
-    if len(alive) > 1 and rnd % max(1, race_options.rung) == 0:
+    if stages[race.stage].eliminate and len(alive) > 1 and rnd % max(1, race_options.rung) == 0:
         kept = survivors({i: starts[i].cost for i in alive}, race_options.keep)
         eliminated.update({i: rnd for i in alive if i not in kept})
         alive = kept
-    return RaceState(starts=starts, alive=alive, round=rnd, eliminated_at=eliminated)
+    stage, history = race.stage, {k: [list(h) for h in v] for k, v in race.stage_history.items()}
+    if _stage_over(stages, race, starts, rnd):
+        for i in alive:
+            history.setdefault(i, []).append(list(starts[i].history))
+            starts[i] = method.rebase(stages[stage + 1].problems[i], starts[i], options)
+        stage += 1
+    return RaceState(starts=starts, alive=alive, round=rnd, stage=stage, eliminated_at=eliminated,
+                     failed=dict(race.failed), initial_costs=dict(race.initial_costs), stage_history=history)
 
 
-def done(race: RaceState) -> bool:
-    return all(race.starts[i].done for i in race.alive)
+def done(stages: Sequence[Stage], race: RaceState) -> bool:
+    return race.stage == len(stages) - 1 and all(race.starts[i].done for i in race.alive)
 
 
 def solve(
-    method: ModuleType, problem: Problem, u0s: list[np.ndarray], options: Any, rngs: list[np.random.Generator],
-    race_options: RaceOptions | None = None, callback: Callable[[int, float, dict], Any] | None = None,
-    checkpoint: Callable[[dict], None] | None = None, resume: dict | None = None,
-) -> tuple[Any, RaceState]:
-    """Race the starts to the end; (the winner's final optimiser state, the final race state).
+    method: ModuleType, stages: Sequence[Stage], u0s: Sequence[np.ndarray], options: Any,
+    rngs: Sequence[np.random.Generator], race_options: RaceOptions | None = None,
+    callback: Callable[[int, float, dict], Any] | None = None, checkpoint: Callable[[dict], None] | None = None,
+    resume: dict | None = None,
+) -> RaceState:
+    """Race the starts through the stages to the end; the final race state (its ``best`` start won).
 
-    ``callback(round, best cost, info)`` and ``checkpoint(race dict)`` after every
-    round, as in :func:`d2c.optimize.solve`; ``resume`` takes such a dict.
+    ``callback(round, best cost, info)`` (a True return stops) and
+    ``checkpoint(race dict)`` after every round that changed something, as in
+    :func:`d2c.optimize.solve`; ``resume`` takes such a dict.
     """
     race_options = race_options or RaceOptions()
     if resume is None:
-        race = init(method, problem, u0s, options, rngs)
+        race = init(method, stages, u0s, options, rngs)
     else:
         race = RaceState.from_dict(resume, method.State)
-    while not done(race):
-        before = [race.starts[i].iteration for i in race.alive]
-        race = step(method, problem, race, options, race_options)
-        if [race.starts[i].iteration for i in race.alive] == before and len(race.alive) == len(before):
+    while not done(stages, race):
+        before = race
+        race = step(method, stages, race, options, race_options)
+        if (race.alive == before.alive and race.stage == before.stage
+                and all(race.starts[i].iteration == before.starts[i].iteration for i in race.alive)):
             continue  # only convergence flags changed: nothing to report
         if checkpoint is not None:
             checkpoint(race.to_dict())
         best = race.starts[race.best]
-        info = {**method.info(problem, best), "alive": len(race.alive), "best_start": race.best}
+        info = {**method.info(stages[race.stage].problems[race.best], best), "alive": len(race.alive),
+                "best_start": race.best, "stage": race.stage}
         if callback is not None and callback(race.round, best.cost, info):
             break
-    return race.starts[race.best], race
-
+    return race
