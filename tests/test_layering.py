@@ -28,7 +28,7 @@ LAYERS = [
     ["d2c.policy"],
     ["d2c.rundir"],
     ["d2c.checkpoint"],
-    ["d2c.train"],
+    ["d2c.train", "d2c.starts"],
     ["d2c.evaluate", "d2c.envs", "d2c.baselines", "d2c.compare", "d2c.plots", "d2c.render"],
     ["d2c", "d2c.cli"],
 ]

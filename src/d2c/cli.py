@@ -170,6 +170,8 @@ def train_cmd(
     checkpoint_seconds: float = typer.Option(
         1.0, help="Rewrite DIR/checkpoint.npz after an iteration at most this often (0: after every iteration)."
     ),
+    starts: Optional[int] = typer.Option(None, help="Initial control sequences raced side by side (default: a rule by task, docs/multistart.md; 1: one start)."),
+    warm_start: str = typer.Option("auto", help="Stage before the race: auto, none, unwrap (angle goals without the wrap first), cem (sampling)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     plot: bool = typer.Option(False, "--plot", help="Also draw the cost per iteration to DIR/cost.png."),
 ) -> None:
@@ -190,7 +192,7 @@ def train_cmd(
         if learning_rate is not None and method != "gd":
             raise ValueError(f"--learning-rate is a gd option; add --method gd or drop it (method is {method})")
         config = TrainConfig(task=task, method=method, seed=seed, threads=threads, max_iterations=max_iterations, learning_rate=learning_rate,
-                             id_samples=id_samples, id_sigma=id_sigma)
+                             id_samples=id_samples, id_sigma=id_sigma, starts=starts, warm_start=warm_start)
         t = load_task(task)
         from tqdm import tqdm
 

@@ -31,7 +31,7 @@ from typing import Any, Callable
 import mujoco
 import numpy as np
 
-from d2c import checkpoint, rundir
+from d2c import checkpoint, rundir, starts
 from d2c.identify import collect_perturbations, identify_ltv
 from d2c.lqr import tvlqr
 from threadpoolctl import threadpool_limits
@@ -73,6 +73,9 @@ class TrainConfig:
         as a fraction of the half-range); default: the method's own (iLQR:
         forward differences at 1e-7, a separate final identification: central
         differences at 1e-6).
+    starts: initial control sequences raced side by side (default: the rule
+        of :func:`d2c.starts.default_starts`); 1 is the plain single start.
+    warm_start: ``auto``, ``none``, ``unwrap`` or ``cem`` (see :mod:`d2c.starts`).
     """
 
     task: str
@@ -83,6 +86,8 @@ class TrainConfig:
     id_samples: int | None = None
     id_sigma: float | None = None
     learning_rate: float | None = None
+    starts: int | None = None
+    warm_start: str = "auto"
 
 
 @dataclass
@@ -160,14 +165,27 @@ def train(
     streams, so a resumed run ends with the same policy bit for bit.
     """
     method, opts = method_options(config)
+    if config.starts is not None and (isinstance(config.starts, bool) or not isinstance(config.starts, int)
+                                      or config.starts < 1):
+        raise TrainError(f"--starts must be a whole number >= 1, got {config.starts!r}")
+    if config.warm_start not in starts.WARM_STARTS:
+        raise TrainError(f"--warm-start must be one of {', '.join(starts.WARM_STARTS)}, got {config.warm_start!r}")
+    n = config.starts if config.starts is not None else starts.default_starts(task, config.method)
+    warm = starts.resolve_warm_start(config.warm_start, task, n)
     rng = np.random.default_rng(config.seed)
     # Separate streams, so changing one stage's sample count leaves the others alone.
     rng_init, rng_open, rng_id = (np.random.default_rng(s) for s in rng.bit_generator.seed_seq.spawn(3))
+    race = None
     with task.system(config.threads) as system, threadpool_limits(limits=1, user_api="blas"):
         u0 = initial_controls(task, rng_init)
+        problem = Problem.from_task(task, system)
         t0 = time.perf_counter()
-        result = optimize.solve(method, Problem.from_task(task, system), u0, opts, rng_open, callback,
-                                checkpoint=checkpoint, resume=resume)
+        if n == 1 and warm == "none":
+            result = optimize.solve(method, problem, u0, opts, rng_open, callback, checkpoint=checkpoint,
+                                    resume=resume)
+        else:
+            result, race = starts.solve(method, problem, task, opts, n, warm, config.seed, u0, rng_open, callback,
+                                        checkpoint, resume)
         t1 = time.perf_counter()
         K, A, B, id_rollouts = feedback_design(task, system, result, config, rng_id)
         t2 = time.perf_counter()
@@ -191,13 +209,16 @@ def train(
         "identification_rollouts": id_rollouts,
         "physics_steps": result.physics_steps + id_rollouts * task.substeps,
         "identification_reused": id_rollouts == 0,
-        "initial_cost": result.history[0],
+        "initial_cost": result.history[0] if race is None else race["per_start"][race["winner"]]["initial_cost"],
         "final_cost": result.cost,
         "terminal_error": float(task.cost.terminal_error(result.x[-1], result.sensordata[-1])),
         "cost_history": result.history,
         "threads": threads,
         "mujoco_version": mujoco.__version__,
         "config": asdict(config),
+        "starts": n,
+        "warm_start": warm,
+        "race": race,
     }
     return TrainResult(policy=policy, open_loop=result, summary=summary)
 

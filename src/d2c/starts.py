@@ -1,0 +1,194 @@
+"""Several starts for the open loop: their initial controls, the warm-start stage, the default count.
+
+``d2c train --starts N --warm-start W`` optimises N initial control sequences
+side by side and keeps the best (:mod:`d2c.optimize.multistart`: one batched
+simulator call for the rollouts of all starts, successive halving every few
+iterations). This module decides what the starts are:
+
+- start 0 is the task's own initial controls (the single-start run's, drawn
+  from the same stream, so ``--starts 1`` is that run bit for bit);
+- start 1 is the middle of the control limits when the task draws noisy
+  initial controls (a structured start), else another noise draw;
+- the others are noise draws of ``init_noise`` times the half-range around the
+  middle (0.1 when the task's ``init_noise`` is 0), each from its own stream.
+
+Warm starts (``W``):
+
+- ``unwrap``: a first stage in which every hinge term of the cost aims at one
+  fixed copy of its target (theta* + 2 pi k, the nearest below or above the
+  start angle; the starts take the copies in turn) without the wrap, run to
+  convergence without eliminations; then the race goes on with the task's own
+  cost. A wrapped cost has a goal at every turn, and iLQR from a poor start
+  often ends a turn too far (cart-pole: 5462 from zero controls, one extra turn;
+  the unwrapped first stage finds 3093 from 91 % of small random starts).
+- ``cem``: the cross-entropy method over spline knots
+  (:mod:`d2c.optimize.sampling`) before the race; its best distinct candidates
+  replace the noise draws.
+- ``none``: the starts as drawn.
+- ``auto`` (default): ``unwrap`` when the task has wrapped angle goals and more
+  than one start, else ``none``.
+
+The measurements behind these choices and the default count are in
+docs/multistart.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from types import ModuleType
+from typing import Any, Callable
+
+import numpy as np
+
+from d2c import optimize
+from d2c.optimize import OpenLoopResult, Problem, multistart, sampling
+from d2c.task import Task
+
+WARM_STARTS = ("auto", "none", "unwrap", "cem")
+# Noise of the extra draws when the task's own init_noise is 0 (cart-pole,
+# pendulum): the unwrapped stage found cart-pole's best basin from 91 % of
+# draws at 0.05-0.1 and from 36-50 % at 0.3-1.0 (docs/multistart.md).
+EXTRA_NOISE = 0.1
+# Rounds between eliminations in the race on the task's cost.
+RUNG = 3
+# A task with wrapped angle goals whose iteration costs at most this many physics
+# steps (one identification: T x substeps x (nx + nu + 1)) races two starts per
+# goal copy plus its own through the unwrapped stage: pendulum (600) and
+# cart-pole (360) do, acrobot (6000), the swimmers and fish (>= 10400) keep one
+# start (docs/multistart.md: measured not to pay there at this price).
+CHEAP_ITERATION = 2_000
+
+
+def identification_steps(task: Task) -> int:
+    """Physics steps of one model-free identification: the cost of an iLQR iteration."""
+    return task.horizon * task.substeps * (task.nx + task.nu + 1)
+
+
+def default_starts(task: Task, method: str) -> int:
+    """The documented rule for ``--starts`` (docs/multistart.md).
+
+    1 + 2 x (goal copies) for a task with wrapped angle goals and cheap
+    iterations (:data:`CHEAP_ITERATION`) with an iLQR method; 1 otherwise (gd,
+    the paper's method, is a yardstick and keeps one start).
+    """
+    copies = task.cost.goal_copies(task.x0)
+    if method != "gd" and copies != [{}] and identification_steps(task) <= CHEAP_ITERATION:
+        return 1 + 2 * len(copies)
+    return 1
+
+
+def resolve_warm_start(name: str, task: Task, starts: int) -> str:
+    if name not in WARM_STARTS:
+        raise ValueError(f"unknown warm start {name!r}; choose one of {', '.join(WARM_STARTS)}")
+    if name != "auto":
+        return name
+    return "unwrap" if starts > 1 and task.cost.goal_copies(task.x0) != [{}] else "none"
+
+
+def _stream(seed: int, *key: int) -> np.random.Generator:
+    # Keys (0,), (1,), (2,) are train's own streams (initial controls, open
+    # loop, identification); multi-start draws from (3, start, ...) and (4,).
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=key))
+
+
+@dataclass
+class Plan:
+    """The starts of a race: what each is (label), its initial controls and optimiser stream, the warm stage."""
+
+    labels: list[str]
+    u0s: list[np.ndarray]
+    rngs: list[np.random.Generator]
+    warm: dict[str, Any] = field(default_factory=dict)
+
+
+def plan(task: Task, problem: Problem, n: int, warm_start: str, u0: np.ndarray, rng_open: np.random.Generator,
+         seed: int) -> Plan:
+    """Start 0 (the task's own initial controls u0, optimiser stream rng_open) and n - 1 more."""
+    mid = 0.5 * (task.control_high + task.control_low)
+    half = 0.5 * (task.control_high - task.control_low)
+    scale = task.init_noise if task.init_noise > 0 else EXTRA_NOISE
+    labels, u0s = ["task"], [u0]
+    for k in range(1, n):
+        if k == 1 and task.init_noise > 0:
+            labels.append("middle")
+            u0s.append(np.broadcast_to(mid, (task.horizon, task.nu)).copy())
+        else:
+            labels.append(f"noise {scale:g}")
+            u0s.append(task.clip(mid + scale * half * _stream(seed, 3, k, 0).standard_normal((task.horizon, task.nu))))
+    rngs = [rng_open] + [_stream(seed, 3, k, 1) for k in range(1, n)]
+    warm: dict[str, Any] = {"kind": warm_start}
+    if warm_start == "cem":
+        found = sampling.cem(problem, _stream(seed, 4), sampling.CEMOptions(), keep=max(1, n - 1))
+        first = 1 if n > 1 else 0
+        for j, u in enumerate(found.controls):
+            labels[first + j], u0s[first + j] = f"cem {j}", u
+        warm.update(best_cost=found.costs[0] if found.costs else None, history=found.history,
+                    rollouts=found.rollouts, physics_steps=found.physics_steps, diverged=found.diverged)
+    return Plan(labels=labels, u0s=u0s, rngs=rngs, warm=warm)
+
+
+def stages(task: Task, problem: Problem, n: int, warm_start: str) -> tuple[list[multistart.Stage], list[dict]]:
+    """The race's stages and every start's unwrapped goal ({} without the unwrap stage)."""
+    final = multistart.Stage([problem] * n)
+    copies = task.cost.goal_copies(task.x0)
+    if warm_start != "unwrap" or copies == [{}]:
+        return [final], [{} for _ in range(n)]
+    goals = [copies[k % len(copies)] for k in range(n)]
+    first = [dataclasses.replace(problem, cost=task.cost.with_targets(g)) for g in goals]
+    return [multistart.Stage(first, rounds=None, eliminate=False), final], goals
+
+
+def _record(race: multistart.RaceState, labels: list[str], goals: list[dict], warm: dict) -> dict[str, Any]:
+    """summary.json's race record: every start's draw, fate and work; the totals over all starts."""
+    rows = []
+    for i, s in enumerate(race.starts):
+        row: dict[str, Any] = {"start": i, "draw": labels[i], "goal": goals[i] or None,
+                               "initial_cost": race.initial_costs.get(i), "failed": race.failed.get(i)}
+        if s is not None:
+            row.update(final_cost=float(s.cost), iterations=int(s.iteration),
+                       eliminated_at_round=race.eliminated_at.get(i), winner=i == race.best,
+                       stage_final_costs=[h[-1] for h in race.stage_history.get(i, [])],
+                       rollouts=int(s.rollouts), physics_steps=int(s.physics_steps))
+        rows.append(row)
+    live = [s for s in race.starts if s is not None]
+    return {
+        "starts": len(race.starts), "winner": race.best, "rounds": race.round, "rung": RUNG, "warm_start": warm,
+        "rollouts": sum(int(s.rollouts) for s in live) + int(warm.get("rollouts", 0)),
+        "physics_steps": sum(int(s.physics_steps) for s in live) + int(warm.get("physics_steps", 0)),
+        "diverged_rollouts": sum(int(s.diverged) for s in live) + int(warm.get("diverged", 0)),
+        "per_start": rows,
+    }
+
+
+def solve(method: ModuleType, problem: Problem, task: Task, options: Any, n: int, warm_start: str, seed: int,
+          u0: np.ndarray, rng_open: np.random.Generator, callback: Callable | None = None,
+          checkpoint: Callable[[dict], None] | None = None,
+          resume: dict | None = None) -> tuple[OpenLoopResult, dict[str, Any]]:
+    """Race n starts (see the module docstring); the winner's result and the race record.
+
+    The result's rollouts, physics steps and diverged rollouts are the totals
+    over all starts and the warm stage; its history is the winner's on the
+    task's cost (the last stage; earlier stages are in the record). ``checkpoint`` gets the race dict (with
+    the plan's labels and warm-stage record, so ``resume`` needs nothing else).
+    """
+    if resume is None:
+        p = plan(task, problem, n, warm_start, u0, rng_open, seed)
+        labels, u0s, rngs, warm = p.labels, p.u0s, p.rngs, p.warm
+    else:
+        labels, warm = list(resume["ms_labels"]), dict(resume["ms_warm"])
+        u0s, rngs = [], []
+    race_stages, goals = stages(task, problem, len(labels), warm_start)
+
+    def save(d: dict) -> None:
+        if checkpoint is not None:
+            checkpoint({**d, "ms_labels": labels, "ms_warm": warm})
+
+    race = multistart.solve(method, race_stages, u0s, options, rngs, multistart.RaceOptions(rung=RUNG), callback,
+                            save, resume)
+    record = _record(race, labels, goals, warm)
+    record["winner_stage_history"] = race.stage_history.get(race.best, [])
+    winner = optimize.result(race.starts[race.best])
+    result = dataclasses.replace(winner, rollouts=record["rollouts"], physics_steps=record["physics_steps"],
+                                 diverged_rollouts=record["diverged_rollouts"])
+    return result, record
