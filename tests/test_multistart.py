@@ -1,0 +1,205 @@
+"""Multi-start on the real simulator: racing, basins, stages, failed starts, determinism, resume.
+
+A race advances every start's optimiser in lockstep and batches their
+rollouts, so each start's trajectory must be exactly what a single solve from
+it gives; racing only decides who goes on.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from d2c import optimize, tasks
+from d2c.checkpoint import decode, encode
+from d2c.fileio import write_npz
+from d2c.optimize import Problem, ilqr
+from d2c.optimize import multistart as ms
+from d2c.starts import default_starts
+from d2c.task import build_task
+from d2c.train import MujocoWarnings, TrainConfig, train
+
+
+def _same_policy(a, b) -> bool:
+    pa, pb = a.policy.arrays(), b.policy.arrays()
+    return pa.keys() == pb.keys() and all(np.array_equal(pa[k], pb[k]) for k in pa)
+
+
+@pytest.fixture(scope="module")
+def pendulum():
+    task = tasks.load("pendulum")
+    with task.system(1) as system:
+        yield task, Problem.from_task(task, system)
+
+
+# ------------------------------------------------------------------ racing
+def test_survivors_keep_the_lowest_costs_ties_to_the_lower_index():
+    assert ms.survivors({0: 5.0, 1: 1.0, 2: 3.0, 3: 1.0}, 0.5) == [1, 3]
+    assert ms.survivors({0: 1.0, 1: 2.0, 2: 3.0}, 0.5) == [0, 1]  # ceil(1.5)
+    assert ms.survivors({4: 2.0, 7: 1.0}, 0.0) == [7]  # never nobody
+    assert ms.survivors({2: 1.0, 0: 1.0, 1: 1.0}, 0.34) == [0, 1]
+    assert ms.survivors({0: 3.0, 1: 2.0, 2: 1.0}, 1.0) == [0, 1, 2]
+
+
+def test_race_keeps_the_eventual_winner_when_costs_are_well_separated(pendulum):
+    """One start near the optimum among poor ones: rung 1 halves them each round; the winner's
+    trajectory is exactly a single solve from its start (racing decides who goes on, nothing else)."""
+    task, prob = pendulum
+    opts = ilqr.ILQROptions()
+    best = optimize.solve(ilqr, prob, np.zeros((task.horizon, 1)), opts, np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    u0s = [np.clip(8.0 * rng.standard_normal((task.horizon, 1)), -10, 10) for _ in range(3)]
+    u0s.insert(2, best.u + 0.01)  # start 2: within 0.1 % of the range of the optimum
+    rngs = [np.random.default_rng(10 + i) for i in range(4)]
+    race = ms.solve(ilqr, [ms.Stage([prob] * 4)], u0s, opts, rngs, ms.RaceOptions(rung=1, keep=0.5))
+    assert race.best == 2 and race.alive == [2]
+    assert sorted(race.eliminated_at.values()) == [1, 1, 2]
+    alone = optimize.solve(ilqr, prob, u0s[2], opts, np.random.default_rng(12))
+    winner = race.starts[2]
+    assert np.array_equal(winner.u, alone.u) and winner.history == alone.history
+    assert winner.cost <= best.cost * (1 + 1e-3)
+    # a dropped start left with a cost above the winner's at that round
+    assert all(race.starts[i].cost > winner.history[r] for i, r in race.eliminated_at.items())
+
+
+def test_a_race_of_one_is_the_single_solve_bit_for_bit(pendulum):
+    task, prob = pendulum
+    u0 = np.clip(3.0 * np.random.default_rng(4).standard_normal((task.horizon, 1)), -10, 10)
+    alone = optimize.solve(ilqr, prob, u0, ilqr.ILQROptions(), np.random.default_rng(5))
+    race = ms.solve(ilqr, [ms.Stage([prob])], [u0], ilqr.ILQROptions(), [np.random.default_rng(5)])
+    got = optimize.result(race.starts[0])
+    assert np.array_equal(got.u, alone.u) and np.array_equal(got.A, alone.A) and got.history == alone.history
+    assert got.rollouts == alone.rollouts and got.physics_steps == alone.physics_steps
+
+
+# ------------------------------------------------------------------ basins
+def test_multistart_finds_the_better_basin_where_one_start_does_not():
+    """Cart-pole from zero controls ends a turn too far (5462); the default race (five starts,
+    the unwrapped first stage) finds the 3093 basin, and its policy replays to the goal."""
+    task = tasks.load("cartpole")
+    single = train(task, TrainConfig(task="cartpole", starts=1))
+    assert single.summary["race"] is None and single.summary["starts"] == 1
+    assert single.summary["final_cost"] > 5000
+    assert default_starts(task, "ilqr") == 5
+    multi = train(task, TrainConfig(task="cartpole"))
+    s = multi.summary
+    assert s["starts"] == 5 and s["warm_start"] == "unwrap"
+    assert s["final_cost"] < 3500 and s["terminal_error"] < 0.01
+    race = s["race"]
+    rows = race["per_start"]
+    assert [r["draw"] for r in rows] == ["task", "noise 0.1", "noise 0.1", "noise 0.1", "noise 0.1"]
+    assert {tuple(r["goal"].values()) for r in rows} == {(0.0,), (2 * np.pi,)}
+    assert sum(r["winner"] for r in rows) == 1 and rows[race["winner"]]["final_cost"] == s["final_cost"]
+    assert all(r["final_cost"] >= s["final_cost"] for r in rows)
+    # totals over every start, not the winner's alone
+    assert s["rollouts"] == race["rollouts"] == sum(r["rollouts"] for r in rows)
+    assert s["physics_steps"] == sum(r["physics_steps"] for r in rows) > 4 * single.summary["physics_steps"]
+    x, u = multi.policy.x_nominal, multi.policy.u_nominal
+    assert task.cost.total(x, u, multi.open_loop.sensordata) == pytest.approx(s["final_cost"])
+
+
+# ------------------------------------------------------------ failed starts
+SLIDER = """<mujoco><option timestep="0.01"/>
+  <worldbody><body><joint name="x" type="slide" axis="1 0 0"/><geom type="sphere" size="0.1" mass="1"/></body></worldbody>
+  <actuator><motor joint="x" gear="1e12" ctrlrange="-1 1"/></actuator></mujoco>"""
+
+
+def test_a_start_that_diverges_is_set_aside_and_the_race_goes_on():
+    config = {"horizon": 5, "control_dt": 0.01, "cost": {"control": 1.0, "term": [
+        {"kind": "joint", "name": "x", "target": 0.0, "terminal": 1.0}]}}
+    task = build_task(mujoco.MjSpec.from_string(SLIDER), config, name="slider")
+    with task.system(1) as system, MujocoWarnings() as warnings:
+        prob = Problem.from_task(task, system)
+        u0s = [np.zeros((5, 1)), np.ones((5, 1))]
+        race = ms.solve(ilqr, [ms.Stage([prob] * 2)], u0s, ilqr.ILQROptions(), [np.random.default_rng(i) for i in range(2)])
+        assert race.failed.keys() == {1} and "diverge" in race.failed[1]
+        assert race.starts[1] is None and race.best == 0
+        back = ms.RaceState.from_dict(race.to_dict(), ilqr.State)
+        assert back.failed == race.failed and back.starts[1] is None
+        with pytest.raises(ValueError, match="diverge"):
+            ms.solve(ilqr, [ms.Stage([prob])], [np.ones((5, 1))], ilqr.ILQROptions(), [np.random.default_rng(0)])
+    assert warnings.count >= 1  # MuJoCo's own instability warning: the divergence was real
+
+
+# ------------------------------------------------------- determinism, resume
+def test_same_seed_same_race_on_any_thread_count():
+    task = tasks.load("pendulum")
+    a = train(task, TrainConfig(task="pendulum", starts=3, warm_start="none", seed=7, threads=1))
+    b = train(task, TrainConfig(task="pendulum", starts=3, warm_start="none", seed=7, threads=2))
+    assert _same_policy(a, b)
+    assert json.dumps(a.summary["race"], sort_keys=True) == json.dumps(b.summary["race"], sort_keys=True)
+    c = train(task, TrainConfig(task="pendulum", starts=3, warm_start="none", seed=8, threads=1))
+    assert c.summary["race"]["per_start"][1]["initial_cost"] != a.summary["race"]["per_start"][1]["initial_cost"]
+
+
+@pytest.mark.parametrize("warm,starts", [("unwrap", 3), ("none", 4)])
+def test_resume_a_race_from_any_round_is_bit_for_bit(tmp_path: Path, warm: str, starts: int):
+    """Checkpoints through the file format resume to the uninterrupted policy and race record:
+    in the unwrapped stage and at its end (unwrap), before and after eliminations (none)."""
+    task = tasks.load("pendulum")
+    config = TrainConfig(task="pendulum", starts=starts, warm_start=warm, seed=2, threads=1)
+    states = []
+
+    def keep(state: dict) -> None:
+        path = tmp_path / f"c{len(states)}.npz"
+        write_npz(path, encode({"format": 1}, state))
+        states.append(decode(path)[1])
+
+    ref = train(task, config, checkpoint=keep)
+    assert ref.summary["warm_start"] == warm
+    if warm == "unwrap":
+        switch = [int(s["race_stage"]) for s in states].index(1)
+        picks = [0, switch // 2, switch - 1, switch]
+    else:
+        alive = [len(s["race_alive"]) for s in states]
+        assert alive[0] == 4 and alive[-1] == 1
+        picks = [0, alive.index(2) - 1, alive.index(2), alive.index(1), len(states) - 1]
+    for k in picks:
+        got = train(task, config, resume=states[k])
+        assert _same_policy(ref, got), k
+        assert got.summary["cost_history"] == ref.summary["cost_history"]
+        assert json.dumps(got.summary["race"], sort_keys=True) == json.dumps(ref.summary["race"], sort_keys=True)
+
+
+# ------------------------------------------------------------------ the CLI
+def test_cli_race_survives_sigkill_and_resumes_to_the_uninterrupted_policy(tmp_path: Path):
+    import signal
+
+    from conftest import d2c, d2c_popen
+    from test_resume import policy_arrays, wait_for_checkpoint
+
+    args = ["train", "cartpole", "--starts", "3", "--seed", "1", "-q"]
+    r = d2c(*args, "--out", "ref", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    proc = d2c_popen(*args, "--out", "killed", "--checkpoint-seconds", "0", cwd=tmp_path)
+    killed_at = wait_for_checkpoint(proc, tmp_path / "killed", 20)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert not (tmp_path / "killed" / "policy.npz").exists()
+    # the options of a race are part of the run: another --starts is refused
+    r = d2c("train", "cartpole", "--starts", "4", "--seed", "1", "--out", "killed", "--resume", cwd=tmp_path)
+    assert r.returncode == 2 and "--starts 3, not 4" in r.stderr
+    r = d2c(*args, "--out", "killed", "--resume", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    ref, got = policy_arrays(tmp_path / "ref"), policy_arrays(tmp_path / "killed")
+    assert ref.keys() == got.keys() and all(np.array_equal(ref[k], got[k]) for k in ref)
+    s_ref = json.loads((tmp_path / "ref" / "summary.json").read_text())
+    s_got = json.loads((tmp_path / "killed" / "summary.json").read_text())
+    assert s_got["resumed_from_iteration"] >= killed_at
+    assert s_got["race"] == s_ref["race"] and s_ref["race"]["starts"] == 3 and s_ref["final_cost"] < 3500
+
+
+@pytest.mark.parametrize("flag,value,message", [
+    ("--starts", "0", "--starts must be a whole number >= 1, got 0"),
+    ("--warm-start", "sample", "--warm-start must be one of auto, none, unwrap, cem, got 'sample'"),
+])
+def test_cli_refuses_bad_race_options_in_one_line(tmp_path: Path, flag: str, value: str, message: str):
+    from conftest import d2c
+
+    r = d2c("train", "pendulum", "--out", "run", flag, value, cwd=tmp_path)
+    assert r.returncode == 2 and r.stderr.strip() == f"d2c: error: {message}" and "Traceback" not in r.stderr
+    assert not (tmp_path / "run").exists()
