@@ -46,10 +46,12 @@ PAPER = {
     "swimmer6": (3585.4, 16.4),
     "swimmer6-fine": (9489.3, 26.5),
 }
-D2C2 = {"pendulum": "0.17-0.23", "cartpole": "1.1-1.6", "swimmer3": "169-197", "swimmer6": "108-136"}
-# The issue's targets for the default method (open + closed loop, seconds).
-TARGETS = {"pendulum": 0.2, "cartpole": 0.5, "swimmer3": 10.0, "swimmer6": 15.0}
-SOLVED = {"pendulum": 0.1, "cartpole": 0.1}  # swimmers: 0.05 m
+D2C2 = {"pendulum": "0.17-0.23", "cartpole": "1.1-1.6", "swimmer3": "169-197", "swimmer6": "108-136",
+        "acrobot": "47-58", "fish": "53-57"}
+# The issues' targets for the default method (open + closed loop, seconds;
+# acrobot and fish: the median over seeds, benchmarks/seeds.py).
+TARGETS = {"pendulum": 0.2, "cartpole": 0.5, "swimmer3": 10.0, "swimmer6": 15.0, "acrobot": 3.0, "fish": 10.0}
+SOLVED = {"pendulum": 0.1, "cartpole": 0.1, "acrobot": 0.1}  # swimmers, fish: 0.05 m
 METHODS = ("ilqr", "ilqr-model", "gd")
 
 

@@ -66,6 +66,27 @@ def test_race_keeps_the_eventual_winner_when_costs_are_well_separated(pendulum):
     assert all(race.starts[i].cost > winner.history[r] for i, r in race.eliminated_at.items())
 
 
+def test_starts_that_meet_merge_into_the_better_one(pendulum):
+    """Controls within ``merge`` of the half-range at every step on the same problem: one basin."""
+    import dataclasses
+
+    task, prob = pendulum
+    u = np.clip(3.0 * np.random.default_rng(3).standard_normal((task.horizon, 1)), -10, 10)
+    twin = dataclasses.replace(prob)  # equal, but another problem object
+    u0s = [u, u + 0.05, u + 0.05, np.clip(-u, -10, 10)]  # 0.5 % of the half-range apart
+    rngs = [np.random.default_rng(i) for i in range(4)]
+    stage = ms.Stage([prob, prob, twin, prob])
+    race = ms.init(ilqr, [stage], u0s, ilqr.ILQROptions(), rngs)
+    nxt = ms.step(ilqr, [stage], race, ilqr.ILQROptions(), ms.RaceOptions(rung=100, merge=0.01))
+    gone = [i for i in (0, 1) if i not in nxt.alive]
+    assert len(gone) == 1 and nxt.eliminated_at == {gone[0]: 1}  # the worse of 0 and 1
+    assert 2 in nxt.alive and 3 in nxt.alive  # another problem object; far away
+    keep = 1 - gone[0]
+    assert nxt.starts[keep].cost <= nxt.starts[gone[0]].cost
+    off = ms.step(ilqr, [stage], race, ilqr.ILQROptions(), ms.RaceOptions(rung=100, merge=0.0))
+    assert off.alive == [0, 1, 2, 3]
+
+
 def test_a_race_of_one_is_the_single_solve_bit_for_bit(pendulum):
     task, prob = pendulum
     u0 = np.clip(3.0 * np.random.default_rng(4).standard_normal((task.horizon, 1)), -10, 10)

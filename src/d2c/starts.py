@@ -52,6 +52,10 @@ WARM_STARTS = ("auto", "none", "unwrap", "cem")
 EXTRA_NOISE = 0.1
 # Rounds between eliminations in the race on the task's cost.
 RUNG = 3
+# Two starts whose controls agree within this fraction of the half-range at every
+# step have met in one basin; the worse leaves (pendulum: same-goal starts met
+# within 2 % by rounds 4-12 of 45, docs/multistart.md).
+MERGE = 0.01
 # A task with wrapped angle goals whose iteration costs at most this many physics
 # steps (one identification: T x substeps x (nx + nu + 1)) races two starts per
 # goal copy plus its own through the unwrapped stage: pendulum (600) and
@@ -135,7 +139,9 @@ def stages(task: Task, problem: Problem, n: int, warm_start: str) -> tuple[list[
     if warm_start != "unwrap" or copies == [{}]:
         return [final], [{} for _ in range(n)]
     goals = [copies[k % len(copies)] for k in range(n)]
-    first = [dataclasses.replace(problem, cost=task.cost.with_targets(g)) for g in goals]
+    # one problem per goal copy, shared: starts on the same problem can merge
+    per_copy = [dataclasses.replace(problem, cost=task.cost.with_targets(c)) for c in copies]
+    first = [per_copy[k % len(copies)] for k in range(n)]
     return [multistart.Stage(first, rounds=None, eliminate=False), final], goals
 
 
@@ -153,7 +159,8 @@ def _record(race: multistart.RaceState, labels: list[str], goals: list[dict], wa
         rows.append(row)
     live = [s for s in race.starts if s is not None]
     return {
-        "starts": len(race.starts), "winner": race.best, "rounds": race.round, "rung": RUNG, "warm_start": warm,
+        "starts": len(race.starts), "winner": race.best, "rounds": race.round, "rung": RUNG, "merge": MERGE,
+        "warm_start": warm,
         "rollouts": sum(int(s.rollouts) for s in live) + int(warm.get("rollouts", 0)),
         "physics_steps": sum(int(s.physics_steps) for s in live) + int(warm.get("physics_steps", 0)),
         "diverged_rollouts": sum(int(s.diverged) for s in live) + int(warm.get("diverged", 0)),
@@ -184,7 +191,7 @@ def solve(method: ModuleType, problem: Problem, task: Task, options: Any, n: int
         if checkpoint is not None:
             checkpoint({**d, "ms_labels": labels, "ms_warm": warm})
 
-    race = multistart.solve(method, race_stages, u0s, options, rngs, multistart.RaceOptions(rung=RUNG), callback,
+    race = multistart.solve(method, race_stages, u0s, options, rngs, multistart.RaceOptions(rung=RUNG, merge=MERGE), callback,
                             save, resume)
     record = _record(race, labels, goals, warm)
     record["winner_stage_history"] = race.stage_history.get(race.best, [])

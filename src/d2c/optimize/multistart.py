@@ -6,7 +6,9 @@ identifications share batched simulator calls), and every ``rung`` rounds (a
 round is one iteration of every live start) the worse part of the survivors is
 dropped (successive halving, ``keep`` of them stay), until one start is left; it
 then runs on to convergence. A start that converges early keeps its place in
-the race with its final cost.
+the race with its final cost. Starts that meet (their controls agree within
+``merge`` of the half-range at every step, on the same problem) are in one
+basin: the worse one leaves at once, whatever the rung.
 
 The race can run in *stages* (continuation): each stage gives every start its
 own :class:`~d2c.optimize.problem.Problem` (the same dynamics, another cost),
@@ -44,10 +46,14 @@ class RaceOptions:
 
     rung: rounds between two eliminations.
     keep: fraction of the survivors kept at each elimination (at least one).
+    merge: two live starts on the same problem whose controls agree within
+        this fraction of the half-range at every step are in one basin: the
+        worse one leaves at once (0: never).
     """
 
     rung: int = 3
     keep: float = 0.5
+    merge: float = 0.0
 
 
 @dataclass
@@ -64,6 +70,22 @@ class Stage:
     problems: Sequence[Problem]
     rounds: int | None = None
     eliminate: bool = True
+
+
+def merged(starts: list[Any], alive: list[int], problems: Sequence[Problem], merge: float) -> list[int]:
+    """The live starts that duplicate a better one (see :class:`RaceOptions`, ``merge``)."""
+    if merge <= 0:
+        return []
+    out: set[int] = set()
+    ranked = sorted(alive, key=lambda i: (starts[i].cost, i))
+    for a, i in enumerate(ranked):
+        if i in out:
+            continue
+        for j in ranked[a + 1:]:
+            if j not in out and problems[i] is problems[j] and np.all(
+                    np.abs(starts[i].u - starts[j].u) <= merge * problems[i].half_range):
+                out.add(j)
+    return sorted(out)
 
 
 def survivors(costs: dict[int, float], keep: float) -> list[int]:
@@ -161,6 +183,9 @@ def step(method: ModuleType, stages: Sequence[Stage], race: RaceState, options: 
         starts[i] = s
     alive, eliminated = list(race.alive), dict(race.eliminated_at)
     rnd = race.round + 1
+    gone = merged(starts, alive, problems, race_options.merge)
+    eliminated.update({i: rnd for i in gone})
+    alive = [i for i in alive if i not in gone]
     if stages[race.stage].eliminate and len(alive) > 1 and rnd % max(1, race_options.rung) == 0:
         kept = survivors({i: starts[i].cost for i in alive}, race_options.keep)
         eliminated.update({i: rnd for i in alive if i not in kept})
