@@ -219,9 +219,10 @@ def train_cmd(
             plot_cost_history(s["cost_history"], rundir.cost_plot_path(out),
                               title=f"{t.name}: D2C open-loop cost ({method})")
             typer.echo(f"-> {rundir.cost_plot_path(out)}")
+        race = f", best of {s['starts']} starts" if s.get("starts", 1) > 1 else ""
         typer.echo(
             f"{t.name}: cost {s['initial_cost']:.6g} -> {s['final_cost']:.6g}, terminal error {s['terminal_error']:.4g}, "
-            f"open loop {s['open_loop_seconds']:.2f} s ({s['iterations']} it), closed loop {s['closed_loop_seconds']:.2f} s, "
+            f"open loop {s['open_loop_seconds']:.2f} s ({s['iterations']} it{race}), closed loop {s['closed_loop_seconds']:.2f} s, "
             f"{s['rollouts']} rollouts -> {out}"
         )
         if s.get("diverged_rollouts") or s.get("mujoco_warnings"):
