@@ -128,3 +128,19 @@ def test_render_with_replan_runs_the_replanner(trained, tmp_path, run_dir):
             "--width", "64", "--height", "48")
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "rp.gif").stat().st_size > 0
+
+
+def test_without_replans_the_episodes_are_the_lqr_closed_loop(trained):
+    # A threshold never reached: the replanner is the policy's LQR, stepped as one continuous
+    # simulation per run like the compiled evaluation (cart-pole's nominal touches its rail limit,
+    # where a restart from a saved state would drop the constraint solver's warmstart).
+    task, policy = trained["cartpole"]
+    noise = 0.2 * 12.0 * np.random.default_rng(5).standard_normal((4, task.horizon, 1))
+    with task.system(2) as system:
+        ep = run_episodes(Replanner(task, policy, ReplanOptions(mode="threshold", threshold=1e12), system=system),
+                          noise)
+        out, U = system.closed_loop(system.full_state(task.x0), policy.u_nominal[None] + noise, policy.K,
+                                    policy.x_nominal[:task.horizon], task.control_low, task.control_high)
+    assert ep.replans.sum() == 0
+    np.testing.assert_allclose(ep.x, out.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(ep.sensordata, out.sensordata[:, -1], rtol=0, atol=1e-9)

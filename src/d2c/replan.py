@@ -220,30 +220,78 @@ class Episodes:
     replan_seconds: list[float]
 
 
+class _Simulations:
+    """N continuous simulations stepped one control step at a time (one MjData each).
+
+    As the compiled closed loop (:mod:`d2c.feedback_rollout`) runs them: reset,
+    the start state set, the solver's warmstart carried from step to step, a
+    MuJoCo warning stops a run (flagged diverged). Restarting every step from a
+    saved full state instead would drop the warmstart, which changes the result
+    wherever constraints are active (cart-pole at its rail limit, the swimmers'
+    joint limits), so the noiseless episode would not be the nominal.
+    """
+
+    def __init__(self, system: MujocoSystem, full0: np.ndarray, n: int) -> None:
+        import mujoco
+
+        self._mj, self.system, self.model = mujoco, system, system.model
+        self.datas = [mujoco.MjData(self.model) for _ in range(n)]
+        self.full = np.repeat(np.asarray(full0, dtype=float)[None], n, axis=0)
+        self.stopped = np.zeros(n, dtype=bool)
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        self._spec = spec
+        for d, f in zip(self.datas, self.full):
+            mujoco.mj_resetData(self.model, d)
+            mujoco.mj_setState(self.model, d, f, spec)
+
+    def step(self, u: np.ndarray) -> None:
+        """One control step of every run under controls u (N, nu)."""
+        mj, m = self._mj, self.model
+        for i, d in enumerate(self.datas):
+            if self.stopped[i]:
+                continue
+            d.ctrl[:] = u[i]
+            for _ in range(self.system.substeps):
+                mj.mj_step(m, d)
+            mj.mj_getState(m, d, self.full[i], self._spec)
+            self.stopped[i] = bool(np.any(d.warning.number)) or not np.all(np.isfinite(self.full[i]))
+
+    def sensors(self, u: np.ndarray) -> np.ndarray:
+        """Sensors at the current states (N, nsensordata): as the compiled closed loop, from one more
+        physics step under the last controls (MuJoCo evaluates sensors before integrating)."""
+        out = np.empty((len(self.datas), self.model.nsensordata))
+        for i, d in enumerate(self.datas):
+            d.ctrl[:] = u[i]
+            self._mj.mj_step(self.model, d)
+            out[i] = d.sensordata
+        return out
+
+
 def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None = None) -> Episodes:
     """Noisy episodes under the replanner, all runs in lockstep.
 
     noise: (N, T, nu) already scaled, added to every control before clipping
     (as in :func:`d2c.evaluate.evaluate`, so the same draws give the LQR's and
-    the replanner's curves common random numbers).
+    the replanner's curves common random numbers). Each run is one continuous
+    simulation, as in the LQR's evaluation: with no replan the episode is the
+    LQR closed loop's, and with no noise the nominal, bit for bit.
     """
     rp, system = replanner, replanner.system
     n, horizon, _ = noise.shape
-    full = np.repeat(system.full_state(rp.task.x0 if x0 is None else x0)[None], n, axis=0)
+    sims = _Simulations(system, system.full_state(rp.task.x0 if x0 is None else x0), n)
     xs = np.empty((n, horizon + 1, system.nq + system.nv))
-    xs[:, 0] = system.state_of(full)
+    xs[:, 0] = system.state_of(sims.full)
     plans = [rp.initial_plan] * n
     replans = np.zeros(n, dtype=int)
-    diverged = np.zeros(n, dtype=bool)
     seconds: list[float] = []
-    sens = np.empty((n, system.nsensordata))
     us = np.empty((n, horizon, system.nu))
     for t in range(horizon):
         x = xs[:, t]
-        due = [i for i in range(n) if not diverged[i] and rp.wants_replan(plans[i], t, x[i])]
+        due = [i for i in range(n) if not sims.stopped[i] and rp.wants_replan(plans[i], t, x[i])]
         if due:
             t0 = time.perf_counter()
-            new = serve_many(system, [rp.replan_steps(plans[i], t, full[i], run=i) for i in due], errors="return")
+            new = serve_many(system, [rp.replan_steps(plans[i], t, sims.full[i].copy(), run=i) for i in due],
+                             errors="return")
             seconds.append((time.perf_counter() - t0) / len(due))
             for i, plan in zip(due, new):
                 if isinstance(plan, Exception):  # a replan from a diverging state: keep the old plan
@@ -251,9 +299,8 @@ def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None 
                 plans[i] = plan
                 replans[i] += 1
         u = us[:, t] = np.stack([rp.control(plans[i], t, x[i], noise[i, t]) for i in range(n)])
-        out = system.rollout_full(full, u[:, None, :], check=False)
-        full = out.full[:, 1]
-        xs[:, t + 1] = out.x[:, 1]
-        sens = out.sensordata[:, 1]
-        diverged |= out.diverged
-    return Episodes(x=xs, u=us, sensordata=sens, diverged=diverged, replans=replans, replan_seconds=seconds)
+        sims.step(u)
+        xs[:, t + 1] = system.state_of(sims.full)
+    sens = sims.sensors(us[:, -1]) if horizon else np.empty((n, system.nsensordata))
+    return Episodes(x=xs, u=us, sensordata=sens, diverged=sims.stopped.copy(), replans=replans,
+                    replan_seconds=seconds)
