@@ -117,8 +117,7 @@ class Checkpointer:
         if state is None:
             return
         if not self.out.exists():
-            self.out.mkdir(parents=True)
-            self.created_dir = True
+            self.created_dir = self.out in fileio.make_dirs(self.out)
         payload = encode({**self._meta, "iteration": state.get("iteration")}, state)
         fileio.write_npz(self.path, payload)  # refuses NaN/Inf arrays
         self.writes += 1

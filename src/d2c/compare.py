@@ -329,7 +329,7 @@ def compare(config: CompareConfig, out: str | Path, log: Callable[[str], Any] = 
     if config.d2c_max_iterations is not None and config.d2c_max_iterations < 1:
         raise ValueError(f"--max-iterations must be >= 1, got {config.d2c_max_iterations}")
     task = taskfile.load(config.task) if taskfile.looks_like_path(config.task) else tasks.load(config.task)
-    out.mkdir(parents=True, exist_ok=True)
+    fileio.make_dirs(out)
 
     d2c = run_d2c(task, config, out, log)
     d2c_eval = d2c.pop("_evaluation")

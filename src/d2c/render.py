@@ -192,7 +192,7 @@ def write_video(frames: list[np.ndarray], fps: float, out: str | Path) -> Path:
         raise ValueError(f"--out {out}: give a .gif or .mp4 file name")
     if not frames:
         raise ValueError("no frames to write")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    fileio.make_dirs(out.parent)
     if suffix == ".gif":
         from PIL import Image
 
@@ -210,6 +210,14 @@ def write_video(frames: list[np.ndarray], fps: float, out: str | Path) -> Path:
         import imageio_ffmpeg  # noqa: F401
     except ImportError:
         raise RenderError("MP4 needs imageio and imageio-ffmpeg: pip install imageio imageio-ffmpeg (or write a .gif)") from None
+    with fileio.writing(out):
+        _write_mp4(frames, fps, out)
+    return out
+
+
+def _write_mp4(frames: list[np.ndarray], fps: float, out: Path) -> None:
+    import imageio.v2 as imageio
+
     fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".mp4", dir=out.parent)
     os.close(fd)
     try:
@@ -227,7 +235,6 @@ def write_video(frames: list[np.ndarray], fps: float, out: str | Path) -> Path:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
-    return out
 
 
 def render_run(task: Task, policy: Policy, out: str | Path, noise: float = 0.0, seed: int = 0,

@@ -88,7 +88,7 @@ def task_fingerprint(task: Task) -> str:
 def write(out: str | Path, task: Task, policy: Policy, summary: dict[str, Any], seed: int) -> Path:
     """Write a complete run directory atomically: it appears whole or not at all."""
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    fileio.make_dirs(out.parent)
     staging = fileio.make_staging_dir(out)
     try:
         fileio.write_npz(staging / POLICY_FILE, policy.arrays())
