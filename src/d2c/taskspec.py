@@ -125,6 +125,9 @@ def check_keys(config: dict[str, Any], where: str) -> None:
     horizon = config.get("horizon")
     if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon <= 0:
         raise TaskError(f"{where}: horizon must be a whole number > 0, got {horizon!r}")
+    for key in ("name", "description"):
+        if key in config and not isinstance(config[key], str):
+            raise TaskError(f"{where}: {key} must be a string (in quotes), got {config[key]!r}")
     for key in TABLE_KEYS:
         _table(config, key, where)
 
@@ -209,7 +212,11 @@ def _substeps(config: dict, probe: mujoco.MjModel, where: str) -> int:
     control_dt = config.get("control_dt", dt)
     if isinstance(control_dt, bool) or not isinstance(control_dt, (int, float)) or not control_dt > 0:
         raise TaskError(f"{where}: control_dt must be a positive number of seconds, got {control_dt!r}")
-    substeps = round(control_dt / dt)
+    ratio = control_dt / dt
+    if not ratio < 2**53:  # beyond (or inf, nan): not a count of timesteps a float can hold
+        raise TaskError(f"{where}: control_dt = {control_dt} is {ratio:.3g} model timesteps of {dt:g} s per control "
+                        "step; give a control_dt of a few timesteps")
+    substeps = round(ratio)
     if substeps < 1 or abs(substeps * dt - control_dt) > 1e-9 * max(1.0, control_dt):
         raise TaskError(
             f"{where}: control_dt = {control_dt} is not a whole multiple of the model timestep {dt}; "
@@ -318,7 +325,7 @@ def _check_term(term: Any, at: str) -> str:
     if not isinstance(term, dict):
         raise TaskError(f"{at} must be a table with kind, name, target and weights, got {term!r}")
     kind = term.get("kind")
-    if kind not in TERM_KEYS:
+    if not isinstance(kind, str) or kind not in TERM_KEYS:
         raise TaskError(f"{at}: kind must be one of joint, site, body, geom; got {kind!r}")
     unknown = sorted(set(term) - TERM_KEYS[kind])
     if unknown:
@@ -341,8 +348,8 @@ def _joint_term(term: dict, probe: mujoco.MjModel, at: str) -> JointTerm:
     if jtype not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
         raise TaskError(f"{at}: joint {tname!r} is a free or ball joint; joint terms take hinge or slide joints")
     target = term.get("target", 0.0)
-    if isinstance(target, bool) or not isinstance(target, (int, float)):
-        raise TaskError(f"{at}: target must be a number for a joint, got {target!r}")
+    if isinstance(target, bool) or not isinstance(target, (int, float)) or not math.isfinite(target):
+        raise TaskError(f"{at}: target must be a finite number for a joint, got {target!r}")
     return JointTerm(
         name=tname,
         qpos_adr=int(probe.jnt_qposadr[jid]),
