@@ -21,7 +21,15 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import typer
 
+from d2c import cli_guard
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Decoupled Data-based Control (D2C) for MuJoCo models.")
+
+
+@app.callback()
+def _options(version: bool = typer.Option(False, "--version", callback=cli_guard.print_version, is_eager=True,
+                                          help="Print the versions of d2c, mujoco, numba, numpy and Python.")) -> None:
+    """Decoupled Data-based Control (D2C) for MuJoCo models."""
 
 
 def _fail(message: str, code: int = 2) -> "typer.Exit":
@@ -38,9 +46,12 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from d2c.train import TrainError
     from d2c.baselines.ddpg import MissingBaselines
     from d2c.render import RenderError
+    from d2c.fileio import WriteError
+    from d2c.resources import ResourceError
+    from d2c.runlock import LockError
 
     return (TaskError, RunDirError, CheckpointError, TrainError, SimulationDiverged, ValueError, FileNotFoundError,
-            PermissionError, MissingBaselines, RenderError)
+            PermissionError, MissingBaselines, RenderError, WriteError, ResourceError, LockError)
 
 
 def _run(fn, *args, **kwargs):
@@ -58,6 +69,7 @@ def _run(fn, *args, **kwargs):
 
         if isinstance(exc, Interrupted):
             raise _fail(str(exc), code=130)
+        exc = cli_guard.as_write_error(exc)  # a refused write outside d2c.fileio, named by its file
         known = isinstance(exc, _user_errors())
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         if not known:
@@ -125,7 +137,7 @@ def tasks_cmd(
                 return
             from d2c import fileio
 
-            export.mkdir(parents=True, exist_ok=True)
+            fileio.make_dirs(export)
             fileio.write_text(export / f"{toml}.xml", xml)
             fileio.write_text(export / f"{toml}.toml", text)
             typer.echo(f"-> {export / f'{toml}.toml'} (model {export / f'{toml}.xml'}); train it with "
@@ -225,7 +237,7 @@ def train_cmd(
                 err=True,
             )
 
-    _run(body)
+    _run(cli_guard.locked(out, "wait for it or choose another --out", body))
 
 
 @app.command("evaluate")
@@ -265,7 +277,7 @@ def evaluate_cmd(
                        runs=runs)
             typer.echo(f"-> {rundir.noise_plot_path(run_dir)}")
 
-    _run(body)
+    _run(cli_guard.locked(run_dir, "wait for it and run again", body))
 
 
 @app.command("compare")
@@ -338,7 +350,7 @@ def compare_cmd(
         )
         typer.echo((out / "table.md").read_text().rstrip())
 
-    _run(body)
+    _run(cli_guard.locked(out, "wait for it or choose another --out", body))
 
 
 @app.command("render")
@@ -369,7 +381,7 @@ def render_cmd(
                          nominal=nominal)
         typer.echo(f"{res['frames']} frames at {res['fps']:.3g} fps ({res['seconds']:.2f} s) -> {out}")
 
-    _run(body)
+    _run(cli_guard.locked(run_dir, "wait for it and run again", body, shared=True))
 
 
 # Typer (0.29) vendors its own click; find its UsageError through a public subclass.
@@ -378,6 +390,7 @@ _UsageError = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "Usage
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point. Usage errors (unknown option, missing argument) are one line too."""
+    cli_guard.set_command(sys.argv[1:] if argv is None else list(argv))
     try:
         code = app(args=argv, standalone_mode=False)  # returns the code of a typer.Exit
     except _UsageError as exc:

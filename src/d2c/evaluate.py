@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from d2c import resources
 from d2c.cost import Cost
 from d2c.policy import Policy
 from d2c.system import MujocoSystem
@@ -81,9 +82,15 @@ def evaluate(
     sets the noise scale, so curves of different policies can share a D2C
     nominal's; ``loops`` picks "closed_loop" and/or "open_loop". The same seed
     draws the same noise for every policy.
+
+    Raises:
+        ResourceError: the runs would not fit in the available memory (checked first).
     """
-    rng = np.random.default_rng(seed)
     horizon, nu = policy.horizon, len(policy.control_low)
+    need = resources.evaluation(resources.Sizes.of_model(system.model, horizon, system.substeps), len(levels), runs)
+    resources.require(need, f"evaluating {len(levels)} noise levels x {runs} runs of {horizon} steps",
+                      "--runs or the number of --noise levels")
+    rng = np.random.default_rng(seed)
     if u_max is None:
         u_max = float(np.max(np.abs(policy.u_nominal)))
     u_max = float(u_max)

@@ -13,7 +13,15 @@ its checkpoint if asked (refusing one of another task or other options),
 checkpoints while the optimiser runs (:class:`d2c.checkpoint.Checkpointer`),
 stops cleanly when asked to (``stop``, e.g. the CLI's Ctrl-C flag), and
 publishes the finished run directory (:func:`d2c.rundir.write`), which drops
-the checkpoint.
+the checkpoint. It holds the run directory's lock (:mod:`d2c.runlock`) from
+the first check to the publishing, so a second training into the same folder
+is refused instead of silently replacing this one. Before any of that, a run
+that would need more memory than the machine has is refused
+(:mod:`d2c.resources`). ``--max-iterations`` is the one option a resume may
+change (raise, or lower to no less than the checkpoint's iteration): the cap
+only decides when the run stops, so the result is that of an uninterrupted run
+with the new cap. A write the OS refuses (full disk, read-only) keeps the last
+checkpoint and says how to resume.
 
 BLAS is limited to one thread for the whole pipeline: the numerics are many
 small batched solves, and idle OpenBLAS threads spinning on the two cores the
@@ -31,7 +39,7 @@ from typing import Any, Callable
 import mujoco
 import numpy as np
 
-from d2c import checkpoint, rundir
+from d2c import checkpoint, fileio, resources, rundir, runlock
 from d2c.identify import collect_perturbations, identify_ltv
 from d2c.lqr import tvlqr
 from threadpoolctl import threadpool_limits
@@ -146,6 +154,16 @@ def feedback_design(task: Task, system, result: OpenLoopResult, config: TrainCon
     return K, A, B, id_rollouts
 
 
+def check_memory(task: Task, config: TrainConfig) -> None:
+    """Refuse (ResourceError) a training that would need more memory than is available."""
+    _, opts = method_options(config)
+    est = resources.training(task, config.method, getattr(opts, "id_samples", None), getattr(opts, "directions", None),
+                             central=getattr(opts, "id_central", False))
+    lower = "the horizon or the physics steps per control step (control_dt / timestep)"
+    resources.require(est, f"{task.name} (horizon {task.horizon}, {task.substeps} physics steps per control step, "
+                           f"--method {config.method})", lower + (", or --id-samples" if config.method == "ilqr" else ""))
+
+
 def train(
     task: Task,
     config: TrainConfig,
@@ -158,8 +176,12 @@ def train(
     ``checkpoint`` and ``resume`` are handed to the open-loop optimiser (see
     :func:`d2c.optimize.solve`); the stages after it draw from their own seeded
     streams, so a resumed run ends with the same policy bit for bit.
+
+    Raises:
+        ResourceError: the run would not fit in the available memory (checked first).
     """
     method, opts = method_options(config)
+    check_memory(task, config)
     rng = np.random.default_rng(config.seed)
     # Separate streams, so changing one stage's sample count leaves the others alone.
     rng_init, rng_open, rng_id = (np.random.default_rng(s) for s in rng.bit_generator.seed_seq.spawn(3))
@@ -240,13 +262,21 @@ def _resume_state(path: Path, task: Task, config: TrainConfig, out: Path) -> dic
             "(and unchanged model file), or start over with --overwrite"
         )
     saved, now = meta.get("config", {}), _comparable(config)
-    for k in sorted(set(saved) | set(now)):
+    for k in sorted((set(saved) | set(now)) - {"max_iterations"}):
         if saved.get(k) != now.get(k):
             flag = "--" + k.replace("_", "-")
+            same = TrainConfig(**{**asdict(config), **saved, "max_iterations": config.max_iterations})
             raise TrainError(
                 f"{path} was written with {flag} {saved.get(k)}, not {now.get(k)}; resume with the same options "
-                f"({resume_command(TrainConfig(**{**asdict(config), **saved}), out)}) or start over with --overwrite"
+                f"({resume_command(same, out)}) or start over with --overwrite"
             )
+    # The cap only says when to stop: any cap the checkpoint has not passed continues the same run.
+    cap, at = method_options(config)[1].max_iterations, int(state.get("iteration", 0))
+    if cap < at:
+        raise TrainError(
+            f"{path} is at iteration {at}, past --max-iterations {cap}; resume with --max-iterations {at} or more "
+            "(or start over with --overwrite)"
+        )
     return state
 
 
@@ -305,17 +335,41 @@ def train_to_dir(
     stops at once, keeping the last checkpoint written.
 
     Raises:
+        ResourceError: the run would not fit in the available memory.
+        LockError: another process holds ``out`` (:mod:`d2c.runlock`).
         RunDirError: ``out`` conflicts with --resume/--overwrite.
-        TrainError: the checkpoint is of another task or other options, or training failed.
+        TrainError: the checkpoint is of another task or other options, a write
+            was refused (full disk, read-only), or training failed.
         Interrupted: ``stop()`` or KeyboardInterrupt; the message says how to resume.
     """
     out = Path(out)
     if resume and overwrite:
         raise TrainError("--resume and --overwrite contradict each other; give one of them")
-    found = rundir.check_out(out, resume=resume, overwrite=overwrite, iteration_of=_checkpoint_iteration)
-    state = _resume_state(found, task, config, out) if found is not None else None
-    ckpt = checkpoint.Checkpointer(out, checkpoint_meta(task, config), checkpoint_seconds)
-    ckpt.remove_leftovers(stale=overwrite)
+    check_memory(task, config)
+    with runlock.hold(out, fix="wait for it or choose another --out"):
+        found = rundir.check_out(out, resume=resume, overwrite=overwrite, iteration_of=_checkpoint_iteration)
+        state = _resume_state(found, task, config, out) if found is not None else None
+        ckpt = checkpoint.Checkpointer(out, checkpoint_meta(task, config), checkpoint_seconds)
+        ckpt.remove_leftovers(stale=overwrite)
+        if state is not None:
+            ckpt.iteration = int(state["iteration"])
+        try:
+            return _train_into(task, config, out, ckpt, state, callback, stop)
+        except fileio.WriteError as exc:
+            raise _refused_write(exc, ckpt.iteration is not None, config, out) from None
+
+
+def _refused_write(exc: fileio.WriteError, resumable: bool, config: TrainConfig, out: Path) -> TrainError:
+    """The one-line error of a write the OS refused: which file, why, and how to go on."""
+    if resumable:
+        return TrainError(f"{exc.what()}; {exc.cure()} and resume with: {resume_command(config, out)} "
+                          "(the checkpoint is intact)")
+    return TrainError(f"{exc.what()}; {exc.cure()} (or choose another --out) and run again")
+
+
+def _train_into(task: Task, config: TrainConfig, out: Path, ckpt: checkpoint.Checkpointer, state: dict | None,
+                callback: Callable[[int, float, dict], Any] | None, stop: Callable[[], bool] | None) -> TrainResult:
+    """The body of :func:`train_to_dir`, with ``out`` locked and checked."""
     requested = stop if stop is not None else (lambda: False)
 
     def resume_hint() -> str:
@@ -331,6 +385,13 @@ def train_to_dir(
     with MujocoWarnings() as warnings:
         try:
             result = train(task, config, callback=step, checkpoint=ckpt, resume=state)
+            if requested():
+                ckpt.flush()
+                raise Interrupted(f"interrupted after the open loop; {resume_hint()}")
+            result.summary["mujoco_warnings"] = warnings.count
+            result.summary["first_mujoco_warning"] = warnings.first
+            result.summary["resumed_from_iteration"] = int(state["iteration"]) if state is not None else None
+            rundir.write(out, task, result.policy, result.summary, config.seed)  # replaces the checkpoint too
         except Interrupted:
             if ckpt.writes == 0 and state is None:
                 raise Interrupted("interrupted before the first checkpoint; nothing to resume, start again") from None
@@ -340,16 +401,14 @@ def train_to_dir(
             if ckpt.iteration is None and state is None:
                 raise
             raise Interrupted(f"interrupted; {resume_hint()}") from None
+        except fileio.WriteError:
+            # The disk, not the run: a checkpoint stays, to resume once there is space.
+            if ckpt.writes == 0 and state is None:
+                ckpt.discard()
+            raise
         except BaseException:
             # A failure that is not an interruption would recur on resume.
             if state is None:
                 ckpt.discard()
             raise
-        if requested():
-            ckpt.flush()
-            raise Interrupted(f"interrupted after the open loop; {resume_hint()}")
-    result.summary["mujoco_warnings"] = warnings.count
-    result.summary["first_mujoco_warning"] = warnings.first
-    result.summary["resumed_from_iteration"] = int(state["iteration"]) if state is not None else None
-    rundir.write(out, task, result.policy, result.summary, config.seed)  # replaces the checkpoint too
     return result

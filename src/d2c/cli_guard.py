@@ -1,0 +1,65 @@
+"""What the commands of :mod:`d2c.cli` share around their bodies: run-directory
+locks, the one-line form of a refused write, and ``d2c --version``."""
+
+from __future__ import annotations
+
+import platform
+import shlex
+from pathlib import Path
+from typing import Any, Callable
+
+from d2c import fileio, runlock
+
+
+def set_command(argv: list[str]) -> None:
+    """Record "d2c ARGV" as the command a run-directory lock names its holder by."""
+    runlock.COMMAND = "d2c " + shlex.join(argv)
+
+
+def locked(run_dir: Path, fix: str, fn: Callable[[], Any], shared: bool = False) -> Callable[[], Any]:
+    """``fn`` run while holding the lock of ``run_dir`` (shared: only reading it).
+
+    ``fix`` ends the message when another process holds it (:class:`d2c.runlock.LockError`).
+    """
+
+    def run() -> Any:
+        with runlock.hold(run_dir, fix=fix, shared=shared):
+            return fn()
+
+    return run
+
+
+def as_write_error(exc: BaseException) -> BaseException:
+    """A refused write that did not go through :mod:`d2c.fileio` (a library's own
+    file output), as the :class:`~d2c.fileio.WriteError` naming its file; else ``exc``."""
+    if isinstance(exc, OSError) and not isinstance(exc, fileio.WriteError) and exc.filename \
+            and exc.errno in fileio.WRITE_ONLY_ERRNOS:
+        return fileio.WriteError(exc.filename, exc.errno)
+    return exc
+
+
+def print_version(value: bool) -> None:
+    """The ``--version`` option's callback: print :func:`version_text` and exit 0."""
+    if value:
+        import typer
+
+        typer.echo(version_text())
+        raise typer.Exit()
+
+
+def version_text() -> str:
+    """d2c's version and those of what a bug report needs: mujoco, numba, numpy, Python."""
+    from importlib import metadata
+
+    def version(dist: str) -> str:
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            return "not installed"
+
+    import d2c
+
+    lines = [f"d2c {d2c.__version__}"]
+    lines += [f"{dist} {version(dist)}" for dist in ("mujoco", "numba", "numpy")]
+    lines.append(f"python {platform.python_version()} ({platform.platform()})")
+    return "\n".join(lines)
