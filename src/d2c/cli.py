@@ -24,12 +24,7 @@ import typer
 from d2c import cli_guard
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Decoupled Data-based Control (D2C) for MuJoCo models.")
-
-
-@app.callback()
-def _options(version: bool = typer.Option(False, "--version", callback=cli_guard.print_version, is_eager=True,
-                                          help="Print the versions of d2c, mujoco, numba, numpy and Python.")) -> None:
-    """Decoupled Data-based Control (D2C) for MuJoCo models."""
+cli_guard.add_version_option(app)
 
 
 def _fail(message: str, code: int = 2) -> "typer.Exit":
@@ -46,12 +41,9 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from d2c.train import TrainError
     from d2c.baselines.ddpg import MissingBaselines
     from d2c.render import RenderError
-    from d2c.fileio import WriteError
-    from d2c.resources import ResourceError
-    from d2c.runlock import LockError
 
     return (TaskError, RunDirError, CheckpointError, TrainError, SimulationDiverged, ValueError, FileNotFoundError,
-            PermissionError, MissingBaselines, RenderError, WriteError, ResourceError, LockError)
+            PermissionError, MissingBaselines, RenderError, *cli_guard.user_errors())
 
 
 def _run(fn, *args, **kwargs):
@@ -137,9 +129,7 @@ def tasks_cmd(
                 return
             from d2c import fileio
 
-            fileio.make_dirs(export)
-            fileio.write_text(export / f"{toml}.xml", xml)
-            fileio.write_text(export / f"{toml}.toml", text)
+            fileio.write_files(export, {f"{toml}.xml": xml, f"{toml}.toml": text})
             typer.echo(f"-> {export / f'{toml}.toml'} (model {export / f'{toml}.xml'}); train it with "
                        f"'d2c train {export / f'{toml}.toml'} --out DIR'")
             return

@@ -11,6 +11,13 @@ from typing import Any, Callable
 from d2c import fileio, runlock
 
 
+def user_errors() -> tuple[type[BaseException], ...]:
+    """The errors of this module's concerns that are the user's to fix (one line, exit code 2)."""
+    from d2c.resources import ResourceError
+
+    return fileio.WriteError, ResourceError, runlock.LockError
+
+
 def set_command(argv: list[str]) -> None:
     """Record "d2c ARGV" as the command a run-directory lock names its holder by."""
     runlock.COMMAND = "d2c " + shlex.join(argv)
@@ -38,13 +45,19 @@ def as_write_error(exc: BaseException) -> BaseException:
     return exc
 
 
-def print_version(value: bool) -> None:
-    """The ``--version`` option's callback: print :func:`version_text` and exit 0."""
-    if value:
-        import typer
+def add_version_option(app: Any) -> None:
+    """Give the typer ``app`` the option ``--version``: print :func:`version_text` and exit 0."""
+    import typer
 
-        typer.echo(version_text())
-        raise typer.Exit()
+    def print_version(value: bool) -> None:
+        if value:
+            typer.echo(version_text())
+            raise typer.Exit()
+
+    @app.callback()
+    def options(version: bool = typer.Option(False, "--version", callback=print_version, is_eager=True,
+                                             help="Print the versions of d2c, mujoco, numba, numpy and Python.")) -> None:
+        """Decoupled Data-based Control (D2C) for MuJoCo models."""
 
 
 def version_text() -> str:

@@ -29,6 +29,7 @@ WRITE_ERRNOS = {
     errno.EROFS: "read-only file system",
     errno.EACCES: "permission denied",
     errno.EPERM: "operation not permitted",
+    errno.ENOTDIR: "a file is in the way of a folder of the path",
 }
 # The ones only a write can meet (a refused read can be EACCES too).
 WRITE_ONLY_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS}
@@ -42,8 +43,8 @@ class WriteError(OSError):
     :meth:`what` and :meth:`cure`.
     """
 
-    def __init__(self, path: str | Path, code: int) -> None:
-        super().__init__(code, WRITE_ERRNOS.get(code, os.strerror(code)), str(path))
+    def __init__(self, path: str | Path, code: int, reason: str | None = None) -> None:
+        super().__init__(code, reason or WRITE_ERRNOS.get(code, os.strerror(code)), str(path))
         self.path = Path(path)
 
     def what(self) -> str:
@@ -58,6 +59,8 @@ class WriteError(OSError):
             return "free space"
         if self.errno == errno.EFBIG:
             return "raise the file-size limit (ulimit -f)"
+        if self.errno == errno.ENOTDIR:
+            return "choose another path"
         return f"make {self.path.parent} writable"
 
 
@@ -82,6 +85,8 @@ def make_dirs(path: str | Path) -> list[Path]:
     while not p.exists() and p != p.parent:
         missing.append(p)
         p = p.parent
+    if not p.is_dir():
+        raise WriteError(path, errno.ENOTDIR, f"{p} is a file, not a folder")
     with writing(path):
         path.mkdir(parents=True, exist_ok=True)
     return missing[::-1]
@@ -102,6 +107,19 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def write_files(folder: str | Path, files: dict[str, str]) -> None:
+    """Write text files into ``folder`` (created if missing); on a failure, no folder it created is left."""
+    folder = Path(folder)
+    made = make_dirs(folder)
+    try:
+        for name, text in files.items():
+            write_text(folder / name, text)
+    except BaseException:
+        if made:
+            shutil.rmtree(made[0], ignore_errors=True)
+        raise
 
 
 def make_staging_dir(final: Path) -> Path:

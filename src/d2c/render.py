@@ -23,6 +23,7 @@ by name.
 
 from __future__ import annotations
 
+import errno
 import io
 import os
 import tempfile
@@ -211,7 +212,18 @@ def write_video(frames: list[np.ndarray], fps: float, out: str | Path) -> Path:
     except ImportError:
         raise RenderError("MP4 needs imageio and imageio-ffmpeg: pip install imageio imageio-ffmpeg (or write a .gif)") from None
     with fileio.writing(out):
-        _write_mp4(frames, fps, out)
+        try:
+            _write_mp4(frames, fps, out)
+        except (OSError, RuntimeError) as exc:
+            if isinstance(exc, OSError) and exc.errno in fileio.WRITE_ERRNOS:
+                raise
+            # ffmpeg (a subprocess, silenced: its lines would break the one-line error) fails
+            # with a broken pipe whatever the reason; a full disk is the reason a user can fix.
+            st = os.statvfs(out.parent)
+            if st.f_bavail * st.f_frsize < 1 << 20:
+                raise fileio.WriteError(out, errno.ENOSPC) from None
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise RenderError(f"ffmpeg could not write {out} ({first}); write a .gif instead") from None
     return out
 
 
@@ -224,7 +236,7 @@ def _write_mp4(frames: list[np.ndarray], fps: float, out: Path) -> None:
         # yuv420p needs even frame sizes; imageio resizes odd ones (macro_block_size=2).
         os.chmod(tmp, 0o666 & ~_umask())
         writer = imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264", quality=7,
-                                    pixelformat="yuv420p", macro_block_size=2, ffmpeg_log_level="error")
+                                    pixelformat="yuv420p", macro_block_size=2, ffmpeg_log_level="quiet")
         try:
             for f in frames:
                 writer.append_data(f)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import mujoco
 
@@ -101,11 +102,13 @@ def _linear_model(z: Sizes, copies: int) -> int:
 
 
 def training(task: Task, method: str, id_samples: int | None = None, directions: int | None = None,
-             central: bool = False) -> Estimate:
+             central: bool = False, threads: int | None = None) -> Estimate:
     """The peak memory of ``d2c train`` on ``task`` with ``method`` (ilqr, ilqr-model, gd)."""
     z = Sizes.of(task)
-    samples = id_samples or z.nx + z.nu
+    samples = max(1, id_samples or z.nx + z.nu)
     e = Estimate()
+    # The simulator's MjData: two per rollout thread (with and without sensors, d2c.system).
+    e.parts["simulator data (2 MjData per thread)"] = 2 * max(1, threads or os.cpu_count() or 1) * _MJDATA
     # The state, the best candidate and the checkpoint (the state again, and its npz bytes twice).
     state = _trajectories(z, 1) + _F8 * z.T * z.nu * 3
     if method == "gd":
@@ -129,6 +132,18 @@ def training(task: Task, method: str, id_samples: int | None = None, directions:
         e.parts["trajectories and checkpoint"] = 4 * state + 3 * ab
     e.parts["policy file"] = 3 * (_trajectories(z, 1) + _F8 * z.T * z.nx * (z.nx + 2 * z.nu))
     return e
+
+
+def require_training(task: Task, method: str, options: Any, threads: int | None) -> None:
+    """Raise ResourceError if ``d2c train`` (``method`` with its ``options``) would not fit in memory."""
+    est = training(task, method, getattr(options, "id_samples", None), getattr(options, "directions", None),
+                   central=getattr(options, "id_central", False), threads=threads)
+    lower = "the horizon or the physics steps per control step (control_dt / timestep)"
+    lower += ", or --id-samples" if method == "ilqr" else ""
+    if est.largest().startswith("simulator data"):
+        lower = "--threads"
+    require(est, f"{task.name} (horizon {task.horizon}, {task.substeps} physics steps per control step, "
+                 f"--method {method})", lower)
 
 
 def evaluation(task_or_sizes: Task | Sizes, levels: int, runs: int) -> Estimate:

@@ -13,15 +13,11 @@ its checkpoint if asked (refusing one of another task or other options),
 checkpoints while the optimiser runs (:class:`d2c.checkpoint.Checkpointer`),
 stops cleanly when asked to (``stop``, e.g. the CLI's Ctrl-C flag), and
 publishes the finished run directory (:func:`d2c.rundir.write`), which drops
-the checkpoint. It holds the run directory's lock (:mod:`d2c.runlock`) from
-the first check to the publishing, so a second training into the same folder
-is refused instead of silently replacing this one. Before any of that, a run
-that would need more memory than the machine has is refused
-(:mod:`d2c.resources`). ``--max-iterations`` is the one option a resume may
-change (raise, or lower to no less than the checkpoint's iteration): the cap
-only decides when the run stops, so the result is that of an uninterrupted run
-with the new cap. A write the OS refuses (full disk, read-only) keeps the last
-checkpoint and says how to resume.
+the checkpoint. It holds DIR's lock (:mod:`d2c.runlock`) throughout, refuses
+first a run the memory cannot hold (:mod:`d2c.resources`), and on a refused
+write (full disk, read-only) keeps the checkpoint and says how to resume. A
+resume may change ``--max-iterations`` (to no less than the checkpoint's
+iteration): the cap only says when to stop, so the run is the one with the new cap.
 
 BLAS is limited to one thread for the whole pipeline: the numerics are many
 small batched solves, and idle OpenBLAS threads spinning on the two cores the
@@ -156,12 +152,7 @@ def feedback_design(task: Task, system, result: OpenLoopResult, config: TrainCon
 
 def check_memory(task: Task, config: TrainConfig) -> None:
     """Refuse (ResourceError) a training that would need more memory than is available."""
-    _, opts = method_options(config)
-    est = resources.training(task, config.method, getattr(opts, "id_samples", None), getattr(opts, "directions", None),
-                             central=getattr(opts, "id_central", False))
-    lower = "the horizon or the physics steps per control step (control_dt / timestep)"
-    resources.require(est, f"{task.name} (horizon {task.horizon}, {task.substeps} physics steps per control step, "
-                           f"--method {config.method})", lower + (", or --id-samples" if config.method == "ilqr" else ""))
+    resources.require_training(task, config.method, method_options(config)[1], config.threads)
 
 
 def train(
