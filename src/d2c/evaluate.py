@@ -16,19 +16,28 @@ from d2c.policy import Policy
 from d2c.system import MujocoSystem
 
 
+# More levels than this would need at least a GB per run of each, far beyond any use (and
+# their array alone is allocated before the memory check of evaluate() can refuse them).
+MAX_LEVELS = 10**6
+
+
 def parse_levels(spec: str) -> np.ndarray:
     """'0:1:0.05' -> 0, 0.05, ..., 1 (inclusive); '0.1' or '0,0.1,0.5' also work."""
     try:
         if ":" in spec:
             a, b, step = (float(v) for v in spec.split(":"))
-            if step <= 0 or b < a:
+            count = (b - a) / step + 1e-9
+            if not (step > 0 and b >= a and np.isfinite(count)):
                 raise ValueError
-            n = int(np.floor((b - a) / step + 1e-9)) + 1
-            levels = a + step * np.arange(n)
         else:
             levels = np.array([float(v) for v in spec.split(",")])
     except ValueError:
         raise ValueError(f"--noise {spec!r} is not START:STOP:STEP (e.g. 0:1:0.05) or a comma list of levels") from None
+    if ":" in spec:
+        if count >= MAX_LEVELS:
+            raise ValueError(f"--noise {spec!r} makes {int(count) + 1:,} levels, more than {MAX_LEVELS:,}; "
+                             "give a larger STEP")
+        levels = a + step * np.arange(int(np.floor(count)) + 1)
     if np.any(levels < 0) or not np.all(np.isfinite(levels)):
         raise ValueError(f"--noise {spec!r}: levels must be finite and >= 0")
     return np.round(levels, 12)

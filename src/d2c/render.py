@@ -32,7 +32,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from d2c import fileio
+from d2c import fileio, resources
 from d2c.evaluate import simulate
 from d2c.policy import Policy
 from d2c.system import FULL
@@ -111,10 +111,14 @@ def render_frames(task: Task, policy: Policy, noise: float = 0.0, seed: int = 0,
         raise ValueError(f"--noise must be a finite number >= 0, got {noise}")
     m = task.model
     show_nominal = noise > 0 if nominal is None else bool(nominal)
-    u, xs = rollout_controls(task, policy, noise, seed)
     dt = float(m.opt.timestep)
     stride = max(1, int(np.ceil((1.0 / dt) / max_fps)))
     fps = 1.0 / (dt * stride)
+    # Every frame is held until the video is encoded: RGB, and its palette image for a GIF.
+    n_frames = policy.horizon * task.substeps // stride + 2
+    resources.require(resources.Estimate({"frames": 4 * n_frames * width * height}),
+                      f"rendering {n_frames} frames of {width}x{height}", "--width and --height")
+    u, xs = rollout_controls(task, policy, noise, seed)
 
     m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), width)
     m.vis.global_.offheight = max(int(m.vis.global_.offheight), height)
