@@ -182,16 +182,17 @@ def test_evaluate_with_absurdly_many_runs_is_refused_before_simulating(pendulum_
 def test_the_estimate_is_near_the_memory_a_training_uses(pendulum_dir: Path) -> None:
     """Peak resident memory of a long-horizon training against resources.training (measured 0.96 of it)."""
     (pendulum_dir / "long.toml").write_text(PENDULUM_TOML.replace("horizon = 30", "horizon = 30000"))
+    # VmHWM, not ru_maxrss: that one starts at the forking parent's (pytest's) resident size.
     script = (
-        "import resource, json, os\n"
+        "import json, os\n"
         "from d2c import taskfile, resources\n"
         "from d2c.train import TrainConfig, train\n"
         "task = taskfile.load('long.toml')\n"
         "rss = lambda: int(open('/proc/self/statm').read().split()[1]) * os.sysconf('SC_PAGE_SIZE')\n"
+        "hwm = lambda: 1024 * int(next(l for l in open('/proc/self/status') if l.startswith('VmHWM')).split()[1])\n"
         "base = rss()\n"
         "train(task, TrainConfig(task='long.toml', max_iterations=1))\n"
-        "peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024\n"
-        "print(json.dumps({'used': peak - base, 'estimate': resources.training(task, 'ilqr').total}))\n"
+        "print(json.dumps({'used': hwm() - base, 'estimate': resources.training(task, 'ilqr').total}))\n"
     )
     import subprocess
     import sys
