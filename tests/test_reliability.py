@@ -176,7 +176,22 @@ def test_evaluate_with_absurdly_many_runs_is_refused_before_simulating(pendulum_
     assert_one_line_error(r, "evaluating 21 noise levels x 100000000 runs of 30 steps needs about", "GB",
                           "lower --runs or the number of --noise levels")
     assert time.perf_counter() - t0 < 30
+    # a level count whose array alone would not fit (np.arange(10^18) was a MemoryError)
+    r = d2c("evaluate", "run", "--runs", "1", "--noise", "0:1e9:1e-9", cwd=pendulum_dir)
+    assert_one_line_error(r, "makes 1,000,000,000,000,000,001 levels, more than 1,000,000", "larger STEP")
     assert sorted(p.name for p in (pendulum_dir / "run").iterdir()) == RUN_FILES
+
+
+@pytest.mark.parametrize("option, words", [
+    (["--seed", "-1"], "--seed must be >= 0, got -1"),  # was numpy's "expected non-negative integer"
+    (["--id-samples", "-3"], "--id-samples must be >= 1"),  # was "need at least one array to concatenate"
+    (["--id-sigma", "nan"], "--id-sigma must be in (0, 1]"),  # was "the perturbed rollouts ... diverge"
+    (["--threads", "1000000"], "lower --threads"),  # two MjData per thread: a TB
+])
+def test_extreme_option_values_are_one_line_naming_the_option(option: list[str], words: str, tmp_path: Path) -> None:
+    r = d2c("train", "pendulum", "--out", tmp_path / "run", "-q", *option)
+    assert_one_line_error(r, words)
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_the_estimate_is_near_the_memory_a_training_uses(pendulum_dir: Path) -> None:

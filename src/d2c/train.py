@@ -88,6 +88,15 @@ class TrainConfig:
     id_sigma: float | None = None
     learning_rate: float | None = None
 
+    def check(self) -> None:
+        """TrainError naming the option, for values no run can use (the CLI checks the rest)."""
+        if self.seed < 0:
+            raise TrainError(f"--seed must be >= 0, got {self.seed}")
+        if self.id_samples is not None and self.id_samples < 1:
+            raise TrainError(f"--id-samples must be >= 1 (nx + nu or more identify A_t, B_t), got {self.id_samples}")
+        if self.id_sigma is not None and not 0 < self.id_sigma <= 1:
+            raise TrainError(f"--id-sigma must be in (0, 1] (e.g. 1e-6), got {self.id_sigma}")
+
 
 @dataclass
 class TrainResult:
@@ -171,6 +180,7 @@ def train(
     Raises:
         ResourceError: the run would not fit in the available memory (checked first).
     """
+    config.check()
     method, opts = method_options(config)
     check_memory(task, config)
     rng = np.random.default_rng(config.seed)
@@ -336,6 +346,7 @@ def train_to_dir(
     out = Path(out)
     if resume and overwrite:
         raise TrainError("--resume and --overwrite contradict each other; give one of them")
+    config.check()
     check_memory(task, config)
     with runlock.hold(out, fix="wait for it or choose another --out"):
         found = rundir.check_out(out, resume=resume, overwrite=overwrite, iteration_of=_checkpoint_iteration)
