@@ -24,7 +24,10 @@ from typing import Optional
 
 import typer
 
+from d2c import cli_guard
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Decoupled Data-based Control (D2C) for MuJoCo models.")
+cli_guard.add_version_option(app)
 
 
 def _fail(message: str, code: int = 2) -> "typer.Exit":
@@ -44,7 +47,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from d2c._mjcapi import MujocoABIError
 
     return (MujocoABIError, TaskError, RunDirError, CheckpointError, TrainError, SimulationDiverged, ValueError, FileNotFoundError,
-            PermissionError, MissingBaselines, RenderError)
+            PermissionError, MissingBaselines, RenderError, *cli_guard.user_errors())
 
 
 def _run(fn, *args, **kwargs):
@@ -62,6 +65,7 @@ def _run(fn, *args, **kwargs):
 
         if isinstance(exc, Interrupted):
             raise _fail(str(exc), code=130)
+        exc = cli_guard.as_write_error(exc)  # a refused write outside d2c.fileio, named by its file
         known = isinstance(exc, _user_errors())
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         if not known:
@@ -129,9 +133,7 @@ def tasks_cmd(
                 return
             from d2c import fileio
 
-            export.mkdir(parents=True, exist_ok=True)
-            fileio.write_text(export / f"{toml}.xml", xml)
-            fileio.write_text(export / f"{toml}.toml", text)
+            fileio.write_files(export, {f"{toml}.xml": xml, f"{toml}.toml": text})
             typer.echo(f"-> {export / f'{toml}.toml'} (model {export / f'{toml}.xml'}); train it with "
                        f"'d2c train {export / f'{toml}.toml'} --out DIR'")
             return
@@ -232,7 +234,7 @@ def train_cmd(
                 err=True,
             )
 
-    _run(body)
+    _run(cli_guard.locked(out, "wait for it or choose another --out", body))
 
 
 @app.command("evaluate")
@@ -283,7 +285,7 @@ def evaluate_cmd(
                        runs=runs)
             typer.echo(f"-> {rundir.noise_plot_path(run_dir)}")
 
-    _run(body)
+    _run(cli_guard.locked(run_dir, "wait for it and run again", body))
 
 
 def _replan_options(mode: str | None):
@@ -369,7 +371,7 @@ def compare_cmd(
         )
         typer.echo((out / "table.md").read_text().rstrip())
 
-    _run(body)
+    _run(cli_guard.locked(out, "wait for it or choose another --out", body))
 
 
 @app.command("render")
@@ -407,7 +409,7 @@ def render_cmd(
                          nominal=nominal, replan=options)
         typer.echo(f"{res['frames']} frames at {res['fps']:.3g} fps ({res['seconds']:.2f} s) -> {out}")
 
-    _run(body)
+    _run(cli_guard.locked(run_dir, "wait for it and run again", body, shared=True))
 
 
 @app.command("sweep")
@@ -432,6 +434,7 @@ _UsageError = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "Usage
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point. Usage errors (unknown option, missing argument) are one line too."""
+    cli_guard.set_command(sys.argv[1:] if argv is None else list(argv))
     try:
         code = app(args=argv, standalone_mode=False)  # returns the code of a typer.Exit
     except _UsageError as exc:

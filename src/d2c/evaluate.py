@@ -13,9 +13,15 @@ from typing import Any
 
 import numpy as np
 
+from d2c import resources
 from d2c.cost import Cost
 from d2c.policy import Policy
 from d2c.system import MujocoSystem
+
+
+# More levels than this would need at least a GB per run of each, far beyond any use (and
+# their array alone is allocated before the memory check of evaluate() can refuse them).
+MAX_LEVELS = 10**6
 
 
 def parse_levels(spec: str) -> np.ndarray:
@@ -23,14 +29,18 @@ def parse_levels(spec: str) -> np.ndarray:
     try:
         if ":" in spec:
             a, b, step = (float(v) for v in spec.split(":"))
-            if step <= 0 or b < a:
+            count = (b - a) / step + 1e-9
+            if not (step > 0 and b >= a and np.isfinite(count)):
                 raise ValueError
-            n = int(np.floor((b - a) / step + 1e-9)) + 1
-            levels = a + step * np.arange(n)
         else:
             levels = np.array([float(v) for v in spec.split(",")])
     except ValueError:
         raise ValueError(f"--noise {spec!r} is not START:STOP:STEP (e.g. 0:1:0.05) or a comma list of levels") from None
+    if ":" in spec:
+        if count >= MAX_LEVELS:
+            raise ValueError(f"--noise {spec!r} makes {int(count) + 1:,} levels, more than {MAX_LEVELS:,}; "
+                             "give a larger STEP")
+        levels = a + step * np.arange(int(np.floor(count)) + 1)
     if np.any(levels < 0) or not np.all(np.isfinite(levels)):
         raise ValueError(f"--noise {spec!r}: levels must be finite and >= 0")
     return np.round(levels, 12)
@@ -89,9 +99,15 @@ def evaluate(
     each level), on the same draws (common random numbers), and the wall time
     per replan, "replanning_seconds_per_step" (median, p95 over the batches of
     replans, each batch's time divided by its size).
+
+    Raises:
+        ResourceError: the runs would not fit in the available memory (checked first).
     """
-    rng = np.random.default_rng(seed)
     horizon, nu = policy.horizon, len(policy.control_low)
+    need = resources.evaluation(resources.Sizes.of_model(system.model, horizon, system.substeps), len(levels), runs)
+    resources.require(need, f"evaluating {len(levels)} noise levels x {runs} runs of {horizon} steps",
+                      "--runs or the number of --noise levels")
+    rng = np.random.default_rng(seed)
     if u_max is None:
         u_max = float(np.max(np.abs(policy.u_nominal)))
     u_max = float(u_max)

@@ -24,6 +24,7 @@ by name.
 from __future__ import annotations
 
 import importlib
+import errno
 import io
 import os
 import sys
@@ -34,7 +35,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from d2c import fileio
+from d2c import fileio, resources
 from d2c.evaluate import simulate
 from d2c.policy import Policy
 from d2c.system import FULL
@@ -154,10 +155,14 @@ def render_frames(task: Task, policy: Policy, noise: float = 0.0, seed: int = 0,
         raise ValueError(f"--noise must be a finite number >= 0, got {noise}")
     m = task.model
     show_nominal = noise > 0 if nominal is None else bool(nominal)
-    u, xs = rollout_controls(task, policy, noise, seed, replan)
     dt = float(m.opt.timestep)
     stride = max(1, int(np.ceil((1.0 / dt) / max_fps)))
     fps = 1.0 / (dt * stride)
+    # Every frame is held until the video is encoded: RGB, and its palette image for a GIF.
+    n_frames = policy.horizon * task.substeps // stride + 2
+    resources.require(resources.Estimate({"frames": 4 * n_frames * width * height}),
+                      f"rendering {n_frames} frames of {width}x{height}", "--width and --height")
+    u, xs = rollout_controls(task, policy, noise, seed, replan)
 
     m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), width)
     m.vis.global_.offheight = max(int(m.vis.global_.offheight), height)
@@ -237,7 +242,7 @@ def write_video(frames: list[np.ndarray], fps: float, out: str | Path) -> Path:
         raise ValueError(f"--out {out}: give a .gif or .mp4 file name")
     if not frames:
         raise ValueError("no frames to write")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    fileio.make_dirs(out.parent)
     if suffix == ".gif":
         from PIL import Image
 
@@ -255,13 +260,32 @@ def write_video(frames: list[np.ndarray], fps: float, out: str | Path) -> Path:
         import imageio_ffmpeg  # noqa: F401
     except ImportError:
         raise RenderError("MP4 needs imageio and imageio-ffmpeg: pip install imageio imageio-ffmpeg (or write a .gif)") from None
+    with fileio.writing(out):
+        try:
+            _write_mp4(frames, fps, out)
+        except (OSError, RuntimeError) as exc:
+            if isinstance(exc, OSError) and exc.errno in fileio.WRITE_ERRNOS:
+                raise
+            # ffmpeg (a subprocess, silenced: its lines would break the one-line error) fails
+            # with a broken pipe whatever the reason; a full disk is the reason a user can fix.
+            st = os.statvfs(out.parent)
+            if st.f_bavail * st.f_frsize < 1 << 20:
+                raise fileio.WriteError(out, errno.ENOSPC) from None
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise RenderError(f"ffmpeg could not write {out} ({first}); write a .gif instead") from None
+    return out
+
+
+def _write_mp4(frames: list[np.ndarray], fps: float, out: Path) -> None:
+    import imageio.v2 as imageio
+
     fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".mp4", dir=out.parent)
     os.close(fd)
     try:
         # yuv420p needs even frame sizes; imageio resizes odd ones (macro_block_size=2).
         os.chmod(tmp, 0o666 & ~_umask())
         writer = imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264", quality=7,
-                                    pixelformat="yuv420p", macro_block_size=2, ffmpeg_log_level="error")
+                                    pixelformat="yuv420p", macro_block_size=2, ffmpeg_log_level="quiet")
         try:
             for f in frames:
                 writer.append_data(f)
@@ -272,7 +296,6 @@ def write_video(frames: list[np.ndarray], fps: float, out: str | Path) -> Path:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
-    return out
 
 
 def render_run(task: Task, policy: Policy, out: str | Path, noise: float = 0.0, seed: int = 0,
