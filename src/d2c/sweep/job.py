@@ -16,8 +16,9 @@ arguments, so the run directory is the one those commands write.
   ``DIR/runs/<job>/``, checkpoints included, so a retry or a rerun resumes. If
   not, into a node-local folder, and the finished files travel back in the
   result for the driver to publish (a retry on another node starts over).
-- **One writer.** ``DIR/runs/.<job>.lock`` (flock) keeps a worker of an earlier,
-  killed driver from training the same job twice; the lock dies with its process.
+- **One writer.** ``DIR/runs/.<job>.job.lock`` (flock) keeps a worker of an earlier,
+  killed driver from training the same job twice; the lock dies with its process. It is not
+  the run directory's own lock (``.<job>.lock``), which train_to_dir takes inside it.
 - **Log.** ``DIR/runs/<job>.log`` gets one JSON line per event (start with pid,
   node and the checkpoint it resumes from; trained; evaluated; failed; end).
 
@@ -61,7 +62,7 @@ def run_job(spec: dict[str, Any]) -> dict[str, Any]:
         record["shared"] = shared
         runs.mkdir(parents=True, exist_ok=True)
         log = JobLog(runs / f"{name}.log")
-        with _capped(spec["threads"]), job_lock(runs / f".{name}.lock", run) as waited:
+        with _capped(spec["threads"]), job_lock(runs / f".{name}.job.lock", run) as waited:
             t0 += waited  # a job's time is its own work, not the wait for an earlier worker
             record["lock_wait_seconds"] = waited
             record["threads_used"] = _threads_now()
@@ -94,7 +95,7 @@ def run_job(spec: dict[str, Any]) -> dict[str, Any]:
 def _remove_local(runs: Path, name: str) -> None:
     """Drop a node-local job (its files travel in the result); a failed one stays, to resume on a retry here."""
     shutil.rmtree(runs / name, ignore_errors=True)
-    for leftover in (runs / f"{name}.log", runs / f".{name}.lock"):
+    for leftover in (runs / f"{name}.log", runs / f".{name}.job.lock"):
         leftover.unlink(missing_ok=True)
     with contextlib.suppress(OSError):
         runs.rmdir()  # the last job of this sweep on this node
