@@ -21,7 +21,8 @@ from d2c.optimize import Problem, ilqr
 from d2c.optimize import multistart as ms
 from d2c.starts import default_starts
 from d2c.task import build_task
-from d2c.train import MujocoWarnings, TrainConfig, train
+from d2c.mjwarnings import MujocoWarnings
+from d2c.train import TrainConfig, train
 
 
 def _same_policy(a, b) -> bool:

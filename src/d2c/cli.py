@@ -7,9 +7,7 @@ and exit code 2 (no traceback); set D2C_DEBUG=1 to see the traceback.
 from __future__ import annotations
 
 import os
-import signal
 import sys
-import threading
 from pathlib import Path
 from typing import Optional
 
@@ -73,32 +71,15 @@ def _run(fn, *args, **kwargs):
         raise _fail(msg)
 
 
-class StopOnSigint:
-    """Turn the first Ctrl-C into a request (``requested``) to stop after the next checkpoint.
+def _replan(mode: str | None, **options):
+    """Checked ReplanOptions for ``--replan MODE`` (and its other options), or None without it."""
+    if mode is None:
+        return None
+    from d2c.replan import ReplanOptions
 
-    A second Ctrl-C raises KeyboardInterrupt at once (the last checkpoint stays
-    valid). Signal handlers belong to the main thread; elsewhere this does nothing.
-    """
-
-    def __init__(self) -> None:
-        self.requested = False
-        self._old = None
-
-    def _handler(self, signum, frame) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        sys.stderr.write("\nd2c: stopping after the current iteration is checkpointed (Ctrl-C again to abort now)\n")
-        sys.stderr.flush()
-
-    def __enter__(self) -> "StopOnSigint":
-        if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._handler)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
+    replan = ReplanOptions(mode=mode, **options)
+    replan.check()
+    return replan
 
 
 def load_task(name_or_path: str):
@@ -137,15 +118,8 @@ def tasks_cmd(
             typer.echo(f"-> {export / f'{toml}.toml'} (model {export / f'{toml}.xml'}); train it with "
                        f"'d2c train {export / f'{toml}.toml'} --out DIR'")
             return
-        rows = []
-        for name in tasks.names():
-            t = tasks.load(name)
-            rows.append((name, f"{t.model.nq + t.model.nv}/{t.nx}/{t.nu}", f"{t.horizon} x {t.control_dt:g} s",
-                         str(t.substeps), f"[{t.control_low.min():g}, {t.control_high.max():g}]", t.description))
-        head = ("task", "nx/dx/nu", "horizon", "substeps", "limits", "goal")
-        widths = [max(len(r[i]) for r in rows + [head]) for i in range(len(head))]
-        for r in [head] + rows:
-            typer.echo("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip())
+        for line in tasks.listing():
+            typer.echo(line)
 
     _run(body)
 
@@ -208,7 +182,7 @@ def train_cmd(
             bars[0].set_postfix(cost=f"{cost:.6g}", refresh=False)
 
         try:
-            with StopOnSigint() as sigint:
+            with cli_guard.StopOnSigint() as sigint:
                 result = train_to_dir(t, config, out, resume=resume, overwrite=overwrite, callback=progress,
                                       checkpoint_seconds=checkpoint_seconds, stop=lambda: sigint.requested)
         finally:
@@ -256,17 +230,13 @@ def evaluate_cmd(
     def body():
         from d2c import fileio, rundir
         from d2c.evaluate import evaluate, parse_levels, table_lines
-        from d2c.replan import ReplanOptions
         from d2c.system import MujocoSystem
 
         if runs < 1:
             raise ValueError(f"--runs must be >= 1, got {runs}")
         levels = parse_levels(noise)
-        options = None
-        if replan is not None:
-            options = ReplanOptions(mode=replan, threshold=replan_threshold, iterations=replan_iterations,
-                                    min_interval=replan_min_interval)
-            options.check()
+        options = _replan(replan, threshold=replan_threshold, iterations=replan_iterations,
+                          min_interval=replan_min_interval)
         policy, task, _ = rundir.load(run_dir)
         with MujocoSystem(policy.model, policy.substeps, nthread=threads) as system:
             res = evaluate(system, policy, task.cost, task.x0, levels, runs, seed,
@@ -286,17 +256,6 @@ def evaluate_cmd(
             typer.echo(f"-> {rundir.noise_plot_path(run_dir)}")
 
     _run(cli_guard.locked(run_dir, "wait for it and run again", body))
-
-
-def _replan_options(mode: str | None):
-    """ReplanOptions for --replan MODE (checked), or None."""
-    if mode is None:
-        return None
-    from d2c.replan import ReplanOptions
-
-    options = ReplanOptions(mode=mode)
-    options.check()
-    return options
 
 
 @app.command("compare")
@@ -342,7 +301,7 @@ def compare_cmd(
         levels = [float(v) for v in parse_levels(noise)]
         config = CompareConfig(task=task, ddpg=ddpg, levels=levels, noise_runs=noise_runs, seed=seed, threads=threads,
                                retrain_ddpg=retrain_ddpg, d2c_max_iterations=max_iterations,
-                               replan=_replan_options(replan))
+                               replan=_replan(replan))
         from tqdm import tqdm
 
         bar = None
@@ -398,12 +357,7 @@ def render_cmd(
         src = run_dir
         if not rundir.is_finished(run_dir) and rundir.is_finished(run_dir / D2C_RUN):
             src = run_dir / D2C_RUN  # a 'd2c compare' directory
-        options = None
-        if replan is not None:
-            from d2c.replan import ReplanOptions
-
-            options = ReplanOptions(mode=replan)
-            options.check()
+        options = _replan(replan)
         policy, t, _ = rundir.load(src)
         res = render_run(t, policy, out, noise=noise, seed=seed, camera=camera, width=width, height=height,
                          nominal=nominal, replan=options)

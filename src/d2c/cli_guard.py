@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import platform
 import shlex
+import signal
+import sys
+import threading
 from pathlib import Path
 from typing import Any, Callable
 
@@ -76,3 +79,31 @@ def version_text() -> str:
     lines += [f"{dist} {version(dist)}" for dist in ("mujoco", "numba", "numpy")]
     lines.append(f"python {platform.python_version()} ({platform.platform()})")
     return "\n".join(lines)
+
+
+class StopOnSigint:
+    """Turn the first Ctrl-C into a request (``requested``) to stop after the next checkpoint.
+
+    A second Ctrl-C raises KeyboardInterrupt at once (the last checkpoint stays
+    valid). Signal handlers belong to the main thread; elsewhere this does nothing.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._old = None
+
+    def _handler(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        sys.stderr.write("\nd2c: stopping after the current iteration is checkpointed (Ctrl-C again to abort now)\n")
+        sys.stderr.flush()
+
+    def __enter__(self) -> "StopOnSigint":
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)

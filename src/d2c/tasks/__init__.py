@@ -29,6 +29,18 @@ def names() -> list[str]:
     return list(_REGISTRY)
 
 
+def listing() -> list[str]:
+    """The table ``d2c tasks`` prints: every built-in task's sizes, horizon, substeps, limits and goal."""
+    rows = []
+    for name in names():
+        t = load(name)
+        rows.append((name, f"{t.model.nq + t.model.nv}/{t.nx}/{t.nu}", f"{t.horizon} x {t.control_dt:g} s",
+                     str(t.substeps), f"[{t.control_low.min():g}, {t.control_high.max():g}]", t.description))
+    head = ("task", "nx/dx/nu", "horizon", "substeps", "limits", "goal")
+    widths = [max(len(r[i]) for r in rows + [head]) for i in range(len(head))]
+    return ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in [head] + rows]
+
+
 def load(name: str) -> Task:
     """Build the built-in task ``name``."""
     try:
