@@ -111,7 +111,16 @@ def test_a_killed_driver_leaves_finished_jobs_alone_on_rerun(cluster: LocalClust
     def finished() -> list[str]:
         return [n for n in names if (out / "runs" / n / "policy.npz").is_file()]
 
-    wait_until(lambda: finished(), proc, what="the first job finished")
+    def recorded() -> bool:  # the driver writes sweep.json after each job it has received
+        try:
+            doc = json.loads((out / "sweep.json").read_text())
+        except (OSError, ValueError):
+            return False
+        return bool(doc.get("invocations")) and doc["invocations"][-1].get("jobs_run", 0) >= 1
+
+    # Kill once the driver has recorded a finished job (a worker's policy.npz appears before the
+    # driver has received and recorded the job: killing then raced, seen once in CI).
+    wait_until(lambda: finished() and recorded(), proc, what="the first job finished and recorded")
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     done = finished()
