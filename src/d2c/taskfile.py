@@ -35,24 +35,28 @@ def looks_like_path(arg: str) -> bool:
 
 def read_config(path: str | Path) -> dict[str, Any]:
     """The parsed TOML of a task file (TaskError on a missing file or a syntax error)."""
-    path = Path(path)
+    return read_toml(Path(path), "task file", TaskError, "check the path (or run 'd2c tasks' for the built-in names)")
+
+
+def read_toml(path: Path, what: str, error: type[Exception], missing: str = "check the path") -> dict[str, Any]:
+    """The parsed TOML of a d2c input file (task or sweep file); every failure is one ``error`` line."""
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
-        raise TaskError(f"task file {path} not found; check the path (or run 'd2c tasks' for the built-in names)") from None
+        raise error(f"{what} {path} not found; {missing}") from None
     except IsADirectoryError:
-        raise TaskError(f"task file {path} is a directory; give the path of a .toml file") from None
+        raise error(f"{what} {path} is a directory; give the path of a .toml file") from None
     except OSError as exc:
-        raise TaskError(f"task file {path} cannot be read: {exc.strerror}") from None
+        raise error(f"{what} {path} cannot be read: {exc.strerror}") from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise TaskError(f"{path}: not UTF-8 text (byte {exc.start}); save the task file as UTF-8") from None
+        raise error(f"{path}: not UTF-8 text (byte {exc.start}); save the {what} as UTF-8") from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         # tomllib's message ends with "(at line L, column C)".
-        raise TaskError(f"{path}: TOML syntax error: {exc}; fix that line (see https://toml.io)") from None
+        raise error(f"{path}: TOML syntax error: {exc}; fix that line (see https://toml.io)") from None
 
 
 def load_spec(path: Path, config: dict[str, Any]) -> mujoco.MjSpec:

@@ -26,7 +26,6 @@ import itertools
 import math
 import os
 import re
-import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,11 +33,6 @@ from typing import Any
 from d2c import rundir, taskfile, tasks
 from d2c.taskspec import close_matches
 from d2c.train import METHODS, TrainConfig
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - Python 3.10
-    import tomli as tomllib
 
 GRID_KEYS = ("task", "method", "seed")
 TABLES = ("grid", "train", "evaluate")
@@ -199,20 +193,7 @@ def load_sweep(path: str | Path) -> Sweep:
 
 
 def _read(path: Path) -> dict[str, Any]:
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except FileNotFoundError:
-        raise SweepError(f"sweep file {path} not found; check the path") from None
-    except IsADirectoryError:
-        raise SweepError(f"sweep file {path} is a directory; give the path of a .toml file") from None
-    except OSError as exc:
-        raise SweepError(f"sweep file {path} cannot be read: {exc.strerror}") from None
-    except UnicodeDecodeError as exc:
-        raise SweepError(f"{path}: not UTF-8 text (byte {exc.start}); save the sweep file as UTF-8") from None
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SweepError(f"{path}: TOML syntax error: {exc}; fix that line (see https://toml.io)") from None
+    return taskfile.read_toml(path, "sweep file", SweepError)
 
 
 def _check_keys(table: dict[str, Any], known: tuple[str, ...], where: str) -> None:
