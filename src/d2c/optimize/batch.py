@@ -36,7 +36,7 @@ def _answer_one_step(system: MujocoSystem, reqs: list[OneStep]) -> list[StepResu
     sizes = [r.starts.shape[0] for r in reqs]
     x, diverged = system.step_flagged(np.concatenate([r.starts for r in reqs]), np.concatenate([r.controls for r in reqs]))
     cuts = np.cumsum(sizes)[:-1]
-    return [StepResult(None if d.any() else xi, int(d.sum())) for xi, d in zip(np.split(x, cuts), np.split(diverged, cuts))]
+    return [StepResult.of(xi, d) for xi, d in zip(np.split(x, cuts), np.split(diverged, cuts))]
 
 
 def _answer_closed_loop(system: MujocoSystem, reqs: list[ClosedLoop]) -> list[tuple[Rollouts, np.ndarray]]:

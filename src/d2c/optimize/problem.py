@@ -24,7 +24,7 @@ from typing import Any, Generator
 import numpy as np
 
 from d2c.cost import Cost
-from d2c.system import MujocoSystem, Rollouts, SimulationDiverged
+from d2c.system import MujocoSystem, Rollouts
 
 
 @dataclass(frozen=True)
@@ -108,10 +108,8 @@ class OneStep:
     controls: np.ndarray
 
     def run(self, system: MujocoSystem) -> "StepResult":
-        try:
-            return StepResult(system.step(self.starts, self.controls), 0)
-        except SimulationDiverged as exc:
-            return StepResult(None, exc.count)
+        x, diverged = system.step_flagged(self.starts, self.controls)
+        return StepResult.of(x, diverged)
 
 
 @dataclass
@@ -120,6 +118,11 @@ class StepResult:
 
     x_end: np.ndarray | None
     diverged: int
+
+    @classmethod
+    def of(cls, x_end: np.ndarray, diverged: np.ndarray) -> "StepResult":
+        """From end states and the (n,) divergence flags of the same rollouts."""
+        return cls(None if diverged.any() else x_end, int(diverged.sum()))
 
 
 Request = OpenLoop | ClosedLoop | OneStep
