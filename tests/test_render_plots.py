@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from d2c import rundir, tasks
 from d2c.cli import app
-from d2c.plots import plot_cost_history, plot_noise, plot_training
+from d2c.plots import plot_cost_history, plot_learning, plot_noise
 from d2c.train import TrainConfig, train
 
 runner = CliRunner()
@@ -28,7 +28,9 @@ def test_plot_functions_write_png(tmp_path):
     lv = np.linspace(0, 1, 5)
     plot_cost_history([100.0, 10.0, 1.0], tmp_path / "a.png")
     plot_noise({"D2C closed loop": (lv, lv, 0.1 * lv), "DDPG": (lv, 2 * lv, np.full(5, np.nan))}, tmp_path / "b.png", runs=3)
-    plot_training({"D2C": (np.array([0.0, 0.1, 1.0]), np.array([100.0, 10.0, 1.0]))}, tmp_path / "c.png", ends={"D2C": 1.0})
+    plot_learning({"D2C": (np.array([0.0, 0.1, 1.0]), np.array([100.0, 10.0, 1.0]), None, None),
+                   "TD3": (np.array([1.0, 10.0]), np.array([50.0, 5.0]), np.array([40.0, 4.0]), np.array([60.0, 6.0]))},
+                  tmp_path / "c.png")
     for name in "abc":
         w, h = png_size(tmp_path / f"{name}.png")
         assert (w, h) == (768, 528)
@@ -103,10 +105,10 @@ def test_compare_without_the_extra_says_what_to_install(tmp_path):
         "import sys\n"
         "for m in ('torch', 'stable_baselines3', 'gymnasium'): sys.modules[m] = None\n"
         "from d2c.cli import main\n"
-        f"main(['compare', 'pendulum', '--ddpg-seconds', '5', '--out', {str(tmp_path / 'c')!r}])\n"
+        f"main(['compare', 'pendulum', '--rl-steps', '500', '--out', {str(tmp_path / 'c')!r}])\n"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     err = r.stderr.strip()
-    assert err.startswith("d2c: error: DDPG needs torch") and "pip install torch==2.13.0" in err and "\n" not in err
+    assert err.startswith("d2c: error: the RL baselines need torch") and "pip install torch==2.13.0" in err and "\n" not in err
     assert not (tmp_path / "c").exists()

@@ -40,7 +40,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from d2c.system import SimulationDiverged
     from d2c.task import TaskError
     from d2c.train import TrainError
-    from d2c.baselines.ddpg import MissingBaselines
+    from d2c.baselines.common import MissingBaselines
     from d2c.render import RenderError
     from d2c._mjcapi import MujocoABIError
 
@@ -261,73 +261,42 @@ def evaluate_cmd(
 @app.command("compare")
 def compare_cmd(
     task: str = typer.Argument(..., help="Built-in task name (see 'd2c tasks') or path to a .toml task file."),
-    out: Path = typer.Option(..., "--out", "-o", help="Directory for the comparison (created; DDPG's training is kept there)."),
-    ddpg_seconds: Optional[float] = typer.Option(None, help="DDPG wall-clock training budget in seconds."),
-    ddpg_steps: Optional[int] = typer.Option(None, help="DDPG env-step budget (with --ddpg-seconds: whichever comes first)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Directory for the comparison (created; RL runs are kept there)."),
+    algos: str = typer.Option("ddpg,td3,sac", help="RL algorithms, a comma list of ddpg, td3, sac."),
+    preset: str = typer.Option("tuned", help="RL settings: paper (the paper's DDPG) or tuned (rl-baselines3-zoo's)."),
+    rl_steps: int = typer.Option(50_000, help="Env-step budget of every RL run (a rerun with more continues the runs)."),
+    rl_seeds: int = typer.Option(1, help="RL seeds per algorithm (0 .. N-1)."),
+    rl_seconds: Optional[float] = typer.Option(None, help="Optional wall-clock cap per RL run (training seconds)."),
+    rl_set: list[str] = typer.Option([], "--rl-set", metavar="KEY=VALUE", help="Change one RL setting of the preset (repeatable), e.g. gamma=0.99."),
+    rl_jobs: Optional[int] = typer.Option(None, help="RL runs trained at once (default: one per core)."),
+    retrain_rl: bool = typer.Option(False, "--retrain-rl", help="Discard saved RL runs and train them again."),
     noise_runs: int = typer.Option(100, help="Monte-Carlo runs per noise level."),
     noise: str = typer.Option("0:1:0.05", help="Noise levels START:STOP:STEP or a comma list (fractions of max |ubar|)."),
     seed: int = typer.Option(0, help="Seed of D2C's training and of the noise."),
-    ddpg_seed: int = typer.Option(0, help="Seed of DDPG."),
-    ddpg_net: str = typer.Option("400,300", help="DDPG actor and critic hidden layers."),
-    ddpg_lr: float = typer.Option(1e-3, help="DDPG Adam learning rate (actor and critic)."),
-    ddpg_noise_sigma: float = typer.Option(0.3, help="DDPG OU exploration noise sigma (fraction of the half-range)."),
-    ddpg_batch: int = typer.Option(256, help="DDPG minibatch size."),
-    ddpg_gamma: float = typer.Option(0.99, help="DDPG discount factor."),
-    threads: Optional[int] = typer.Option(None, help="Rollout threads for D2C and the noise runs (default: all cores)."),
+    threads: Optional[int] = typer.Option(None, help="Rollout threads for D2C and its noise runs (default: all cores)."),
     max_iterations: Optional[int] = typer.Option(None, help="D2C open-loop iteration cap (default: the method's own)."),
-    retrain_ddpg: bool = typer.Option(False, "--retrain-ddpg", help="Train DDPG again even if DIR holds a finished training of the same settings."),
     replan: Optional[str] = typer.Option(None, "--replan", metavar="MODE", help="Add D2C's replanning curve (threshold or always)."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
-    """Train D2C and DDPG on TASK; write comparison.json, Fig. 1 and 2 (PNG) and table.md to DIR."""
+    """Train D2C and RL baselines on TASK; write comparison.json, Fig. 1 and 2 (PNG) and table.md to DIR."""
 
     def body():
-        from d2c.baselines.ddpg import DDPGConfig, require_baselines
+        from d2c.baselines.common import require_baselines
+        from d2c.baselines.presets import parse_algos, parse_setting
         from d2c.compare import CompareConfig, compare
         from d2c.evaluate import parse_levels
 
         require_baselines()
-        if ddpg_seconds is None and ddpg_steps is None:
-            raise ValueError("give a DDPG budget: --ddpg-seconds S and/or --ddpg-steps N")
         if threads is not None and threads < 1:
             raise ValueError(f"--threads must be >= 1, got {threads}")
-        try:
-            net = [int(v) for v in ddpg_net.split(",")]
-        except ValueError:
-            raise ValueError(f"--ddpg-net {ddpg_net!r} is not a comma list of layer sizes, e.g. 400,300") from None
-        ddpg = DDPGConfig(seconds=ddpg_seconds, steps=ddpg_steps, seed=ddpg_seed, net_arch=net, learning_rate=ddpg_lr,
-                          noise_sigma=ddpg_noise_sigma, batch_size=ddpg_batch, gamma=ddpg_gamma)
-        ddpg.check()
-        levels = [float(v) for v in parse_levels(noise)]
-        config = CompareConfig(task=task, ddpg=ddpg, levels=levels, noise_runs=noise_runs, seed=seed, threads=threads,
-                               retrain_ddpg=retrain_ddpg, d2c_max_iterations=max_iterations,
+        config = CompareConfig(task=task, algos=parse_algos(algos), preset=preset, rl_steps=rl_steps,
+                               rl_seconds=rl_seconds, rl_seeds=rl_seeds, rl_settings=dict(map(parse_setting, rl_set)),
+                               rl_jobs=rl_jobs, retrain_rl=retrain_rl, levels=[float(v) for v in parse_levels(noise)],
+                               noise_runs=noise_runs, seed=seed, threads=threads, d2c_max_iterations=max_iterations,
                                replan=_replan(replan))
-        from tqdm import tqdm
-
-        bar = None
-
-        def progress(entry):
-            nonlocal bar
-            if quiet:
-                return
-            if bar is None:
-                total = ddpg_seconds if ddpg_seconds is not None else None
-                bar = tqdm(desc="DDPG", total=total, unit="s", file=sys.stderr, dynamic_ncols=True, mininterval=0.5,
-                           bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s{postfix}" if total else None)
-            bar.set_postfix_str(f"{entry['steps']} steps, episode cost {entry['cost']:.4g}", refresh=False)
-            done = min(entry["seconds"], bar.total) if bar.total else entry["seconds"]
-            bar.update(done - bar.n)
-
-        try:
-            rec = compare(config, out, log=lambda m: typer.echo(m, err=True), progress=progress)
-        finally:
-            if bar is not None:
-                bar.close()
-        d, g = rec["d2c"], rec["ddpg"]
-        typer.echo(
-            f"{rec['task']}: D2C {d['train_seconds']:.3g} s, terminal error {d['terminal_error']:.3g}; "
-            f"DDPG {g['train_seconds']:.4g} s ({g['env_steps']} env steps), terminal error {g['terminal_error']:.3g} -> {out}"
-        )
+        rec = compare(config, out, log=lambda m: typer.echo(m, err=True))
+        d = rec["d2c"]
+        typer.echo(f"{rec['task']}: D2C {d['train_seconds']:.3g} s, terminal error {d['terminal_error']:.3g}; "
+                   f"best RL: {rec['best_rl']} -> {out}")
         typer.echo((out / "table.md").read_text().rstrip())
 
     _run(cli_guard.locked(out, "wait for it or choose another --out", body))

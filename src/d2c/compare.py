@@ -1,40 +1,34 @@
-"""D2C against DDPG on one task: the paper's Section V on your machine (``d2c compare``).
+"""D2C against RL (DDPG, TD3, SAC) on one task: the paper's Section V on your machine (``d2c compare``).
 
 Writes to the output directory DIR:
 
 - ``d2c/``: the D2C run directory (``d2c train``'s format, plus ``evaluation.json``
   and ``cost.png``), trained afresh on every call (it takes seconds);
-- ``ddpg/``: ``model.zip`` (SB3), ``log.json`` (training and greedy episodes),
-  ``summary.json`` (settings and outcome), ``noise.json`` (its noise curve).
-  A finished DDPG training with the same task and DDPG settings is reused
-  (``retrain_ddpg`` forces a new one); its noise curve is recomputed only when
-  the noise settings or the D2C nominal's u_max changed;
-- ``comparison.json``: both methods' training time, final cost, terminal error
-  (DDPG also env steps), training curves and the three noise curves;
-- ``fig1_training.png``: episodic cost fraction vs training time (the paper's Fig. 1);
-- ``fig2_noise.png``: terminal error vs noise level (the paper's Fig. 2);
-- ``table.md``: the paper's Table I for this task, and terminal errors at a few noise levels.
+- ``rl/<algo>-<preset>-s<seed>/``: one folder per RL run (:mod:`d2c.baselines.rl`:
+  checkpoint, settings, ``noise.json``). Runs are budgeted in env steps; a rerun
+  with the same settings reuses finished runs and continues shorter ones to a
+  larger budget (:mod:`d2c.compare_rl`);
+- ``comparison.json``: D2C's training time, physics steps, cost, terminal error,
+  training curve and noise curves; ``"rl"``: per algorithm its preset and runs
+  (env steps, physics steps, seconds, final cost and terminal error, the greedy
+  learning curve, when it first reached D2C's noiseless terminal error, its noise
+  curve);
+- ``fig1_training.png``: noiseless cost vs training time, every method (the paper's Fig. 1);
+- ``fig2_noise.png``: terminal error vs noise level, every method (the paper's Fig. 2);
+- ``table.md``: the paper's Table I for this task, every RL run, the time and
+  simulator-step ratios to the best RL algorithm, terminal errors at a few noise levels.
 
-Definitions. *Episodic cost fraction* (paper, Section V-A): the cost of an
-episode during training divided by the converged episodic cost. For D2C an
-"episode" is an open-loop iteration (its cost after the update) and the
-converged cost is the final one. For DDPG an episode is a training episode, run
-with exploration noise, and the converged cost is the median episode cost over
-the last 10 % of training (DDPG's episode costs keep jumping, so its last one
-is no plateau); ``final_cost`` is separately the cost of DDPG's final policy
-without noise, the policy that the noise curve and the table evaluate. *Noise*: at
-level eps every control gets eps * u_max * w, w ~ N(0, I), before clipping, with
-u_max = max |ubar| of the D2C nominal for all three curves and the same draws
-(:func:`d2c.evaluate.evaluate`). *Terminal error*: the task's terminal error
-(``Cost.terminal_error``).
+Definitions. *Noise*: at level eps every control gets eps * u_max * w, w ~ N(0, I),
+before clipping, with u_max = max |ubar| of the D2C nominal for every curve and the
+same draws (:func:`d2c.evaluate.evaluate`). *Terminal error*: the task's terminal
+error (``Cost.terminal_error``). An RL policy's cost and terminal error are those of
+its greedy (noiseless, deterministic) episode.
 """
 
 from __future__ import annotations
 
-import json
-import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -42,23 +36,11 @@ import mujoco
 import numpy as np
 
 from d2c import fileio, rundir
-from d2c.baselines.ddpg import DDPGConfig
+from d2c.baselines.presets import RLConfig, rl_config
 from d2c.task import Task
-
-# Table I of the paper (training seconds), for the built-in tasks it covers.
-PAPER_TABLE = {
-    "pendulum": {"system": "inverted pendulum", "open_loop": 12.9, "closed_loop": "<0.1", "ddpg": 2261.15},
-    "cartpole": {"system": "cart-pole", "open_loop": 15.0, "closed_loop": 1.33, "ddpg": 6306.7},
-    "swimmer3-fine": {"system": "3-link swimmer", "open_loop": 7861.0, "closed_loop": 13.1, "ddpg": 38833.64},
-    "swimmer3": {"system": "3-link swimmer", "open_loop": 4001.0, "closed_loop": 4.6, "ddpg": "13280.7 (failed)"},
-    "swimmer6-fine": {"system": "6-link swimmer", "open_loop": 9489.3, "closed_loop": 26.5, "ddpg": 88160.0},
-    "swimmer6": {"system": "6-link swimmer", "open_loop": 3585.4, "closed_loop": 16.4, "ddpg": "15797.2 (failed)"},
-}
 
 # The D2C run directory inside a comparison directory ('d2c render DIR' looks there too).
 D2C_RUN = "d2c"
-LOOPS = {"d2c_closed_loop": "D2C closed loop", "d2c_open_loop": "D2C open loop", "d2c_replanning": "D2C replanning",
-         "ddpg": "DDPG"}
 
 
 @dataclass
@@ -66,27 +48,40 @@ class CompareConfig:
     """One comparison; see the module docstring.
 
     task: a built-in task name or the path of a TOML task file.
-    seed: seed of D2C's training and of the noise draws (DDPG has its own, ddpg.seed).
+    algos / preset / rl_steps / rl_seconds / rl_seeds / rl_settings: the RL runs: every algorithm
+        with seeds 0 .. rl_seeds-1, the preset's settings with rl_settings on top, rl_steps env
+        steps each (rl_seconds: optional wall cap per run).
+    rl_jobs: RL runs trained at once (worker processes, one torch thread each; default one per core).
+    seed: seed of D2C's training and of the noise draws.
     d2c_max_iterations: D2C's open-loop iteration cap (default: the method's own).
-    threads: rollout threads for D2C and the noise evaluations (DDPG: ddpg.threads).
+    threads: rollout threads for D2C and its noise evaluation.
     """
 
     task: str
-    ddpg: DDPGConfig
+    algos: list[str] = field(default_factory=lambda: ["ddpg", "td3", "sac"])
+    preset: str = "tuned"
+    rl_steps: int = 50_000
+    rl_seconds: float | None = None
+    rl_seeds: int = 1
+    rl_settings: dict[str, Any] = field(default_factory=dict)
+    rl_jobs: int | None = None
+    retrain_rl: bool = False
     levels: list[float] = field(default_factory=lambda: [round(0.05 * i, 12) for i in range(21)])
     noise_runs: int = 100
     seed: int = 0
     threads: int | None = None
-    retrain_ddpg: bool = False
     d2c_max_iterations: int | None = None
     replan: Any = None  # d2c.replan.ReplanOptions: add D2C's replanning curve
 
-
-def _read_json(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
+    def rl_configs(self) -> list[RLConfig]:
+        """One checked RLConfig per (algorithm, seed)."""
+        if self.rl_seeds < 1:
+            raise ValueError(f"--rl-seeds must be >= 1, got {self.rl_seeds}")
+        if self.rl_jobs is not None and self.rl_jobs < 1:
+            raise ValueError(f"--rl-jobs must be >= 1, got {self.rl_jobs}")
+        return [rl_config(a, self.preset, **{**self.rl_settings, "steps": self.rl_steps, "seconds": self.rl_seconds,
+                                             "seed": s})
+                for a in self.algos for s in range(self.rl_seeds)]
 
 
 def _curve(evaluation: dict, loop: str) -> dict:
@@ -108,14 +103,6 @@ def _versions() -> dict:
     except ImportError:
         pass
     return v
-
-
-def converged_cost(costs: list[float]) -> float | None:
-    """DDPG's converged episodic cost: the median over the last 10 % of its training episodes."""
-    if not costs:
-        return None
-    tail = costs[-max(1, len(costs) // 10):]
-    return float(np.median(tail))
 
 
 # ------------------------------------------------------------------- D2C side
@@ -173,175 +160,39 @@ def run_d2c(task: Task, config: CompareConfig, out: Path, log: Callable[[str], A
     }
 
 
-# ------------------------------------------------------------------ DDPG side
-def run_ddpg(task: Task, config: CompareConfig, out: Path, u_max: float, log: Callable[[str], Any],
-             progress: Callable[[dict], Any] | None = None) -> dict:
-    """Train DDPG (or reuse a finished training of the same settings) and its noise curve."""
-    from d2c.baselines.ddpg import ActorPolicy, load_model, model_bytes, train_ddpg
-    from d2c.evaluate import evaluate
-
-    ddir = out / "ddpg"
-    settings = {"task": task.name, "task_digest": rundir.task_fingerprint(task), "ddpg": asdict(config.ddpg)}
-    old = _read_json(ddir / "summary.json")
-    reusable = (
-        old is not None and old.get("settings") == settings and (ddir / "model.zip").is_file()
-        and _read_json(ddir / "log.json") is not None
-    )
-    model = env = None
-    if reusable and not config.retrain_ddpg:
-        summary = old
-        training_log = _read_json(ddir / "log.json")
-        log(f"DDPG: reusing the finished training in {ddir} ({summary['train_seconds']:.0f} s, "
-            f"{summary['env_steps']} env steps, same settings); pass --retrain-ddpg to train again")
-        reused = True
-    else:
-        if reusable:
-            log(f"DDPG: retraining (--retrain-ddpg), replacing {ddir}")
-        budget = " and ".join(
-            b for b in (f"{config.ddpg.seconds:g} s" if config.ddpg.seconds is not None else "",
-                        f"{config.ddpg.steps} env steps" if config.ddpg.steps is not None else "") if b
-        )
-        log(f"DDPG: training for {budget} (torch threads: {config.ddpg.threads}) ...")
-        result = train_ddpg(task, config.ddpg, progress=progress)
-        summary = {"settings": settings, **result.summary(), "versions": _versions()}
-        training_log = {"episodes": result.episodes, "evaluations": result.evaluations}
-        staging = fileio.make_staging_dir(ddir)
-        try:
-            fileio.write_bytes(staging / "model.zip", model_bytes(result.model))
-            fileio.write_json(staging / "log.json", training_log)
-            fileio.write_json(staging / "summary.json", summary)
-            fileio.publish_dir(staging, ddir)
-        except BaseException:
-            shutil.rmtree(staging, ignore_errors=True)
-            raise
-        model, env = result.model, result.env
-        reused = False
-        log(f"DDPG: {summary['train_seconds']:.1f} s, {summary['env_steps']} env steps ({summary['episodes']} episodes), "
-            f"cost {summary['final_cost']:.6g}, terminal error {summary['terminal_error']:.4g} -> {ddir}")
-
-    noise_settings = {"u_max": u_max, "levels": list(config.levels), "runs": config.noise_runs, "seed": config.seed,
-                      "model_train_seconds": summary["train_seconds"]}
-    noise = _read_json(ddir / "noise.json")
-    if noise is None or noise.get("settings") != noise_settings or not reused:
-        if model is None:
-            model, env = load_model(ddir / "model.zip", task, threads=config.ddpg.threads)
-        with task.system(config.threads) as system:
-            evaluation = evaluate(system, ActorPolicy(model, env), task.cost, task.x0,
-                                  np.asarray(config.levels, dtype=float), config.noise_runs, config.seed,
-                                  u_max=u_max, loops=("closed_loop",))
-        noise = {"settings": noise_settings, "evaluation": evaluation}
-        fileio.write_json(ddir / "noise.json", noise)
-    final = float(summary["final_cost"])
-    eps = training_log["episodes"]
-    converged = converged_cost([e["cost"] for e in eps])
-    return {
-        "train_seconds": summary["train_seconds"],
-        "env_steps": summary["env_steps"],
-        "episodes": summary["episodes"],
-        "final_cost": final,
-        "terminal_error": summary["terminal_error"],
-        "best_greedy_cost": summary.get("best_greedy_cost"),
-        "steps_per_second": summary.get("steps_per_second"),
-        "reward_scale": summary.get("reward_scale"),
-        "stop_reason": summary.get("stop_reason"),
-        "converged_cost": converged,
-        "reused": reused,
-        "config": summary["settings"]["ddpg"],
-        "run_dir": "ddpg",
-        "training": {
-            "seconds": [e["seconds"] for e in eps],
-            "steps": [e["steps"] for e in eps],
-            "cost": [e["cost"] for e in eps],
-            "fraction": [e["cost"] / converged if converged and converged > 0 else None for e in eps],
-        },
-        "greedy": training_log["evaluations"],
-        "_evaluation": noise["evaluation"],
-    }
-
-
-# ------------------------------------------------------------------- outputs
-def _fmt(v: Any, digits: int = 4) -> str:
-    if v is None:
-        return "–"
-    if isinstance(v, str):
-        return v
-    return f"{v:.{digits}g}"
-
-
-def table_markdown(task: Task, d2c: dict, ddpg: dict, noise: dict) -> str:
-    """Table I of the paper for this task (plus terminal errors), as markdown."""
-    name = PAPER_TABLE.get(task.name, {}).get("system", task.name)
-    lines = [
-        f"# D2C vs DDPG: {task.name}",
-        "",
-        f"{task.description}. D2C method: {d2c['method']}. DDPG: {ddpg['env_steps']} env steps "
-        f"({ddpg['stop_reason']}).",
-        "",
-        "| system | steps per episode | time step (s) | D2C open loop (s) | D2C closed loop (s) | DDPG (s) "
-        "| DDPG env steps | terminal error D2C | terminal error DDPG |",
-        "|---|---|---|---|---|---|---|---|---|",
-        f"| {name} (measured) | {task.horizon} | {task.control_dt:g} | {_fmt(d2c['open_loop_seconds'], 3)} "
-        f"| {_fmt(d2c['closed_loop_seconds'], 3)} | {_fmt(ddpg['train_seconds'], 5)} | {ddpg['env_steps']} "
-        f"| {_fmt(d2c['terminal_error'], 3)} | {_fmt(ddpg['terminal_error'], 3)} |",
-    ]
-    paper = PAPER_TABLE.get(task.name)
-    if paper:
-        lines.append(f"| {name} (paper, Table I) | {task.horizon} | {task.control_dt:g} | {_fmt(paper['open_loop'])} "
-                     f"| {_fmt(paper['closed_loop'])} | {_fmt(paper['ddpg'])} | – | – | – |")
-    greedy = [e for e in ddpg.get("greedy", []) if not e.get("diverged")]
-    best = min(greedy, key=lambda e: e["cost"]) if greedy else None
-    lines += [
-        "",
-        f"Costs: D2C {_fmt(d2c['final_cost'], 5)} after {d2c['iterations']} iterations; DDPG's final policy (no "
-        f"exploration noise) {_fmt(ddpg['final_cost'], 5)}"
-        + (f", its best noiseless evaluation during training {_fmt(best['cost'], 5)} (terminal error "
-           f"{_fmt(best['terminal_error'], 3)}) at {best['seconds']:.0f} s" if best else "")
-        + f". DDPG ran {_fmt(ddpg.get('steps_per_second'), 3)} env steps/s.",
-    ]
-    levels = noise["levels"]
-    loops = [k for k in LOOPS if k in noise]
-    picks = [i for i, eps in enumerate(levels) if any(abs(eps - p) < 1e-9 for p in (0.0, 0.1, 0.25, 0.5, 1.0))]
-    if picks:
-        lines += ["", f"Terminal error, mean ± std over {noise['runs']} runs, noise in % of u_max = {noise['u_max']:.4g}:",
-                  "", "| noise | " + " | ".join(LOOPS[k] for k in loops) + " |", "|---" * (len(loops) + 1) + "|"]
-        for i in picks:
-            cells = []
-            for key in loops:
-                m, sd = noise[key]["mean"][i], noise[key]["std"][i]
-                sd = 0.0 if sd is not None and sd <= 1e-12 * max(1.0, abs(m or 0.0)) else sd
-                cells.append("diverged" if m is None else f"{m:.3g} ± {sd:.2g}")
-            lines.append(f"| {100 * levels[i]:g} % | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def compare(config: CompareConfig, out: str | Path, log: Callable[[str], Any] = print,
-            progress: Callable[[dict], Any] | None = None) -> dict:
-    """Run the comparison and write DIR; returns the comparison.json record."""
-    from d2c import taskfile, tasks
-    from d2c.baselines.ddpg import require_baselines
-    from d2c.plots import plot_noise, plot_training
-
-    require_baselines()
-    config.ddpg.check()
+# ------------------------------------------------------------------ the comparison
+def _check(config: CompareConfig, out: Path) -> list[RLConfig]:
     if config.noise_runs < 1:
         raise ValueError(f"--noise-runs must be >= 1, got {config.noise_runs}")
     if not config.levels or any(not np.isfinite(v) or v < 0 for v in config.levels):
         raise ValueError("noise levels must be finite and >= 0")
-    out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a directory")
     if config.d2c_max_iterations is not None and config.d2c_max_iterations < 1:
         raise ValueError(f"--max-iterations must be >= 1, got {config.d2c_max_iterations}")
+    return config.rl_configs()
+
+
+def compare(config: CompareConfig, out: str | Path, log: Callable[[str], Any] = print) -> dict:
+    """Run the comparison and write DIR; returns the comparison.json record."""
+    from d2c import compare_report, compare_rl, taskfile, tasks
+    from d2c.baselines.common import require_baselines
+
+    require_baselines()
+    out = Path(out)
+    rl_configs = _check(config, out)
     task = taskfile.load(config.task) if taskfile.looks_like_path(config.task) else tasks.load(config.task)
     fileio.make_dirs(out)
 
     d2c = run_d2c(task, config, out, log)
     d2c_eval = d2c.pop("_evaluation")
-    policy = d2c.pop("_policy")
+    d2c.pop("_policy")
     u_max = float(d2c_eval["u_max"])
-    ddpg = run_ddpg(task, config, out, u_max, log, progress)
-    ddpg_eval = ddpg.pop("_evaluation")
-    del policy
+    noise_settings = compare_rl.NoiseSettings(u_max=u_max, levels=[float(v) for v in config.levels],
+                                              runs=config.noise_runs, seed=config.seed)
+    records = compare_rl.run_all(config.task, rl_configs, out, noise_settings, jobs=config.rl_jobs,
+                                 retrain=config.retrain_rl, log=log)
+    rl = compare_rl.summarize(rl_configs, records, float(d2c["terminal_error"]))
 
     noise = {
         "definition": "u_t = clip(policy_t(x_t) + eps * u_max * w_t), w_t ~ N(0, I); u_max = max |ubar| of the D2C nominal",
@@ -352,38 +203,28 @@ def compare(config: CompareConfig, out: str | Path, log: Callable[[str], Any] = 
         "u_max": u_max,
         "d2c_closed_loop": _curve(d2c_eval, "closed_loop"),
         "d2c_open_loop": _curve(d2c_eval, "open_loop"),
-        "ddpg": _curve(ddpg_eval, "closed_loop"),
     }
     if "replanning" in d2c_eval["levels"][0]:
         noise["d2c_replanning"] = _curve(d2c_eval, "replanning")
         noise["replanning_seconds_per_step"] = d2c_eval.get("replanning_seconds_per_step")
+    best = compare_rl.best_algo(rl)
     record = {
         "task": task.name,
         "description": task.description,
         "horizon": task.horizon,
         "control_dt": task.control_dt,
+        "substeps": task.substeps,
+        "seed": config.seed,
         "d2c": d2c,
-        "ddpg": ddpg,
+        "rl": rl,
+        "best_rl": best,
         "noise": noise,
-        "speedup": ddpg["train_seconds"] / d2c["train_seconds"] if d2c["train_seconds"] > 0 else None,
+        "speedup": rl[best]["mean_train_seconds"] / d2c["train_seconds"] if best and d2c["train_seconds"] > 0 else None,
         "figures": {"training": "fig1_training.png", "noise": "fig2_noise.png"},
         "table": "table.md",
         "versions": _versions(),
     }
-    lv = np.asarray(noise["levels"])
-    curves = {
-        LOOPS[k]: (lv, np.array([np.nan if v is None else v for v in noise[k]["mean"]]),
-                   np.array([np.nan if v is None else v for v in noise[k]["std"]]))
-        for k in LOOPS if k in noise
-    }
-    plot_noise(curves, out / "fig2_noise.png", title=f"{task.name}: terminal error vs process noise",
-               runs=config.noise_runs)
-    train_curves = {
-        "D2C": (np.asarray(d2c["training"]["seconds"]), np.array([np.nan if f is None else f for f in d2c["training"]["fraction"]])),
-        "DDPG": (np.asarray(ddpg["training"]["seconds"]), np.array([np.nan if f is None else f for f in ddpg["training"]["fraction"]])),
-    }
-    plot_training(train_curves, out / "fig1_training.png", title=f"{task.name}: episodic cost fraction during training",
-                  ends={"D2C": d2c["train_seconds"], "DDPG": ddpg["train_seconds"]}, smooth=("DDPG",))
-    fileio.write_text(out / "table.md", table_markdown(task, d2c, ddpg, noise))
+    compare_report.figures(task, record, out)
+    fileio.write_text(out / "table.md", compare_report.table_markdown(task, record))
     fileio.write_json(out / "comparison.json", record)
     return record

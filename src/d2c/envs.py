@@ -170,6 +170,24 @@ class D2CEnv(gym.Env):
             info["terminal_error"] = float(cost.terminal_error(x_T, s_T))
         return self._obs(), -self.reward_scale * step_cost, terminated, False, info
 
+    def get_state(self) -> dict[str, np.ndarray]:
+        """The episode in progress (full physics state, time, cost so far), to save mid-episode."""
+        empty = np.zeros(0)
+        return {"full": empty if self._full is None else self._full.copy(),
+                "x": empty if self._x is None else self._x.copy(),
+                "sens": empty if self._sens is None else self._sens.copy(),
+                "has_sens": np.array(self._sens is not None),
+                "t": np.array(self._t), "episode_cost": np.array(self._episode_cost)}
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        """Continue the episode saved by :meth:`get_state`."""
+        arr = {k: np.asarray(v) for k, v in state.items()}
+        self._full = arr["full"].copy() if arr["full"].size else None
+        self._x = arr["x"].copy() if arr["x"].size else None
+        self._sens = arr["sens"].copy() if bool(arr["has_sens"]) else None
+        self._t = int(arr["t"])
+        self._episode_cost = float(arr["episode_cost"])
+
     def close(self) -> None:
         self.system.close()
         super().close()

@@ -91,7 +91,7 @@ def evaluate(
 
     ``policy`` is anything with ``horizon``, ``control_low``, ``control_high`` and
     ``act(t, x, noise)`` (and ``u_nominal`` for the open loop), e.g. a DDPG actor
-    (:class:`d2c.baselines.ddpg.ActorPolicy`). ``u_max`` (default max |ubar|)
+    (:class:`d2c.baselines.common.ActorPolicy`). ``u_max`` (default max |ubar|)
     sets the noise scale, so curves of different policies can share a D2C
     nominal's; ``loops`` picks "closed_loop" and/or "open_loop". The same seed
     draws the same noise for every policy. ``replan``: (task, ReplanOptions)

@@ -3,8 +3,8 @@
 - :func:`plot_cost_history`: open-loop cost per iteration (``d2c train --plot``);
 - :func:`plot_noise`: terminal error (mean and spread) vs noise level, the
   paper's Fig. 2 (``d2c evaluate --plot``, ``d2c compare``);
-- :func:`plot_training`: episodic cost fraction vs training time on a log time
-  axis, the paper's Fig. 1 (``d2c compare``).
+- :func:`plot_learning`: noiseless cost (relative to D2C's) vs training time,
+  log-log, the paper's Fig. 1 (``d2c compare``).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np
 from d2c import fileio
 
 COLORS = {"D2C closed loop": "tab:blue", "D2C open loop": "tab:green", "D2C replanning": "tab:purple", "DDPG": "tab:red",
-          "D2C": "tab:blue"}
+          "TD3": "tab:orange", "SAC": "tab:brown", "D2C": "tab:blue"}
 
 
 def _figure(width: float = 6.4, height: float = 4.4):
@@ -89,43 +89,29 @@ def plot_noise(curves: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], pat
     return _save(fig, path)
 
 
-def plot_training(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path, title: str = "",
-                  ends: dict[str, float] | None = None, smooth: Sequence[str] = ()) -> Path:
-    """Episodic cost fraction (cost / converged cost) vs training time, log time axis.
+def plot_learning(curves: dict[str, tuple], path: str | Path, title: str = "") -> Path:
+    """Noiseless episode cost relative to D2C's final cost vs training seconds, log-log (the paper's Fig. 1).
 
     Args:
-        curves: name -> (seconds, fraction); points at t <= 0 cannot show on a log axis and are left out.
-        ends: name -> total training seconds, drawn as a dotted vertical line.
-        smooth: names of noisy curves (DDPG's exploring episodes) drawn faint with a bold running median.
+        curves: name -> (seconds, cost fraction, low, high); low / high (or None) bound a band, e.g. the
+            spread over seeds. Points at t <= 0 cannot show on a log axis and are left out.
     """
     if not curves:
         raise ValueError("no training curves to plot")
     fig, ax = _figure()
-    positive = True
-    for name, (t, frac) in curves.items():
+    for name, (t, frac, low, high) in curves.items():
         t, frac = np.asarray(t, dtype=float), np.asarray(frac, dtype=float)
-        keep = (t > 0) & np.isfinite(frac)
-        t, frac = t[keep], frac[keep]
+        keep = (t > 0) & np.isfinite(frac) & (frac > 0)
         c = COLORS.get(name)
-        if name in smooth and t.size > 100:
-            # Many noisy episodes: faint raw curve, bold centred running median over 2 % of them.
-            w = max(5, t.size // 50)
-            h = w // 2
-            med = np.array([np.median(frac[max(0, i - h): i + h + 1]) for i in range(t.size)])
-            ax.plot(t, frac, lw=0.6, alpha=0.3, color=c)
-            ax.plot(t, med, lw=1.5, color=c, label=f"{name} (running median of {w} episodes)")
-        else:
-            ax.plot(t, frac, marker=".", ms=3, lw=1, label=name, color=c)
-        positive &= bool(np.all(frac > 0))
-        if ends and name in ends and ends[name] > 0:
-            ax.axvline(ends[name], color=c, ls=":", lw=1)
+        ax.plot(t[keep], frac[keep], marker=".", ms=3, lw=1.2, label=name, color=c)
+        if low is not None and high is not None:
+            ax.fill_between(t[keep], np.asarray(low)[keep], np.asarray(high)[keep], alpha=0.2, color=c, linewidth=0)
     ax.axhline(1.0, color="k", lw=0.8, alpha=0.5)
     ax.set_xscale("log")
-    if positive:
-        ax.set_yscale("log")
+    ax.set_yscale("log")
     ax.set_xlabel("training time (s, log scale)")
-    ax.set_ylabel("episodic cost fraction (cost / converged cost)")
-    ax.set_title(title or "Episodic cost fraction during training")
+    ax.set_ylabel("noiseless episode cost / D2C's final cost")
+    ax.set_title(title or "Cost during training")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     return _save(fig, path)
