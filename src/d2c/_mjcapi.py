@@ -29,10 +29,12 @@ import numpy as np
 from llvmlite import binding as _llvm
 from numba import types
 
+from d2c import _mjguard
+
 TESTED_MUJOCO = "4.0.1"  # the mujoco d2c's compiled code was written against; the fix offered on a mismatch
 
 _ptr = types.uintp
-mj_step = types.ExternalFunction("mj_step", types.void(_ptr, _ptr))
+# (mj_step itself is called only through d2c._mjguard's trampoline, which survives a MuJoCo error)
 mj_resetData = types.ExternalFunction("mj_resetData", types.void(_ptr, _ptr))
 mj_setState = types.ExternalFunction("mj_setState", types.void(_ptr, _ptr, types.voidptr, types.intc))
 mj_getState = types.ExternalFunction("mj_getState", types.void(_ptr, _ptr, types.voidptr, types.intc))
@@ -120,8 +122,9 @@ def layout_problems(model: mujoco.MjModel, data: mujoco.MjData) -> list[str]:
 
 @functools.cache
 def load() -> CApi:
-    """Check the layout on a real MjData, make libmujoco's symbols known to numba
-    (once per process) and return the values compiled code takes as arguments.
+    """Check the layout on a real MjData, make libmujoco's symbols (and the guarded
+    ``mj_step`` of :mod:`d2c._mjguard`) known to numba (once per process) and
+    return the values compiled code takes as arguments.
 
     Raises:
         MujocoABIError: the installed mujoco differs from what compiled code reads.
@@ -134,9 +137,13 @@ def load() -> CApi:
         raise _fail(f"{path} is mujoco {core}, the bindings' core is {mujoco.mj_versionString()} (reinstall mujoco)")
     model = _probe_model()
     problems = layout_problems(model, mujoco.MjData(model))
+    missing = _mjguard.missing_symbols(library)
+    if missing:
+        problems.append(f"libmujoco lacks {', '.join(missing)} (the error hook of d2c's guarded mj_step)")
     if problems:
         raise _fail("; ".join(problems))
     _llvm.load_library_permanently(path)
+    _mjguard.install()  # needs libmujoco's symbols loaded for LLVM (just above)
     return CApi(
         version=f"{mujoco.__version__}/{core}",
         full=int(mujoco.mjtState.mjSTATE_FULLPHYSICS),

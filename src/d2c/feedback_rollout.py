@@ -33,7 +33,8 @@ import numpy as np
 from numba import types
 
 from d2c import _mjcapi
-from d2c._mjcapi import memcpy, mj_differentiatePos, mj_getState, mj_resetData, mj_setState, mj_step, mju_copy
+from d2c._mjcapi import memcpy, mj_differentiatePos, mj_getState, mj_resetData, mj_setState, mju_copy
+from d2c._mjguard import MESSAGE_BYTES, mj_step_guarded
 
 _vec, _mat, _arr3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
 _int = types.int64
@@ -42,7 +43,7 @@ _int = types.int64
 _SIGNATURE = types.void(
     types.uintp, types.uintp[::1], types.uintp[::1], types.uintp[::1], _int, _int, _int, _int, _int, _int, _int,
     _int, types.boolean, _mat, _arr3, types.float64[:, :, :, ::1], _arr3, types.int64[::1], _vec, _vec, _arr3, _arr3,
-    _arr3, types.boolean[::1],
+    _arr3, types.boolean[::1], types.uint8[:, ::1], types.int64[::1],
 )
 
 
@@ -68,7 +69,8 @@ def compile_kernel(cache_key: str):
     # (The kernel is this function's body, hence its length.)
     @numba.njit(_SIGNATURE, cache=True, nogil=True, parallel=True)
     def kernel(model, datas, sensors, warnings, full_spec, ctrl_spec, warning_bytes, substeps, qpos_at, qvel_at,
-               nq, nv, quaternions, full0, u_ff, K, x_ref, group, low, high, full_out, u_out, sens_out, warned):
+               nq, nv, quaternions, full0, u_ff, K, x_ref, group, low, high, full_out, u_out, sens_out, warned,
+               messages, failed_at):
         cache_key  # noqa: B018 (a closure variable for numba's cache key, see above)
         n, horizon, nu = u_ff.shape
         for p in numba.prange(n):
@@ -107,15 +109,20 @@ def compile_kernel(cache_key: str):
                         full_out[i, t + 1, :] = row
                     continue
                 # (at t = T, u_{T-1} held: the extra physics step that yields the
-                # sensors at x_T, as rollout_full takes)
-                mj_step(model, d)
+                # sensors at x_T, as rollout_full takes.) A MuJoCo error ends the
+                # trajectory at once: d is mid-step, not to be read or stepped
+                # again (the next call resets it); the caller raises.
+                if mj_step_guarded(model, d, 1, messages[i].ctypes.data):
+                    failed_at[i] = t
+                    break
                 # mj_step evaluates the sensors before integrating: these are at x_t.
                 if nsens:
                     mju_copy(sens_out[i, t].ctypes.data, sensors[i], nsens)
                 if t == horizon:
                     break
-                for _ in range(substeps - 1):
-                    mj_step(model, d)
+                if substeps > 1 and mj_step_guarded(model, d, substeps - 1, messages[i].ctypes.data):
+                    failed_at[i] = t
+                    break
                 mj_getState(model, d, full_out[i, t + 1].ctypes.data, full_spec)
                 memcpy(counters.ctypes.data, warnings[i], warning_bytes)
                 for c in counters:
@@ -173,9 +180,11 @@ class FeedbackRollout:
 
         Returns:
             full (n, T+1, nstate), the controls applied u (n, T, nu), the
-            sensors at every x_t (n, T+1, nsensordata), and (n,) True where
+            sensors at every x_t (n, T+1, nsensordata), (n,) True where
             MuJoCo raised a warning (that trajectory stopped there, as in
-            ``mujoco.rollout``).
+            ``mujoco.rollout``), and None or, if MuJoCo raised an *error* in a
+            trajectory, (control step, MuJoCo's message) of the first such one
+            (the arrays are then partly unset: the caller raises).
         """
         u_ff = np.ascontiguousarray(u_ff, dtype=float)
         n, horizon, nu = u_ff.shape
@@ -200,6 +209,8 @@ class FeedbackRollout:
         u = np.empty((n, horizon, nu))
         sens = np.empty((n, horizon + 1, self.model.nsensordata))
         warned = np.zeros(n, dtype=bool)
+        messages = np.zeros((n, MESSAGE_BYTES), dtype=np.uint8)
+        failed_at = np.full(n, -1, dtype=np.int64)
         api = self._api
         previous = numba.get_num_threads()
         numba.set_num_threads(max(1, min(self.nthread, n, numba.config.NUMBA_NUM_THREADS)))
@@ -207,7 +218,12 @@ class FeedbackRollout:
             self._kernel(_mjcapi.address(self.model), self._addresses, self._sensors, self._warnings, api.full,
                          api.ctrl, api.warning_bytes, self.substeps, self.qpos_at, self.qvel_at, nq, nv,
                          self.has_quaternions, full0, u_ff, K, x_ref, group, np.ascontiguousarray(low, dtype=float),
-                         np.ascontiguousarray(high, dtype=float), full, u, sens, warned)
+                         np.ascontiguousarray(high, dtype=float), full, u, sens, warned, messages, failed_at)
         finally:
             numba.set_num_threads(previous)
-        return full, u, sens, warned
+        failed = np.flatnonzero(failed_at >= 0)
+        error = None
+        if failed.size:
+            i = int(failed[0])
+            error = (int(failed_at[i]), bytes(messages[i]).split(b"\0", 1)[0].decode(errors="replace"))
+        return full, u, sens, warned, error

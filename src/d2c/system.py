@@ -26,8 +26,9 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import mujoco
-import mujoco.rollout
 import numpy as np
+
+from d2c.rollout_threads import ThreadedRollout
 
 if TYPE_CHECKING:
     from d2c.feedback_rollout import FeedbackRollout
@@ -44,6 +45,34 @@ class SimulationDiverged(RuntimeError):
     def __init__(self, message: str, count: int = 0) -> None:
         super().__init__(message)
         self.count = count
+
+
+class MujocoError(SimulationDiverged):
+    """MuJoCo raised an *error* (``mju_error``, e.g. its stack out of memory) in a rollout.
+
+    Unlike a warning, MuJoCo cannot go on from one: that simulation is lost and
+    no result of the batch is returned. ``mujoco_message``: MuJoCo's own words,
+    on one line; ``step``: the control step it happened in, if known.
+    """
+
+    def __init__(self, what: str, mujoco_message: str, model: mujoco.MjModel, step: int | None = None) -> None:
+        self.mujoco_message = " ".join(mujoco_message.split())
+        self.step = step
+        at = "" if step is None else f" at control step {step}"
+        if "memory" in self.mujoco_message:
+            fix = (f'raise <size memory="..."/> in the model (now {_memory_text(model.narena)}; MuJoCo\'s arena '
+                   "and stack share it)")
+        else:
+            fix = "fix the model as MuJoCo's message says"
+        super().__init__(f"MuJoCo error in {what}{at}: {self.mujoco_message}; {fix}", count=1)
+
+
+def _memory_text(nbytes: int) -> str:
+    """Bytes as <size memory> spells them: 6500, 64K, 2M."""
+    for unit, size in (("M", 2**20), ("K", 2**10)):
+        if nbytes >= size and nbytes % size == 0:
+            return f"{nbytes // size}{unit}"
+    return str(nbytes)
 
 
 def _state_offset(model: mujoco.MjModel, component: mujoco.mjtState) -> int:
@@ -105,7 +134,7 @@ class MujocoSystem:
         self._model_nosensor = copy.copy(model)
         self._model_nosensor.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
         self._nosensor_data = [mujoco.MjData(self._model_nosensor) for _ in range(self.nthread)]
-        self._pool: mujoco.rollout.Rollout | None = None
+        self._pool: ThreadedRollout | None = None
         self._feedback: FeedbackRollout | None = None  # made on first use
         mujoco.mj_resetData(model, self._data)
         self._template = np.empty(self.nstate)
@@ -139,10 +168,16 @@ class MujocoSystem:
         except Exception:
             pass
 
-    def _rollout_pool(self) -> mujoco.rollout.Rollout:
+    def _open_loop(self, what: str, model: mujoco.MjModel, datas: list[mujoco.MjData], initial_full: np.ndarray,
+                   ctrl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(state, sensordata) of ``mujoco.rollout`` on threads where a MuJoCo error raises
+        (:mod:`d2c.rollout_threads`), the error as :class:`MujocoError` about ``what``."""
         if self._pool is None:
-            self._pool = mujoco.rollout.Rollout(nthread=self.nthread)
-        return self._pool
+            self._pool = ThreadedRollout(self.nthread)
+        try:
+            return self._pool.rollout(model, datas, initial_full, ctrl)
+        except mujoco.FatalError as exc:
+            raise MujocoError(what, str(exc), self.model) from None
 
     # ---------------------------------------------------------------- states
     def full_state(self, x: np.ndarray) -> np.ndarray:
@@ -223,6 +258,7 @@ class MujocoSystem:
 
         Raises:
             SimulationDiverged: a state became NaN/Inf or MuJoCo flagged instability.
+            MujocoError: MuJoCo raised an error (also with ``check=False``).
         """
         controls = np.asarray(controls, dtype=float)
         if controls.ndim == 2:
@@ -240,8 +276,7 @@ class MujocoSystem:
         ctrl = np.empty((n, horizon * s + 1, self.nu))
         ctrl[:, : horizon * s] = np.repeat(controls, s, axis=1)
         ctrl[:, -1] = controls[:, -1] if horizon else 0.0
-        state, sensordata = self._rollout_pool().rollout(self.model, self._thread_data, initial_full, ctrl,
-                                                         skip_checks=False)
+        state, sensordata = self._open_loop("an open-loop rollout", self.model, self._thread_data, initial_full, ctrl)
         full = np.empty((n, horizon + 1, self.nstate))
         full[:, 0] = initial_full
         full[:, 1:] = state[:, s - 1 : horizon * s : s]
@@ -274,13 +309,14 @@ class MujocoSystem:
         return x
 
     def step_flagged(self, initial_full: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """As :meth:`step`, but diverged rollouts are flagged ((N,) bool), not raised."""
+        """As :meth:`step`, but diverged rollouts are flagged ((N,) bool), not raised (a
+        :class:`MujocoError` still is)."""
         initial_full = np.ascontiguousarray(initial_full, dtype=float)
         u = np.asarray(u, dtype=float)
         n, s = u.shape[0], self.substeps
         ctrl = np.ascontiguousarray(np.broadcast_to(u[:, None, :], (n, s, self.nu)))
-        state, _ = self._rollout_pool().rollout(self._model_nosensor, self._nosensor_data, initial_full, ctrl,
-                                                skip_checks=False)
+        state, _ = self._open_loop("a one-step rollout (identification)", self._model_nosensor, self._nosensor_data,
+                                   initial_full, ctrl)
         end = state[:, -1]
         diverged = self._diverged(initial_full[:, 0], state[:, :, 0], self.model.opt.timestep, end)
         return self.state_of(end), diverged
@@ -302,6 +338,9 @@ class MujocoSystem:
             The rollouts (as :meth:`rollout_full` with ``check=False``) and the
             controls applied, (N, T, nu). Runs compiled, see
             :mod:`d2c.feedback_rollout`.
+
+        Raises:
+            MujocoError: MuJoCo raised an error in one of the rollouts.
         """
         if self._feedback is None:
             # Imported here: numba, libmujoco's C symbols and the compiled kernel
@@ -310,7 +349,9 @@ class MujocoSystem:
 
             self._feedback = FeedbackRollout(self.model, self.substeps, self.nthread, self.nq, self.nv, self.nstate,
                                              self._qpos_at, self._qvel_at, self.has_quaternions)
-        full, u, sens, warned = self._feedback(initial_full, u_ff, K, x_ref, low, high, group)
+        full, u, sens, warned, error = self._feedback(initial_full, u_ff, K, x_ref, low, high, group)
+        if error is not None:
+            raise MujocoError("a closed-loop rollout", error[1], self.model, step=error[0])
         diverged = self._diverged(full[:, 0, 0], full[:, 1:, 0], self.control_dt, full, sens) | warned
         return Rollouts(x=self.state_of(full), sensordata=sens, full=full, diverged=diverged), u
 
