@@ -216,3 +216,27 @@ def test_a_resume_that_meets_a_mujoco_error_keeps_the_checkpoint_byte_for_byte(t
     assert (tmp_path / "run" / CHECKPOINT_FILE).read_bytes() == before
     assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [CHECKPOINT_FILE]
     assert_left_as_it_was(tmp_path, ["run", "twin", "walled.toml", "walled.xml"])
+
+
+def test_the_guard_is_built_here_and_its_unguarded_fallback_steps_as_mj_step():
+    import ctypes
+
+    from llvmlite import binding as llvm
+
+    from d2c import _mjcapi, _mjguard
+
+    _mjcapi.load()
+    assert _mjguard.guarded == _mjguard.GUARDED  # no silent fallback where the guard can work
+    # The fallback (no pthreads, or an LLVM without opaque pointers), compiled on its own.
+    engine = llvm.create_mcjit_compiler(llvm.parse_assembly(_mjguard.ir(guard=False)),
+                                        llvm.Target.from_default_triple().create_target_machine())
+    engine.finalize_object()
+    step = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_uint64, ctypes.c_uint64, ctypes.c_int64, ctypes.c_uint64)(
+        engine.get_function_address(_mjguard.SYMBOL))
+    model = walled_model(memory="64K")
+    mine, ref = mujoco.MjData(model), mujoco.MjData(model)
+    mine.qvel[0] = ref.qvel[0] = 3.0
+    assert step(model._address, mine._address, 70, 0) == 0
+    for _ in range(70):
+        mujoco.mj_step(model, ref)
+    assert mine.time == ref.time and np.array_equal(mine.qpos, ref.qpos) and np.array_equal(mine.qvel, ref.qvel)

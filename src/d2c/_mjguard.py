@@ -28,8 +28,10 @@ which llvmlite's JIT does not support everywhere.
 
 The thread-local handler slot (``_mjPRIVATE_setTlsLogHandler``,
 ``_mjPRIVATE_getGlobalLogHandler``) is MuJoCo's private interface for its
-bindings; :func:`install` checks both exist. Without pthreads (Windows) the
-same symbol is an unguarded loop of ``mj_step`` (an error still ends the process).
+bindings; :func:`d2c._mjcapi.load` checks both exist. Without pthreads
+(Windows), or with an llvmlite whose LLVM predates opaque pointers (LLVM 14,
+numba 0.60), the same symbol is an unguarded loop of ``mj_step`` (an error
+still ends the process there; ``guarded`` says which one was built).
 """
 
 from __future__ import annotations
@@ -142,19 +144,19 @@ finish:
 }}
 """
 
+# No pointer types at all (addresses as i64, as the guarded one passes them in the same
+# registers): parses on any LLVM, also one whose IR still has typed pointers (before LLVM 15).
 _UNGUARDED = """
-declare void @mj_step(ptr, ptr)
-define i32 @{symbol}(i64 %m, i64 %d, i64 %nstep, ptr %message) {{
+declare void @mj_step(i64, i64)
+define i32 @{symbol}(i64 %m, i64 %d, i64 %nstep, i64 %message) {{
 entry:
-  %mp = inttoptr i64 %m to ptr
-  %dp = inttoptr i64 %d to ptr
   br label %head
 head:
   %i = phi i64 [ 0, %entry ], [ %next, %body ]
   %more = icmp slt i64 %i, %nstep
   br i1 %more, label %body, label %done
 body:
-  call void @mj_step(ptr %mp, ptr %dp)
+  call void @mj_step(i64 %m, i64 %d)
   %next = add i64 %i, 1
   br label %head
 done:
@@ -163,7 +165,9 @@ done:
 """
 
 _engine = None  # the compiled trampoline lives as long as the process
+# Where the guard can work at all (pthreads, setjmp); ``guarded`` says whether it was built.
 GUARDED = sys.platform.startswith("linux") or sys.platform == "darwin"
+guarded = False
 
 
 def _pthread_key() -> tuple[str, int]:
@@ -176,9 +180,9 @@ def _pthread_key() -> tuple[str, int]:
     return f"i{8 * ctypes.sizeof(ctype)}", key.value
 
 
-def ir() -> str:
-    """The trampoline's LLVM IR for this platform (a new pthread key where it is guarded)."""
-    if not GUARDED:
+def ir(guard: bool = GUARDED) -> str:
+    """The trampoline's LLVM IR, guarded (with a new pthread key) or not."""
+    if not guard:
         return _UNGUARDED.format(symbol=SYMBOL)
     key, value = _pthread_key()
     return _HEADER.format(key=key) + _HANDLER.format(
@@ -196,12 +200,17 @@ def install() -> None:
 
     libmujoco's symbols must be loaded for LLVM first (see :func:`d2c._mjcapi.load`).
     """
-    global _engine
+    global _engine, guarded
     if _engine is not None:
         return
     _llvm.initialize_native_target()
     _llvm.initialize_native_asmprinter()
-    module = _llvm.parse_assembly(ir())
+    try:
+        module = _llvm.parse_assembly(ir())
+        guarded = GUARDED
+    except RuntimeError:
+        # An LLVM (llvmlite) that reads typed pointers only: the guard's IR does not parse.
+        module, guarded = _llvm.parse_assembly(ir(guard=False)), False
     module.verify()
     machine = _llvm.Target.from_default_triple().create_target_machine()
     engine = _llvm.create_mcjit_compiler(module, machine)
