@@ -29,7 +29,8 @@ LAYERS = [
     ["d2c.rundir"],
     ["d2c.checkpoint"],
     ["d2c.train", "d2c.starts", "d2c.resources"],
-    ["d2c.evaluate", "d2c.envs", "d2c.baselines", "d2c.compare", "d2c.plots", "d2c.render", "d2c.sweep"],
+    ["d2c.evaluate", "d2c.envs", "d2c.baselines", "d2c.compare", "d2c.compare_rl", "d2c.compare_report", "d2c.plots",
+     "d2c.render", "d2c.sweep"],
     ["d2c", "d2c.cli"],
 ]
 UNLISTED_LAYER = 9  # a module not named above sits with evaluate, envs, ...
