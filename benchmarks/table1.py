@@ -7,7 +7,12 @@ steps, final cost, the terminal error on a replay of the *saved* policy (the
 run directory is written, loaded back and simulated closed loop without
 noise), the rollout floor (the time ``mujoco.rollout`` alone takes for the
 same number of physics steps, measured here on full-length open-loop
-trajectories with the run's thread count) and the ratio total / floor.
+trajectories with the run's thread count) and the ratio total / floor; the
+time to within 1 % of the final cost (from the progress callback: what a user
+waits for a usable answer); and the physics steps of D2C 2.0's identification
+alone, 2 n T x iterations (central differences with n perturbations per step,
+one physics step per control step, facts.md section 2), a lower bound of its
+physics per solve.
 
     PYTHONPATH=src python benchmarks/table1.py            # all tasks, writes benchmarks/results/
     PYTHONPATH=src python benchmarks/table1.py --tasks pendulum cartpole --gd-cap 30
@@ -53,6 +58,18 @@ D2C2 = {"pendulum": "0.17-0.23", "cartpole": "1.1-1.6", "swimmer3": "169-197", "
 TARGETS = {"pendulum": 0.2, "cartpole": 0.5, "swimmer3": 10.0, "swimmer6": 15.0, "acrobot": 3.0, "fish": 10.0}
 SOLVED = {"pendulum": 0.1, "cartpole": 0.1, "acrobot": 0.1}  # swimmers, fish: 0.05 m
 METHODS = ("ilqr", "ilqr-model", "gd")
+# D2C 2.0 (facts.md section 2): perturbations n per step and iterations (low, high) per task.
+D2C2_ID = {"pendulum": (10, 30, 10, 10), "cartpole": (25, 30, 35, 65), "swimmer3": (40, 800, 100, 150),
+           "swimmer6": (25, 900, 100, 250)}
+
+
+def d2c2_physics(name: str) -> str | None:
+    """D2C 2.0's identification physics steps per solve, 2 n T x iterations, as "low-high" (None: not logged)."""
+    if name not in D2C2_ID:
+        return None
+    n, horizon, lo, hi = D2C2_ID[name]
+    lo, hi = 2 * n * horizon * lo, 2 * n * horizon * hi
+    return f"{lo:.3g}" if lo == hi else f"{lo:.3g}-{hi:.3g}"
 
 
 def rollout_floor(task, physics_steps: int, threads: int) -> float:
@@ -95,7 +112,10 @@ def run_one(name: str, method: str, seed: int, threads: int, gd_cap: float, work
     task = tasks.load(name)
     start = time.perf_counter()
 
-    def cap(it, cost, info):  # gd only: stop at the time cap
+    stamps: list[tuple[float, float]] = []
+
+    def cap(it, cost, info):  # every iteration: (seconds, cost); gd only: stop at the time cap
+        stamps.append((time.perf_counter() - start, float(cost)))
         return method == "gd" and time.perf_counter() - start > gd_cap
 
     load_before = os.getloadavg()
@@ -107,6 +127,7 @@ def run_one(name: str, method: str, seed: int, threads: int, gd_cap: float, work
     floor = rollout_floor(task, s["physics_steps"], s["threads"])
     error = replay_error(out, task)
     solved_below = SOLVED.get(name, 0.05)
+    within = next((t for t, c in stamps if c <= s["final_cost"] + 0.01 * abs(s["final_cost"])), None)
     row = {
         "task": name,
         "method": method,
@@ -120,6 +141,8 @@ def run_one(name: str, method: str, seed: int, threads: int, gd_cap: float, work
         "stop_reason": s["stop_reason"],
         "rollouts": s["rollouts"],
         "physics_steps": s["physics_steps"],
+        "d2c2_physics_steps": d2c2_physics(name),
+        "seconds_to_within_1pct": within,
         "initial_cost": s["initial_cost"],
         "final_cost": s["final_cost"],
         "terminal_error_replay": error,
@@ -154,14 +177,16 @@ def fmt(v, digits=3):
 
 def markdown(rows: list[dict], meta: dict) -> str:
     head = ("task", "T x dt", "method", "open loop s", "closed loop s", "total s", "target s", "paper D2C open / closed s",
-            "D2C 2.0 s", "iterations", "rollouts", "physics steps", "final cost", "terminal error (replay)", "solved",
+            "D2C 2.0 s", "s to within 1 % of final cost", "iterations", "rollouts", "physics steps",
+            "D2C 2.0 identification physics steps", "final cost", "terminal error (replay)", "solved",
             "rollout floor s", "total / floor")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         paper = f"{fmt(r['paper_open_loop_seconds'])} / {fmt(r['paper_closed_loop_seconds'])}"
         cells = (r["task"], f"{r['horizon']} x {r['control_dt']:g}", r["method"] + (f" (cap {r['gd_time_cap_seconds']:g} s)" if r["gd_time_cap_seconds"] else ""),
                  fmt(r["open_loop_seconds"]), fmt(r["closed_loop_seconds"]), fmt(r["total_seconds"]), fmt(r["target_seconds"]),
-                 paper, fmt(r["d2c2_seconds"]), fmt(r["iterations"]), fmt(r["rollouts"]), fmt(r["physics_steps"]),
+                 paper, fmt(r["d2c2_seconds"]), fmt(r["seconds_to_within_1pct"]), fmt(r["iterations"]), fmt(r["rollouts"]),
+                 fmt(r["physics_steps"]), fmt(r["d2c2_physics_steps"]),
                  fmt(r["final_cost"], 6), fmt(r["terminal_error_replay"]), fmt(r["solved"]),
                  fmt(r["rollout_floor_seconds"]), fmt(r["total_over_floor"]))
         lines.append("| " + " | ".join(cells) + " |")

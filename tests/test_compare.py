@@ -131,3 +131,37 @@ def test_compare_with_replanning_adds_the_third_d2c_curve(tmp_path):
     # without noise nothing is replanned: the closed loop exactly
     assert len(curve["mean"]) == 2 and curve["mean"][0] == rec["noise"]["d2c_closed_loop"]["mean"][0]
     assert "D2C replanning" in (out / "table.md").read_text()
+
+
+def test_ctrl_c_keeps_the_rl_checkpoints_and_a_rerun_goes_on_from_them(tmp_path):
+    """SIGINT while two RL runs train in worker processes: exit 130, one line, checkpoints kept; a rerun continues."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "c"
+    args = [sys.executable, "-m", "d2c.cli", "compare", "pendulum", "--algos", "td3", "--rl-seeds", "2",
+            "--rl-steps", "100000", "--rl-set", "learning_starts=60", "--rl-set", "chunk_steps=120",
+            "--noise", "0", "--noise-runs", "2", "--max-iterations", "10", "--out", str(out)]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    progress = [out / "rl" / f"td3-tuned-s{s}" / "checkpoint" / "progress.json" for s in (0, 1)]
+    deadline = time.time() + 240
+    while not all(p.is_file() for p in progress) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    assert all(p.is_file() for p in progress), proc.stderr.read() if proc.poll() is not None else "no checkpoint"
+    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole process group
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    last = [line for line in err.strip().splitlines() if line.startswith("d2c:")]
+    assert last == [last[-1]] and "interrupted; finished RL runs are kept" in last[-1] and "Traceback" not in err
+    saved = [json.loads(p.read_text())["env_steps"] for p in progress]
+    assert all(s >= 120 and s % 120 == 0 for s in saved)
+    # A rerun with a budget the checkpoints already hold reuses them without training.
+    result = runner.invoke(app, ["compare", "pendulum", "--algos", "td3", "--rl-seeds", "2", "--rl-steps",
+                                 str(min(saved)), "--rl-set", "learning_starts=60", "--rl-set", "chunk_steps=120",
+                                 "--noise", "0", "--noise-runs", "2", "--max-iterations", "10", "--out", str(out)])
+    assert result.exit_code == 0, result.stderr
+    rec = json.loads((out / "comparison.json").read_text())
+    assert [r["env_steps"] for r in rec["rl"]["td3"]["runs"]] == saved

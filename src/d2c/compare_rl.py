@@ -136,6 +136,16 @@ def run_all(task_source: str, configs: list[RLConfig], out: Path, noise: NoiseSe
             shutil.rmtree(run_dir)
         work.append((task_source, config, str(run_dir), noise))
     jobs = min(len(work), jobs or os.cpu_count() or 1)
+    try:
+        return _run_work(work, jobs, log)
+    except KeyboardInterrupt:
+        from d2c.train import Interrupted
+
+        raise Interrupted("interrupted; finished RL runs are kept, the others go on from their last checkpoint "
+                          f"(every {configs[0].chunk_steps} env steps) when you run the same command again") from None
+
+
+def _run_work(work: list[tuple], jobs: int, log: Callable[[str], Any]) -> list[dict]:
     if jobs <= 1:
         return [run_job(*w, log=log) for w in work]
     # spawn: a fresh interpreter per worker (no forked torch or MuJoCo state); one torch thread each.
