@@ -152,5 +152,5 @@ def figures(task, record: dict, out: Path) -> None:
         t = np.mean([[p["seconds"] for p in r["curve"][:n]] for r in entry["runs"]], axis=0)
         c = np.array([[p["cost"] for p in r["curve"][:n]] for r in entry["runs"]]) / final
         learning[algo.upper()] = (t, np.median(c, axis=0), c.min(axis=0), c.max(axis=0))
-    plot_learning(learning, out / "fig1_training.png",
-                  title=f"{task.name}: noiseless episode cost during training (seeds: median, band min-max)")
+    plot_learning(learning, out / "fig1_training.png", title=f"{task.name}: noiseless cost during training",
+                  legend_title="RL: median over seeds, band min-max" if record["rl"] else None)

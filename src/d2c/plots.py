@@ -89,7 +89,7 @@ def plot_noise(curves: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], pat
     return _save(fig, path)
 
 
-def plot_learning(curves: dict[str, tuple], path: str | Path, title: str = "") -> Path:
+def plot_learning(curves: dict[str, tuple], path: str | Path, title: str = "", legend_title: str | None = None) -> Path:
     """Noiseless episode cost relative to D2C's final cost vs training seconds, log-log (the paper's Fig. 1).
 
     Args:
@@ -113,5 +113,5 @@ def plot_learning(curves: dict[str, tuple], path: str | Path, title: str = "") -
     ax.set_ylabel("noiseless episode cost / D2C's final cost")
     ax.set_title(title or "Cost during training")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
+    ax.legend(title=legend_title, fontsize="small", title_fontsize="small")
     return _save(fig, path)
