@@ -31,6 +31,9 @@ def test_compare_writes_the_schema_and_reuses_rl_runs(tmp_path):
         assert isinstance(d2c[key], float) and d2c[key] >= 0
     assert isinstance(d2c["physics_steps"], int) and d2c["physics_steps"] > 0
     assert d2c["open_loop_seconds"] + d2c["closed_loop_seconds"] == pytest.approx(d2c["train_seconds"])
+    tr = d2c["training"]
+    assert len(tr["terminal_error"]) == len(tr["seconds"]) == len(tr["cost"]) > 1
+    assert tr["terminal_error"][-1] == pytest.approx(d2c["terminal_error"], rel=1e-6, abs=1e-9)
     assert set(saved["rl"]) == {"td3", "sac"} and saved["best_rl"] in ("td3", "sac")
     for algo, entry in saved["rl"].items():
         assert entry["preset"] == "tuned" and [r["seed"] for r in entry["runs"]] == [0, 1]

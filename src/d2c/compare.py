@@ -115,10 +115,13 @@ def run_d2c(task: Task, config: CompareConfig, out: Path, log: Callable[[str], A
     train_config = TrainConfig(task=config.task, seed=config.seed, threads=config.threads,
                                max_iterations=config.d2c_max_iterations)
     stamps: list[tuple[int, float, float]] = []
+    errors: list[float | None] = []
     t_start = time.perf_counter()
 
     def callback(it, cost, info):
         stamps.append((int(it), time.perf_counter() - t_start, float(cost)))
+        e = info.get("terminal_error") if isinstance(info, dict) else None
+        errors.append(float(e) if e is not None else None)
 
     result = train(task, train_config, callback=callback)
     s = result.summary
@@ -151,6 +154,7 @@ def run_d2c(task: Task, config: CompareConfig, out: Path, log: Callable[[str], A
         "run_dir": D2C_RUN,
         "training": {
             "iteration": [i for i, _, _ in stamps],
+            "terminal_error": errors,
             "seconds": times,
             "cost": costs,
             "fraction": [c / final if final > 0 else None for c in costs],

@@ -64,6 +64,15 @@ def _rl_rows(record: dict) -> list[str]:
     return lines
 
 
+def d2c_time_to(d2c: dict, error: float) -> float | None:
+    """Seconds into D2C's open loop at which its nominal first had terminal error <= error (None: never/unknown)."""
+    tr = d2c["training"]
+    for t, e in zip(tr["seconds"], tr.get("terminal_error", [])):
+        if e is not None and e <= error:
+            return float(t)
+    return None
+
+
 def _ratio_lines(record: dict) -> list[str]:
     d2c, rl = record["d2c"], record["rl"]
     best = best_algo(rl)
@@ -78,6 +87,10 @@ def _ratio_lines(record: dict) -> list[str]:
              f"Time ratio {best} / D2C: {_fmt(b['mean_train_seconds'] / d2c['train_seconds'], 4)}x "
              f"({_fmt(b['mean_train_seconds'], 4)} s vs {_fmt(d2c['train_seconds'], 3)} s); simulator-step ratio: "
              f"{_fmt(steps / d2c['physics_steps'], 4)}x ({steps:.0f} vs {d2c['physics_steps']} physics steps)."]
+    reach = d2c_time_to(d2c, b["median_terminal_error"])
+    if reach is not None:
+        lines.append(f"D2C's open loop first had a terminal error at or below {best}'s median final one "
+                     f"({_fmt(b['median_terminal_error'], 3)}) after {_fmt(reach, 3)} s.")
     if hits:
         fastest = min(hits, key=lambda h: h["seconds"])
         lines.append(f"{best} first reached D2C's noiseless terminal error after {fastest['env_steps']} env steps, "
