@@ -114,3 +114,12 @@ def pendulum_dir(tmp_path: Path) -> Path:
     (tmp_path / "pendulum.xml").write_text(PENDULUM_XML)
     (tmp_path / "task.toml").write_text(PENDULUM_TOML)
     return tmp_path
+
+
+@pytest.fixture(scope="module")
+def straight20(tmp_path_factory) -> Path:
+    """An uninterrupted swimmer3 training with cap 20 (a few seconds), once per test module that asks."""
+    d = tmp_path_factory.mktemp("straight")
+    r = d2c("train", "swimmer3", "--out", d / "run", "-q", "--max-iterations", "20")
+    assert r.returncode == 0, r.stderr
+    return d / "run"

@@ -59,14 +59,6 @@ def fill(disk: Path) -> Path:
     return filler
 
 
-@pytest.fixture(scope="module")
-def straight20(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("straight")
-    r = d2c("train", "swimmer3", "--out", d / "run", "-q", "--max-iterations", "20")
-    assert r.returncode == 0, r.stderr
-    return d / "run"
-
-
 def test_full_disk_keeps_the_checkpoint_and_resume_finishes(small_disk: Path, straight20: Path) -> None:
     run = small_disk / "run"
     proc = d2c_popen("train", "swimmer3", "--out", run, "-q", "--max-iterations", "20", "--checkpoint-seconds", "0")

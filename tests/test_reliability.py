@@ -95,15 +95,6 @@ def test_a_second_training_into_the_same_folder_is_refused_naming_the_first(pend
     assert sorted(p.name for p in pendulum_dir.iterdir()) == ["other", "pendulum.xml", "same", "task.toml"]
 
 
-@pytest.fixture(scope="module")
-def straight20(tmp_path_factory) -> Path:
-    """An uninterrupted swimmer3 training with cap 20 (a few seconds)."""
-    d = tmp_path_factory.mktemp("straight")
-    r = d2c("train", "swimmer3", "--out", d / "run", "-q", "--max-iterations", "20")
-    assert r.returncode == 0, r.stderr
-    return d / "run"
-
-
 def test_kill_9_then_resume_with_a_raised_cap_equals_a_straight_run(tmp_path: Path, straight20: Path) -> None:
     run = tmp_path / "run"
     proc = d2c_popen("train", "swimmer3", "--out", run, "-q", "--max-iterations", "10", "--checkpoint-seconds", "0")

@@ -10,7 +10,6 @@ settings changed.
 
 from __future__ import annotations
 
-import json
 import multiprocessing
 import os
 import queue as queue_module
@@ -65,12 +64,9 @@ def _noise_curve(task, run, noise: NoiseSettings) -> list[dict]:
 
     path = run.run_dir / "noise.json"
     settings = {**noise.__dict__, "env_steps": run.env_steps, "train_seconds": run.train_seconds}
-    try:
-        saved = json.loads(path.read_text())
-        if saved.get("settings") == settings:
-            return saved["levels"]
-    except (OSError, ValueError):
-        pass
+    saved = fileio.read_json_or_none(path)
+    if isinstance(saved, dict) and saved.get("settings") == settings and "levels" in saved:
+        return saved["levels"]
     model, env = load_agent(run.run_dir, task)
     with task.system(1) as system:
         evaluation = evaluate(system, ActorPolicy(model, env), task.cost, task.x0, np.asarray(noise.levels, dtype=float),
@@ -84,17 +80,9 @@ def run_job(task_source: str, config: RLConfig, run_dir: str, noise: NoiseSettin
             log: Callable[[str], Any] = _log) -> dict:
     """Train (or continue, or reuse) one run and measure its noise curve; returns its record."""
     from d2c import taskfile, tasks
-    from d2c.baselines.rl import saved_progress, train_rl
+    from d2c.baselines.rl import train_rl
 
     task = taskfile.load(task_source) if taskfile.looks_like_path(task_source) else tasks.load(task_source)
-    before = saved_progress(run_dir, task, config)
-    have = 0 if before is None else int(before["env_steps"])
-    if have >= config.steps:
-        log(f"{config.algo} seed {config.seed}: reusing {run_dir} ({have} env steps)")
-    elif have:
-        log(f"{config.algo} seed {config.seed}: continuing {run_dir} from {have} to {config.steps} env steps")
-    else:
-        log(f"{config.algo} seed {config.seed}: training for {config.steps} env steps -> {run_dir}")
     run = train_rl(task, config, run_dir, log=log)
     record = {
         "seed": config.seed,

@@ -154,6 +154,14 @@ def write_text(path: str | Path, text: str) -> None:
     write_bytes(path, text.encode())
 
 
+def read_json_or_none(path: str | Path) -> Any | None:
+    """The JSON in ``path``, or None if it is missing, unreadable or not JSON (a cache or record to redo)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+
+
 def write_json(path: str | Path, obj: Any) -> None:
     write_text(path, json.dumps(obj, indent=2, allow_nan=False) + "\n")
 

@@ -24,11 +24,10 @@ saved): {env_steps, seconds, cpu_seconds, cost, terminal_error, diverged}.
 
 from __future__ import annotations
 
-import json
 import shutil
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -62,14 +61,6 @@ class RLRun:
     def final(self) -> dict:
         """The last greedy evaluation (at env_steps)."""
         return self.curve[-1]
-
-    def summary(self) -> dict:
-        return {"algo": self.config.algo, "preset": self.config.preset, "seed": self.config.seed,
-                "env_steps": self.env_steps, "train_seconds": self.train_seconds, "cpu_seconds": self.cpu_seconds,
-                "final_cost": self.final["cost"], "terminal_error": self.final["terminal_error"],
-                "episodes": len(self.episodes), "reward_scale": self.reward_scale, "stop_reason": self.stop_reason,
-                "steps_per_second": self.env_steps / self.train_seconds if self.train_seconds > 0 else None,
-                "config": asdict(self.config)}
 
 
 def _versions() -> dict:
@@ -109,22 +100,15 @@ def _build(task: Task, config: RLConfig, venv):
         seed=int(config.seed), device="cpu", verbose=0)
 
 
-def _read_json(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
 def saved_progress(run_dir: str | Path, task: Task, config: RLConfig) -> dict | None:
     """progress.json of a checkpoint with the same settings, or None."""
     run_dir = Path(run_dir)
-    if _read_json(run_dir / "settings.json") != run_settings(task, config):
+    if fileio.read_json_or_none(run_dir / "settings.json") != run_settings(task, config):
         return None
     ck = run_dir / CHECKPOINT
     if not ((ck / "model.zip").is_file() and (ck / "state.npz").is_file()):
         return None
-    return _read_json(ck / "progress.json")
+    return fileio.read_json_or_none(ck / "progress.json")
 
 
 def _write_checkpoint(run_dir: Path, model, venv, progress: dict) -> None:
@@ -190,6 +174,13 @@ def train_rl(task: Task, config: RLConfig, run_dir: str | Path, log: Callable[[s
     model, venv, progress = _open(task, config, run_dir, scale, log)
     started = int(progress["env_steps"])
     progress["stop_reason"] = ""
+    who = f"{config.algo} seed {config.seed}"
+    if started >= config.steps:
+        log(f"{who}: reusing {run_dir} ({started} env steps)")
+    elif started:
+        log(f"{who}: continuing {run_dir} from {started} to {config.steps} env steps")
+    else:
+        log(f"{who}: training for {config.steps} env steps -> {run_dir}")
     eval_env = D2CEnv(task)
     interval = config.evaluation_interval(task.horizon)
     clock = _Clock(progress)
@@ -218,7 +209,7 @@ def train_rl(task: Task, config: RLConfig, run_dir: str | Path, log: Callable[[s
         evaluate()
         _write_checkpoint(run_dir, model, venv, progress)
         last = progress["curve"][-1]
-        log(f"{config.algo} seed {config.seed}: {model.num_timesteps}/{config.steps} env steps, "
+        log(f"{who}: {model.num_timesteps}/{config.steps} env steps, "
             f"{progress['train_seconds']:.0f} s, greedy cost {last['cost']:.4g}, "
             f"terminal error {last['terminal_error']:.3g}")
     if not progress["stop_reason"]:
@@ -302,7 +293,7 @@ def load_agent(run_dir: str | Path, task: Task, threads: int = 1):
     from d2c.envs import D2CEnv
 
     torch.set_num_threads(int(threads))
-    settings = _read_json(Path(run_dir) / "settings.json")
+    settings = fileio.read_json_or_none(Path(run_dir) / "settings.json")
     if settings is None:
         raise FileNotFoundError(f"{run_dir} holds no RL run (settings.json missing or unreadable)")
     env = D2CEnv(task)

@@ -132,13 +132,6 @@ def _prepare_out(out: Path) -> str:
     return ident.read_text().strip()
 
 
-def _read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
 # ------------------------------------------------------------------- records
 def _record(job: Job, sweep: Sweep, out: Path, status: str, result: dict[str, Any] | None = None,
             previous: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -155,10 +148,10 @@ def _record(job: Job, sweep: Sweep, out: Path, status: str, result: dict[str, An
         rec["reused"] = True
         rec.update({k: (previous or {}).get(k) for k in timing})
     if status == "finished":
-        summary = _read_json(run / rundir.SUMMARY_FILE) or {}
+        summary = fileio.read_json_or_none(run / rundir.SUMMARY_FILE) or {}
         summary.pop("cost_history", None)  # it stays in the run's summary.json
         rec["summary"] = summary
-        rec["evaluation"] = _read_json(rundir.evaluation_path(run)) if sweep.evaluate is not None else None
+        rec["evaluation"] = fileio.read_json_or_none(rundir.evaluation_path(run)) if sweep.evaluate is not None else None
     return rec
 
 
@@ -200,7 +193,7 @@ def run_sweep(sweep: Sweep, out: str | Path, *, address: str | None = None, cpus
         # while another user's process held 21 GB. The kernel's OOM killer still guards.
         os.environ.setdefault("RAY_memory_monitor_refresh_ms", "0")
     ray = require_ray() if todo else None
-    old = _read_json(out / SWEEP_JSON) or {}
+    old = fileio.read_json_or_none(out / SWEEP_JSON) or {}
     previous = {j.get("name"): j for j in old.get("jobs", []) if isinstance(j, dict)}
     session: dict[str, Any] = {"t0": time.perf_counter(), "started": datetime.now(timezone.utc).isoformat(),
                                "address": address or "local", "history": list(old.get("invocations", []))}
