@@ -16,6 +16,30 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, types
 
+# Explicit loops instead of slice assignment (``a[:] = b``) and array comparisons: numba
+# compiles a broadcast check with its error-message formatting for each of those, which
+# took two thirds of the first import (about 4 s of 13) for a copy of a few numbers.
+@njit(cache=True, nogil=True)
+def _copy_vec(src: np.ndarray, dst: np.ndarray) -> None:
+    for i in range(src.shape[0]):
+        dst[i] = src[i]
+
+
+@njit(cache=True, nogil=True)
+def _copy_mat(src: np.ndarray, dst: np.ndarray) -> None:
+    for i in range(src.shape[0]):
+        for j in range(src.shape[1]):
+            dst[i, j] = src[i, j]
+
+
+@njit(cache=True, nogil=True)
+def _differs(a: np.ndarray, b: np.ndarray) -> bool:
+    for i in range(a.shape[0]):
+        if a[i] != b[i]:
+            return True
+    return False
+
+
 @njit(cache=True, nogil=True)
 def _factor(H: np.ndarray, free: np.ndarray, idx: np.ndarray, L: np.ndarray) -> bool:
     """Lower Cholesky factor of H[free, free] into L[:nf, :nf] (idx: the free indices); False if not PD."""
@@ -111,10 +135,10 @@ def _box_qp(H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray, 
         if nf == 0:
             factored = False
             break
-        if not have_previous or np.any(free != previous):
+        if not have_previous or _differs(free, previous):
             if not _factor(H, free, idx, L):
                 return False, nf, False
-            previous[:] = free
+            _copy_vec(free, previous)
             have_previous, factored = True, True
         norm2 = 0.0
         for i in range(n):
@@ -149,12 +173,12 @@ def _box_qp(H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray, 
         if step < 1e-12:
             break
         improvement = value - cand_value
-        x[:] = cand
+        _copy_vec(cand, x)
         value = cand_value
         if improvement < tol * (1.0 + abs(value)):
             # the free set and its factor at the final point
             nf = _free_set(H, g, lower, upper, x, grad, free)
-            if nf > 0 and np.any(free != previous):
+            if nf > 0 and _differs(free, previous):
                 if not _factor(H, free, idx, L):
                     return False, nf, False
             elif nf == 0:
@@ -207,10 +231,12 @@ def _backward(A: np.ndarray, B: np.ndarray, lx: np.ndarray, lxx: np.ndarray, lu:
     """Kernel of :func:`d2c.lqr.riccati`: fills k, K (and P, the Hessians of the cost-to-go, when P has T+1
     rows; otherwise P is (0, nx, nx) and untouched) from t = T-1 down; returns (failed_at, clamped, *expected)."""
     T, nx, nu = B.shape
-    Vxx, Vx = lxx[T].copy(), lx[T].copy()
+    Vxx, Vx = np.empty((nx, nx)), np.empty(nx)
+    _copy_mat(lxx[T], Vxx)
+    _copy_vec(lx[T], Vx)
     keep = P.shape[0] == T + 1
     if keep:
-        P[T] = Vxx
+        _copy_mat(Vxx, P[T])
     VA, VB = np.empty((nx, nx)), np.empty((nx, nu))
     Qxx, Qx = np.empty((nx, nx)), np.empty(nx)
     Qux, Qu, Quu = np.empty((nu, nx)), np.empty(nu), np.empty((nu, nu))
@@ -251,7 +277,7 @@ def _backward(A: np.ndarray, B: np.ndarray, lx: np.ndarray, lxx: np.ndarray, lu:
         free[:] = True
         if not _factor(Hreg, free, idx, L):
             return t, clamped, 0.0, 0.0
-        b[:] = Qu
+        _copy_vec(Qu, b)
         _chol_solve(L, nu, b)
         inside = True
         for i in range(nu):
@@ -259,7 +285,7 @@ def _backward(A: np.ndarray, B: np.ndarray, lx: np.ndarray, lxx: np.ndarray, lu:
             inside = inside and du_low[t, i] <= kt[i] <= du_high[t, i]
         nf = nu
         if not inside:
-            kt[:] = k_warm[t]
+            _copy_vec(k_warm[t], kt)
             ok, nf, factored = _box_qp(Hreg, Qu, du_low[t], du_high[t], kt, qp_iterations, 1e-10,
                                        free, L, idx, previous, work)
             if not ok:
@@ -276,7 +302,8 @@ def _backward(A: np.ndarray, B: np.ndarray, lx: np.ndarray, lxx: np.ndarray, lu:
             _chol_solve(L, nf, b)
             for a in range(nf):
                 Kt[idx[a], j] = -b[a]
-        k[t], K[t] = kt, Kt
+        _copy_vec(kt, k[t])
+        _copy_mat(Kt, K[t])
         # Value update with the unregularised blocks (Tassa 2012, eq. 11):
         # V = [I; K k]' Q [I; K k], then symmetrised, as rounding would
         # otherwise break the symmetry over T steps.
@@ -306,6 +333,6 @@ def _backward(A: np.ndarray, B: np.ndarray, lx: np.ndarray, lxx: np.ndarray, lu:
             for j in range(i + 1):
                 Vxx[i, j] = Vxx[j, i] = 0.5 * (Vn[i, j] + Vn[j, i])
         if keep:
-            P[t] = Vxx
+            _copy_mat(Vxx, P[t])
     return -1, clamped, e1, 0.5 * e2
 
