@@ -2,9 +2,9 @@
 
 Trains the task once (default command, one thread), then evaluates the LQR closed loop and each
 variant of :class:`d2c.replan.ReplanOptions` at a few noise levels on the same draws (common
-random numbers). A variant is a comma list of KEY=VALUE options ("" for the defaults).
+random numbers). A variant is a comma list of KEY=VALUE options, or "defaults".
 
-    PYTHONPATH=src python benchmarks/replan_variants.py cartpole --runs 30 "" "iterations=5" "mode=always"
+    PYTHONPATH=src python benchmarks/replan_variants.py cartpole --runs 30 defaults "iterations=5" "mode=always"
 
 Prints one line per variant (mean terminal error per level, the evaluation's wall seconds).
 """
@@ -26,7 +26,7 @@ from d2c.train import TrainConfig, train
 def parse_variant(text: str) -> ReplanOptions:
     types = {f.name: f.type for f in dataclasses.fields(ReplanOptions)}
     kwargs = {}
-    for item in filter(None, text.split(",")):
+    for item in filter(None, "" if text == "defaults" else text.split(",")):
         key, value = item.split("=", 1)
         kind = types[key]
         kwargs[key] = int(value) if "int" in str(kind) else float(value) if "float" in str(kind) else value
@@ -36,10 +36,10 @@ def parse_variant(text: str) -> ReplanOptions:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("task")
-    parser.add_argument("variants", nargs="*", default=[""])
+    parser.add_argument("variants", nargs="*", default=["defaults"])
     parser.add_argument("--runs", type=int, default=30)
     parser.add_argument("--levels", default="0.1,0.25,0.5,1.0")
-    args = parser.parse_args()
+    args = parser.parse_intermixed_args()
     task = tasks.load(args.task)
     policy = train(task, TrainConfig(task=args.task, threads=1)).policy
     levels = np.array([float(v) for v in args.levels.split(",")])
@@ -51,7 +51,7 @@ def main() -> None:
                           replan=(task, parse_variant(variant)))
             lqr = " / ".join(f"{e['closed_loop']['mean']:.3g}" for e in ev["levels"])
             rp = " / ".join(f"{e['replanning']['mean']:.3g}" for e in ev["levels"])
-            print(f"{variant or 'defaults':40s} LQR {lqr}   replanning {rp}   {time.perf_counter() - start:.0f} s",
+            print(f"{variant:40s} LQR {lqr}   replanning {rp}   {time.perf_counter() - start:.0f} s",
                   flush=True)
 
 
