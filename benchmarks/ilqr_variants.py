@@ -1,0 +1,66 @@
+"""iLQR option variants on single starts: iterations, physics steps and final cost (docs/design-ilqr.md).
+
+Each variant is a JSON object of :class:`d2c.optimize.ilqr.ILQROptions` fields ("{}" for the
+defaults); each run is one start from the task's own initial controls (as a single-start
+``d2c train --starts 1 --seed S``), on one thread. Iterations, costs and physics steps are
+deterministic, so they can be compared across loaded machines; the seconds cannot.
+
+    PYTHONPATH=src python benchmarks/ilqr_variants.py --tasks swimmer3 swimmer6 --seeds 0 1 2 \
+        '{}' '{"alpha_trusted": 0.1, "alpha_distrusted": 0.05}' '{"mu_factor": 4}'
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+
+import numpy as np
+
+from d2c import tasks
+from d2c.optimize import Problem, ilqr
+from d2c.train import initial_controls
+
+
+def run(name: str, seed: int, changes: dict) -> dict:
+    task = tasks.load(name)
+    options = dataclasses.replace(ilqr.ILQROptions(), **{k: tuple(v) if isinstance(v, list) else v
+                                                        for k, v in changes.items()})
+    # the streams of d2c.train.train: initial controls, open loop, identification
+    rng_init, rng_open, _ = (np.random.default_rng(s) for s in np.random.default_rng(seed).bit_generator.seed_seq.spawn(3))
+    with task.system(1) as system:
+        problem = Problem.from_task(task, system)
+        start = time.perf_counter()
+        state = ilqr.init(problem, initial_controls(task, rng_init), options, rng_open)
+        while not state.done:
+            new = ilqr.step(problem, state, options)
+            advanced, state = new.iteration > state.iteration, new
+            if not advanced:
+                break
+        seconds = time.perf_counter() - start
+    final = state.history[-1]
+    within = next(i for i, c in enumerate(state.history) if c <= 1.01 * final)
+    return {"task": name, "seed": seed, "variant": changes, "iterations": state.iteration, "cost": state.cost,
+            "physics_steps": state.physics_steps, "within_1pc_iteration": within, "seconds": seconds,
+            "stop": state.message}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("variants", nargs="*", default=["{}"])
+    parser.add_argument("--tasks", nargs="+", default=["swimmer3", "swimmer6"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    args = parser.parse_intermixed_args()
+    print("| variant | task | seed | iterations | physics steps | final cost | iteration within 1 % | s |")
+    print("|---|---|---|---|---|---|---|---|")
+    for variant in args.variants:
+        for name in args.tasks:
+            for seed in args.seeds:
+                r = run(name, seed, json.loads(variant))
+                print(f"| `{variant}` | {name} | {seed} | {r['iterations']} | {r['physics_steps'] / 1e6:.2f} M | "
+                      f"{r['cost']:.6g} | {r['within_1pc_iteration']} | {r['seconds']:.1f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
