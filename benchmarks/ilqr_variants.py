@@ -5,8 +5,8 @@ defaults); each run is one start from the task's own initial controls (as a sing
 ``d2c train --starts 1 --seed S``), on one thread. Iterations, costs and physics steps are
 deterministic, so they can be compared across loaded machines; the seconds cannot.
 
-    PYTHONPATH=src python benchmarks/ilqr_variants.py --tasks swimmer3 swimmer6 --seeds 0 1 2 \
-        '{}' '{"alpha_trusted": 0.1, "alpha_distrusted": 0.05}' '{"mu_factor": 4}'
+    PYTHONPATH=src python benchmarks/ilqr_variants.py '{}' '{"alpha_trusted": 0.1, "alpha_distrusted": 0.05}' \
+        '{"mu_factor": 4}' --tasks swimmer3 swimmer6 --seeds 0 1 2    # variants first
 """
 
 from __future__ import annotations
