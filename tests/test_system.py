@@ -120,6 +120,28 @@ def test_closed_loop_equals_python_feedback_loop(name):
         np.testing.assert_array_equal(system.rollout_full(full0, U).full, out.full)
 
 
+def test_closed_loop_on_threads_equals_one_thread_bit_for_bit():
+    # A batch large enough to be split over the pool's threads (several chunks per thread, chunk edges
+    # anywhere) gives what one thread gives: every trajectory is its own simulation.
+    from d2c.feedback_rollout import MIN_STEPS_PER_THREAD
+
+    task = tasks.load("swimmer3")
+    rng = np.random.default_rng(4)
+    T, n = task.horizon, 13
+    assert n * T // MIN_STEPS_PER_THREAD >= 2  # really on two threads
+    u_ff = task.clip(0.3 * task.control_high * rng.standard_normal((n, T, task.nu)))
+    K = 0.1 * rng.standard_normal((T, task.nu, 2 * 5))
+    results = []
+    for nthread in (1, 2):
+        with task.system(nthread=nthread) as system:
+            full0 = system.full_state(task.x0)
+            x_ref = system.rollout_full(full0, u_ff[:1]).x[0, :T]
+            out, U = system.closed_loop(full0, u_ff, K, x_ref, task.control_low, task.control_high)
+            results.append((out.full, U, out.sensordata))
+    for a, b in zip(*results):
+        np.testing.assert_array_equal(a, b)
+
+
 @pytest.mark.parametrize("name", ["cartpole", "free_body"])
 def test_closed_loop_with_several_laws_equals_one_call_per_law(name):
     # group: trajectory i follows K[group[i]], x_ref[group[i]] (the line searches
