@@ -60,10 +60,12 @@ def test_compare_writes_the_schema_and_reuses_rl_runs(tmp_path):
     assert sorted(p.name for p in (out / "rl").iterdir()) == ["sac-tuned-s0", "sac-tuned-s1", "td3-tuned-s0",
                                                              "td3-tuned-s1"]
 
-    # A rerun reuses the finished runs (same settings): same numbers, nothing trained.
+    # A rerun reuses the finished runs (same settings): same numbers, nothing trained; D2C's run too,
+    # with the time measured when it was trained (not re-timed on a machine busy with RL).
     logs.clear()
     rec2 = compare(config, out, log=logs.append)
-    assert sum("reusing" in m for m in logs) == 4
+    assert sum("reusing" in m for m in logs) == 5 and any("D2C (ilqr): reusing" in m for m in logs)
+    assert rec2["d2c"] == rec["d2c"] and rec2["noise"] == rec["noise"]
     for algo in ("td3", "sac"):
         assert [r["trained_now"] for r in rec2["rl"][algo]["runs"]] == [0, 0]
         assert [r["train_seconds"] for r in rec2["rl"][algo]["runs"]] == [r["train_seconds"] for r in rec["rl"][algo]["runs"]]
@@ -74,6 +76,19 @@ def test_compare_writes_the_schema_and_reuses_rl_runs(tmp_path):
     config.retrain_rl = True
     rec4 = compare(config, out, log=logs.append)
     assert rec4["rl"]["td3"]["runs"][0]["trained_now"] == 180
+    # Other D2C settings (or --retrain-d2c) train D2C again.
+    logs.clear()
+    config.d2c_max_iterations, config.retrain_rl = 30, False
+    rec5 = compare(config, out, log=logs.append)
+    assert not any("D2C (ilqr): reusing" in m for m in logs) and rec5["d2c"]["iterations"] <= 30
+    logs.clear()
+    rec6 = compare(config, out, log=logs.append)
+    assert any("D2C (ilqr): reusing" in m for m in logs)
+    config.retrain_d2c = True
+    logs.clear()
+    rec7 = compare(config, out, log=logs.append)
+    assert not any("D2C (ilqr): reusing" in m for m in logs)
+    assert rec7["d2c"]["final_cost"] == rec6["d2c"]["final_cost"] == rec5["d2c"]["final_cost"]  # same seed, same result
 
 
 runner = CliRunner()

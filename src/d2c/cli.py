@@ -270,6 +270,7 @@ def compare_cmd(
     rl_set: list[str] = typer.Option([], "--rl-set", metavar="KEY=VALUE", help="Change one RL setting of the preset (repeatable), e.g. gamma=0.99."),
     rl_jobs: Optional[int] = typer.Option(None, help="RL runs trained at once (default: one per core)."),
     retrain_rl: bool = typer.Option(False, "--retrain-rl", help="Discard saved RL runs and train them again."),
+    retrain_d2c: bool = typer.Option(False, "--retrain-d2c", help="Train D2C again even if DIR holds its run with the same task and settings."),
     noise_runs: int = typer.Option(100, help="Monte-Carlo runs per noise level."),
     noise: str = typer.Option("0:1:0.05", help="Noise levels START:STOP:STEP or a comma list (fractions of max |ubar|)."),
     seed: int = typer.Option(0, help="Seed of D2C's training and of the noise."),
@@ -290,7 +291,7 @@ def compare_cmd(
             raise ValueError(f"--threads must be >= 1, got {threads}")
         config = CompareConfig(task=task, algos=parse_algos(algos), preset=preset, rl_steps=rl_steps,
                                rl_seconds=rl_seconds, rl_seeds=rl_seeds, rl_settings=dict(map(parse_setting, rl_set)),
-                               rl_jobs=rl_jobs, retrain_rl=retrain_rl, levels=[float(v) for v in parse_levels(noise)],
+                               rl_jobs=rl_jobs, retrain_rl=retrain_rl, retrain_d2c=retrain_d2c, levels=[float(v) for v in parse_levels(noise)],
                                noise_runs=noise_runs, seed=seed, threads=threads, d2c_max_iterations=max_iterations,
                                replan=_replan(replan))
         rec = compare(config, out, log=lambda m: typer.echo(m, err=True))

@@ -3,7 +3,10 @@
 Writes to the output directory DIR:
 
 - ``d2c/``: the D2C run directory (``d2c train``'s format, plus ``evaluation.json``
-  and ``cost.png``), trained afresh on every call (it takes seconds);
+  and ``cost.png``). A rerun reuses it, with the time and training curve measured
+  when it was trained, if the task, D2C's settings and MuJoCo are the same
+  (``--retrain-d2c`` trains it again): continuing RL runs on a busy machine must
+  not re-time D2C there;
 - ``rl/<algo>-<preset>-s<seed>/``: one folder per RL run (:mod:`d2c.baselines.rl`:
   checkpoint, settings, ``noise.json``). Runs are budgeted in env steps; a rerun
   with the same settings reuses finished runs and continues shorter ones to a
@@ -27,6 +30,8 @@ its greedy (noiseless, deterministic) episode.
 
 from __future__ import annotations
 
+import dataclasses
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,6 +71,7 @@ class CompareConfig:
     rl_settings: dict[str, Any] = field(default_factory=dict)
     rl_jobs: int | None = None
     retrain_rl: bool = False
+    retrain_d2c: bool = False
     levels: list[float] = field(default_factory=lambda: [round(0.05 * i, 12) for i in range(21)])
     noise_runs: int = 100
     seed: int = 0
@@ -106,14 +112,54 @@ def _versions() -> dict:
 
 
 # ------------------------------------------------------------------- D2C side
+def _previous_d2c(task: Task, train_config: Any, out: Path) -> tuple[Any, dict] | None:
+    """(policy, record) of DIR's earlier D2C run if it was trained on this very task with these settings
+    and this MuJoCo (its comparison.json record holds the time and curve measured then), else None."""
+    previous = fileio.read_json_or_none(out / "comparison.json")
+    run = out / D2C_RUN
+    if not isinstance(previous, dict) or not isinstance(previous.get("d2c"), dict) or not rundir.is_finished(run):
+        return None
+    try:
+        policy, saved, summary = rundir.load(run)
+    except (OSError, ValueError):
+        return None
+    record = previous["d2c"]
+    same = (rundir.task_fingerprint(saved) == rundir.task_fingerprint(task)
+            and summary.get("config") == dataclasses.asdict(train_config)
+            and summary.get("mujoco_version") == mujoco.__version__
+            and record.get("final_cost") == summary.get("final_cost"))
+    return (policy, dict(record)) if same else None
+
+
 def run_d2c(task: Task, config: CompareConfig, out: Path, log: Callable[[str], Any]) -> dict:
-    """Train D2C (default method), write DIR/d2c, evaluate its noise curves."""
+    """Train D2C (default method; or reuse DIR's earlier run, see the module docstring), write DIR/d2c,
+    evaluate its noise curves."""
     from d2c.evaluate import evaluate
-    from d2c.plots import plot_cost_history
-    from d2c.train import TrainConfig, train
+    from d2c.train import TrainConfig
 
     train_config = TrainConfig(task=config.task, seed=config.seed, threads=config.threads,
                                max_iterations=config.d2c_max_iterations)
+    previous = None if config.retrain_d2c else _previous_d2c(task, train_config, out)
+    if previous is not None:
+        policy, record = previous
+        log(f"D2C ({record['method']}): reusing {out / D2C_RUN} (trained in {record['open_loop_seconds']:.3g} s, "
+            f"cost {record['final_cost']:.6g}; --retrain-d2c trains it again)")
+    else:
+        policy, record = _train_d2c(task, train_config, out, log)
+    levels = np.asarray(config.levels, dtype=float)
+    with task.system(config.threads) as system:
+        evaluation = evaluate(system, policy, task.cost, task.x0, levels, config.noise_runs, config.seed,
+                              replan=None if config.replan is None else (task, config.replan))
+    fileio.write_json(rundir.evaluation_path(out / D2C_RUN), evaluation)
+    return {**record, "_evaluation": evaluation, "_policy": policy}
+
+
+def _train_d2c(task: Task, train_config: Any, out: Path, log: Callable[[str], Any]) -> tuple[Any, dict]:
+    """Train D2C into DIR/d2c; (policy, the comparison record of the training)."""
+    from d2c.plots import plot_cost_history
+    from d2c.train import train
+
+    load_start = os.getloadavg()[0]
     stamps: list[tuple[int, float, float]] = []
     errors: list[float | None] = []
     t_start = time.perf_counter()
@@ -125,21 +171,16 @@ def run_d2c(task: Task, config: CompareConfig, out: Path, log: Callable[[str], A
 
     result = train(task, train_config, callback=callback)
     s = result.summary
-    run_dir = rundir.write(out / D2C_RUN, task, result.policy, s, config.seed)
+    run_dir = rundir.write(out / D2C_RUN, task, result.policy, s, train_config.seed)
     plot_cost_history(s["cost_history"], rundir.cost_plot_path(run_dir),
                       title=f"{task.name}: D2C open-loop cost ({s['method']})")
     log(f"D2C ({s['method']}): open loop {s['open_loop_seconds']:.3g} s ({s['iterations']} it), "
         f"closed loop {s['closed_loop_seconds']:.3g} s, cost {s['final_cost']:.6g}, "
         f"terminal error {s['terminal_error']:.4g} -> {run_dir}")
-    levels = np.asarray(config.levels, dtype=float)
-    with task.system(config.threads) as system:
-        evaluation = evaluate(system, result.policy, task.cost, task.x0, levels, config.noise_runs, config.seed,
-                              replan=None if config.replan is None else (task, config.replan))
-    fileio.write_json(rundir.evaluation_path(run_dir), evaluation)
     final = float(s["final_cost"])
     times = [t for _, t, _ in stamps]
     costs = [c for _, _, c in stamps]
-    return {
+    return result.policy, {
         "method": s["method"],
         "train_seconds": s["open_loop_seconds"] + s["closed_loop_seconds"],
         "open_loop_seconds": s["open_loop_seconds"],
@@ -152,6 +193,7 @@ def run_d2c(task: Task, config: CompareConfig, out: Path, log: Callable[[str], A
         "converged_cost": final,
         "terminal_error": s["terminal_error"],
         "run_dir": D2C_RUN,
+        "load_average": {"start": load_start, "end": os.getloadavg()[0]},
         "training": {
             "iteration": [i for i, _, _ in stamps],
             "terminal_error": errors,
@@ -159,8 +201,6 @@ def run_d2c(task: Task, config: CompareConfig, out: Path, log: Callable[[str], A
             "cost": costs,
             "fraction": [c / final if final > 0 else None for c in costs],
         },
-        "_evaluation": evaluation,
-        "_policy": result.policy,
     }
 
 
