@@ -69,8 +69,14 @@ def test_compare_writes_the_schema_and_reuses_rl_runs(tmp_path):
     for algo in ("td3", "sac"):
         assert [r["trained_now"] for r in rec2["rl"][algo]["runs"]] == [0, 0]
         assert [r["train_seconds"] for r in rec2["rl"][algo]["runs"]] == [r["train_seconds"] for r in rec["rl"][algo]["runs"]]
+    # A larger budget for one algorithm continues its saved runs only.
+    config.rl_steps_for = {"sac": 180}
+    rec3 = compare(config, out, log=logs.append)
+    assert [r["trained_now"] for r in rec3["rl"]["sac"]["runs"]] == [60, 60]
+    assert [r["env_steps"] for r in rec3["rl"]["sac"]["runs"]] == [180, 180]
+    assert [r["trained_now"] for r in rec3["rl"]["td3"]["runs"]] == [0, 0]
     # A larger budget continues the saved runs; --retrain-rl starts them over.
-    config.rl_steps, config.algos, config.rl_seeds = 180, ["td3"], 1
+    config.rl_steps, config.rl_steps_for, config.algos, config.rl_seeds = 180, {}, ["td3"], 1
     rec3 = compare(config, out, log=logs.append)
     assert rec3["rl"]["td3"]["runs"][0]["trained_now"] == 60 and rec3["rl"]["td3"]["runs"][0]["env_steps"] == 180
     config.retrain_rl = True
@@ -102,6 +108,9 @@ runner = CliRunner()
         (["compare", "pendulum", "--rl-steps", "0", "--out", "{out}"], "--rl-steps"),
         (["compare", "pendulum", "--rl-seconds", "-1", "--out", "{out}"], "--rl-seconds"),
         (["compare", "pendulum", "--rl-seeds", "0", "--out", "{out}"], "--rl-seeds"),
+        (["compare", "pendulum", "--rl-steps-for", "ppo=10", "--out", "{out}"], "--rl-steps-for"),
+        (["compare", "pendulum", "--rl-steps-for", "sac=x", "--out", "{out}"], "not a whole number"),
+        (["compare", "pendulum", "--algos", "td3", "--rl-steps-for", "sac=100", "--out", "{out}"], "not among --algos"),
         (["compare", "pendulum", "--rl-set", "gamma", "--out", "{out}"], "KEY=VALUE"),
         (["compare", "pendulum", "--rl-set", "net_arch=400,x", "--out", "{out}"], "net_arch"),
         (["compare", "pendulum", "--rl-set", "warp=9", "--out", "{out}"], "unknown RL setting 'warp'"),

@@ -265,6 +265,7 @@ def compare_cmd(
     algos: str = typer.Option("ddpg,td3,sac", help="RL algorithms, a comma list of ddpg, td3, sac."),
     preset: str = typer.Option("tuned", help="RL settings: paper (the paper's DDPG) or tuned (rl-baselines3-zoo's)."),
     rl_steps: int = typer.Option(50_000, help="Env-step budget of every RL run (a rerun with more continues the runs)."),
+    rl_steps_for: list[str] = typer.Option([], "--rl-steps-for", metavar="ALGO=N", help="Another env-step budget for one algorithm (repeatable), e.g. sac=100000."),
     rl_seeds: int = typer.Option(1, help="RL seeds per algorithm (0 .. N-1)."),
     rl_seconds: Optional[float] = typer.Option(None, help="Optional wall-clock cap per RL run (training seconds)."),
     rl_set: list[str] = typer.Option([], "--rl-set", metavar="KEY=VALUE", help="Change one RL setting of the preset (repeatable), e.g. gamma=0.99."),
@@ -282,7 +283,7 @@ def compare_cmd(
 
     def body():
         from d2c.baselines.common import require_baselines
-        from d2c.baselines.presets import parse_algos, parse_setting
+        from d2c.baselines.presets import parse_algo_steps, parse_algos, parse_setting
         from d2c.compare import CompareConfig, compare
         from d2c.evaluate import parse_levels
 
@@ -290,6 +291,7 @@ def compare_cmd(
         if threads is not None and threads < 1:
             raise ValueError(f"--threads must be >= 1, got {threads}")
         config = CompareConfig(task=task, algos=parse_algos(algos), preset=preset, rl_steps=rl_steps,
+                               rl_steps_for=dict(map(parse_algo_steps, rl_steps_for)),
                                rl_seconds=rl_seconds, rl_seeds=rl_seeds, rl_settings=dict(map(parse_setting, rl_set)),
                                rl_jobs=rl_jobs, retrain_rl=retrain_rl, retrain_d2c=retrain_d2c, levels=[float(v) for v in parse_levels(noise)],
                                noise_runs=noise_runs, seed=seed, threads=threads, d2c_max_iterations=max_iterations,

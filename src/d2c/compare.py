@@ -55,7 +55,8 @@ class CompareConfig:
     task: a built-in task name or the path of a TOML task file.
     algos / preset / rl_steps / rl_seconds / rl_seeds / rl_settings: the RL runs: every algorithm
         with seeds 0 .. rl_seeds-1, the preset's settings with rl_settings on top, rl_steps env
-        steps each (rl_seconds: optional wall cap per run).
+        steps each (rl_steps_for: another budget for some algorithms, e.g. {"sac": 100_000}, to
+        continue only the runs whose curves still improve; rl_seconds: optional wall cap per run).
     rl_jobs: RL runs trained at once (worker processes, one torch thread each; default one per core).
     seed: seed of D2C's training and of the noise draws.
     d2c_max_iterations: D2C's open-loop iteration cap (default: the method's own).
@@ -66,6 +67,7 @@ class CompareConfig:
     algos: list[str] = field(default_factory=lambda: ["ddpg", "td3", "sac"])
     preset: str = "tuned"
     rl_steps: int = 50_000
+    rl_steps_for: dict[str, int] = field(default_factory=dict)
     rl_seconds: float | None = None
     rl_seeds: int = 1
     rl_settings: dict[str, Any] = field(default_factory=dict)
@@ -85,8 +87,11 @@ class CompareConfig:
             raise ValueError(f"--rl-seeds must be >= 1, got {self.rl_seeds}")
         if self.rl_jobs is not None and self.rl_jobs < 1:
             raise ValueError(f"--rl-jobs must be >= 1, got {self.rl_jobs}")
-        return [rl_config(a, self.preset, **{**self.rl_settings, "steps": self.rl_steps, "seconds": self.rl_seconds,
-                                             "seed": s})
+        for algo in self.rl_steps_for:
+            if algo not in self.algos:
+                raise ValueError(f"--rl-steps-for {algo}: {algo!r} is not among --algos ({', '.join(self.algos)})")
+        return [rl_config(a, self.preset, **{**self.rl_settings, "steps": self.rl_steps_for.get(a, self.rl_steps),
+                                             "seconds": self.rl_seconds, "seed": s})
                 for a in self.algos for s in range(self.rl_seeds)]
 
 

@@ -166,6 +166,20 @@ def parse_algos(text: str) -> list[str]:
     return list(dict.fromkeys(algos))
 
 
+def parse_algo_steps(text: str) -> tuple[str, int]:
+    """``"sac=100000"`` -> ("sac", 100000) (``--rl-steps-for``)."""
+    algo, sep, raw = (part.strip() for part in text.partition("="))
+    if not sep or algo.lower() not in ALGOS:
+        raise ValueError(f"--rl-steps-for {text!r} is not ALGO=N with ALGO one of {', '.join(ALGOS)}, e.g. sac=100000")
+    try:
+        steps = int(raw)
+    except ValueError:
+        raise ValueError(f"--rl-steps-for {text!r}: {raw!r} is not a whole number of env steps") from None
+    if steps < 1:
+        raise ValueError(f"--rl-steps-for {text!r}: the budget must be >= 1 env step")
+    return algo.lower(), steps
+
+
 def parse_setting(text: str) -> tuple[str, Any]:
     """``"gamma=0.99"`` -> ("gamma", 0.99), typed by the setting (``--rl-set``)."""
     key, sep, raw = text.partition("=")
