@@ -251,7 +251,7 @@ def test_a_local_sweep_trains_evaluates_records_and_skips_what_is_done(sweep_dir
         assert job["status"] == "finished" and job["shared"] is True
         assert_same_policy(out / job["run_dir"], ref)  # 1 thread in the sweep, all cores serially
         assert job["numba"]["compiled"] == 0 and job["numba"]["cache_hits"] > 0  # the kernels came from the cache
-        assert job["threads_used"] == {"blas": 1}  # capped to the job's one CPU
+        assert job["threads_used"] == {"numba": 1, "blas": 1}  # capped to the job's one CPU
         assert job["summary"]["final_cost"] == json.loads((ref / "summary.json").read_text())["final_cost"]
         assert [e["noise"] for e in job["evaluation"]["levels"]] == [0.0, 0.25, 0.5]
     assert "cannot determine" in by_name["cartpole-ilqr-s1"]["error"]

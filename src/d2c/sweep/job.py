@@ -4,8 +4,8 @@
 :func:`d2c.rundir.load`, :func:`d2c.evaluate.evaluate`) with the same
 arguments, so the run directory is the one those commands write.
 
-- **Threads.** The job has ``threads`` CPUs (its Ray ``num_cpus``): its
-  rollout threads (MuJoCo's and the compiled closed loop's) and BLAS are capped to that, so jobs
+- **Threads.** The job has ``threads`` CPUs (its Ray ``num_cpus``): MuJoCo's
+  rollout threads, numba's thread pool and BLAS are all capped to that, so jobs
   side by side do not oversubscribe the node. Results do not depend on it.
 - **The task** arrives as text (standalone XML + task dictionary, see
   :class:`d2c.sweep.spec.TaskRef`) and is rebuilt here; its fingerprint must
@@ -244,20 +244,26 @@ def job_lock(path: Path, run: Path, wait: float = LOCK_WAIT_SECONDS) -> Iterator
 
 @contextlib.contextmanager
 def _capped(threads: int) -> Iterator[None]:
-    """BLAS capped to the job's CPUs (MuJoCo's and the compiled closed loop's threads are the config's;
-    d2c runs no numba-parallel code, so numba's own pool is never started)."""
+    """numba's thread pool and BLAS capped to the job's CPUs (MuJoCo's threads are the config's)."""
+    import numba
     from threadpoolctl import threadpool_limits
 
-    with threadpool_limits(limits=int(threads)):
-        yield
+    previous = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        with threadpool_limits(limits=int(threads)):
+            yield
+    finally:
+        numba.set_num_threads(previous)
 
 
 def _threads_now() -> dict[str, int]:
-    """BLAS's thread cap as the job sees it (a record that the cap holds)."""
+    """numba's and BLAS's thread caps as the job sees them (a record that the caps hold)."""
+    import numba
     from threadpoolctl import threadpool_info
 
     blas = [p["num_threads"] for p in threadpool_info() if p.get("user_api") == "blas"]
-    return {"blas": max(blas, default=0)}
+    return {"numba": numba.get_num_threads(), "blas": max(blas, default=0)}
 
 
 def numba_cache_stats() -> dict[str, Any]:
