@@ -12,14 +12,15 @@ per-step overhead (a ``mujoco.rollout`` call and a few numpy operations per
 control step) cost 3-4x the physics on the swimmers. Here the loop runs in a
 numba kernel that calls MuJoCo's C API (``mj_step``, ``mj_getState``, ...) of
 the very ``libmujoco`` the Python bindings loaded, one MjData per trajectory,
-trajectories spread over threads (a :class:`d2c.rollout_threads.ChunkPool`
-calling the nogil kernel on chunks of the batch: numba's own ``parallel=True``
-tripled the one-time compile, 4.2 s against 1.6 s). Each trajectory is one continuous
+trajectories spread over numba's threads (``parallel=True``: its compile costs about 2.7 s
+more than a serial kernel's, once, but numba's pool hands out small batches faster than Python
+threads do: a ChunkPool of Python threads made the swimmers' two-candidate line searches 15-40 %
+and cart-pole's 30-90 % slower). Each trajectory is one continuous
 simulation, as in ``mujoco.rollout`` (warmstart carried from step to step), so
 with K = 0 the result is bit-identical to :meth:`MujocoSystem.rollout_full`.
 
 The kernel is compiled by the first :class:`FeedbackRollout` and cached on
-disk by numba (about 1.5 s, once per installation and mujoco version; later
+disk by numba (about 3 s, once per installation and mujoco version; later
 processes load it). What it needs of MuJoCo's C API (the functions, the raw
 addresses, the layout of the memory it reads) comes from :mod:`d2c._mjcapi`,
 which checks it against the installed mujoco first.
@@ -37,16 +38,13 @@ from numba import types
 from d2c import _mjcapi
 from d2c._mjcapi import memcpy, mj_differentiatePos, mj_getState, mj_resetData, mj_setState, mju_copy
 from d2c._mjguard import MESSAGE_BYTES, mj_step_guarded
-from d2c.rollout_threads import ChunkPool
-
-MIN_STEPS_PER_THREAD = 4000  # physics steps of work that pay for one more thread
 
 _vec, _mat, _arr3 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1]
 _int = types.int64
 # An explicit signature: compiled (or loaded from the cache) when the kernel is
 # made, on the first FeedbackRollout, not inside its first timed call.
 _SIGNATURE = types.void(
-    _int, _int, types.uintp, types.uintp[::1], types.uintp[::1], types.uintp[::1], _int, _int, _int, _int, _int, _int, _int,
+    types.uintp, types.uintp[::1], types.uintp[::1], types.uintp[::1], _int, _int, _int, _int, _int, _int, _int,
     _int, types.boolean, _mat, _arr3, types.float64[:, :, :, ::1], _arr3, types.int64[::1], _vec, _vec, _arr3, _arr3,
     _arr3, types.boolean[::1], types.uint8[:, ::1], types.int64[::1],
 )
@@ -72,13 +70,14 @@ def compile_kernel(cache_key: str):
     # are arguments, so the cached code holds no value of the mujoco it was
     # compiled with beyond the C functions' signatures, which the key covers.
     # (The kernel is this function's body, hence its length.)
-    @numba.njit(_SIGNATURE, cache=True, nogil=True)
-    def kernel(start, stop, model, datas, sensors, warnings, full_spec, ctrl_spec, warning_bytes, substeps, qpos_at, qvel_at,
+    @numba.njit(_SIGNATURE, cache=True, nogil=True, parallel=True)
+    def kernel(model, datas, sensors, warnings, full_spec, ctrl_spec, warning_bytes, substeps, qpos_at, qvel_at,
                nq, nv, quaternions, full0, u_ff, K, x_ref, group, low, high, full_out, u_out, sens_out, warned,
                messages, failed_at):
         cache_key  # noqa: B018 (a closure variable for numba's cache key, see above)
-        horizon, nu = u_ff.shape[1], u_ff.shape[2]
-        for i in range(start, stop):
+        n, horizon, nu = u_ff.shape
+        for p in numba.prange(n):
+            i = np.int64(p)
             g = group[i]  # whose gains and reference trajectory i follows
             d = datas[i]
             nsens = sens_out.shape[2]
@@ -162,11 +161,6 @@ class FeedbackRollout:
         self.qpos_at, self.qvel_at, self.has_quaternions = int(qpos_at), int(qvel_at), bool(has_quaternions)
         self._datas: list[mujoco.MjData] = []
         self._addresses = self._sensors = self._warnings = np.empty(0, dtype=np.uintp)
-        self._threads = ChunkPool(self.nthread)
-
-    def close(self) -> None:
-        """Stop the worker threads (started again on the next call)."""
-        self._threads.close()
 
     def _ensure(self, n: int) -> None:
         if len(self._datas) >= n:
@@ -224,18 +218,15 @@ class FeedbackRollout:
         messages = np.zeros((n, MESSAGE_BYTES), dtype=np.uint8)
         failed_at = np.full(n, -1, dtype=np.int64)
         api = self._api
-        model = _mjcapi.address(self.model)
-        low, high = np.ascontiguousarray(low, dtype=float), np.ascontiguousarray(high, dtype=float)
-
-        def work(k: int, a: int, b: int) -> None:
-            self._kernel(a, b, model, self._addresses, self._sensors, self._warnings, api.full, api.ctrl,
-                         api.warning_bytes, self.substeps, self.qpos_at, self.qvel_at, nq, nv, self.has_quaternions,
-                         full0, u_ff, K, x_ref, group, low, high, full, u, sens, warned, messages, failed_at)
-
-        # Handing a chunk to another thread costs tens of microseconds (more on a busy machine): small
-        # batches (pendulum's line search: a few thousand physics steps) run on the calling thread.
-        workers = max(1, n * horizon * self.substeps // MIN_STEPS_PER_THREAD)
-        self._threads.run(n, work, workers=workers)
+        previous = numba.get_num_threads()
+        numba.set_num_threads(max(1, min(self.nthread, n, numba.config.NUMBA_NUM_THREADS)))
+        try:
+            self._kernel(_mjcapi.address(self.model), self._addresses, self._sensors, self._warnings, api.full,
+                         api.ctrl, api.warning_bytes, self.substeps, self.qpos_at, self.qvel_at, nq, nv,
+                         self.has_quaternions, full0, u_ff, K, x_ref, group, np.ascontiguousarray(low, dtype=float),
+                         np.ascontiguousarray(high, dtype=float), full, u, sens, warned, messages, failed_at)
+        finally:
+            numba.set_num_threads(previous)
         failed = np.flatnonzero(failed_at >= 0)
         error = None
         if failed.size:

@@ -155,8 +155,6 @@ class MujocoSystem:
         if self._pool is not None:
             self._pool.close()
             self._pool = None
-        if self._feedback is not None:
-            self._feedback.close()
 
     def __enter__(self) -> "MujocoSystem":
         return self
