@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from d2c import tasks
+from d2c import optimize, tasks
 from d2c.optimize import Problem, ilqr
 from d2c.train import initial_controls
 
@@ -30,20 +30,15 @@ def run(name: str, seed: int, changes: dict) -> dict:
     # the streams of d2c.train.train: initial controls, open loop, identification
     rng_init, rng_open, _ = (np.random.default_rng(s) for s in np.random.default_rng(seed).bit_generator.seed_seq.spawn(3))
     with task.system(1) as system:
-        problem = Problem.from_task(task, system)
         start = time.perf_counter()
-        state = ilqr.init(problem, initial_controls(task, rng_init), options, rng_open)
-        while not state.done:
-            new = ilqr.step(problem, state, options)
-            advanced, state = new.iteration > state.iteration, new
-            if not advanced:
-                break
+        result = optimize.solve(ilqr, Problem.from_task(task, system), initial_controls(task, rng_init), options,
+                                rng_open)
         seconds = time.perf_counter() - start
-    final = state.history[-1]
-    within = next(i for i, c in enumerate(state.history) if c <= 1.01 * final)
-    return {"task": name, "seed": seed, "variant": changes, "iterations": state.iteration, "cost": state.cost,
-            "physics_steps": state.physics_steps, "within_1pc_iteration": within, "seconds": seconds,
-            "stop": state.message}
+    final = result.history[-1]
+    within = next(i for i, c in enumerate(result.history) if c <= 1.01 * final)
+    return {"task": name, "seed": seed, "variant": changes, "iterations": result.iterations, "cost": result.cost,
+            "physics_steps": result.physics_steps, "within_1pc_iteration": within, "seconds": seconds,
+            "stop": result.message}
 
 
 def main() -> None:

@@ -14,8 +14,8 @@ numba kernel that calls MuJoCo's C API (``mj_step``, ``mj_getState``, ...) of
 the very ``libmujoco`` the Python bindings loaded, one MjData per trajectory,
 trajectories spread over numba's threads (``parallel=True``: its compile costs about 2.7 s
 more than a serial kernel's, once, but numba's pool hands out small batches faster than Python
-threads do: a ChunkPool of Python threads made the swimmers' two-candidate line searches 15-40 %
-and cart-pole's 30-90 % slower). Each trajectory is one continuous
+threads do: a serial kernel on a pool of Python threads made the swimmers' two-candidate line
+searches 15-40 % and cart-pole's 30-90 % slower). Each trajectory is one continuous
 simulation, as in ``mujoco.rollout`` (warmstart carried from step to step), so
 with K = 0 the result is bit-identical to :meth:`MujocoSystem.rollout_full`.
 

@@ -21,7 +21,6 @@ bindings' pool, so how the batch is chunked does not change a bit of the result.
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
 import mujoco
@@ -31,68 +30,18 @@ import numpy as np
 CHUNKS_PER_THREAD = 4  # a few chunks per thread even out uneven trajectories
 
 
-class ChunkPool:
-    """``nthread`` Python threads that work through a batch of n items chunk by chunk.
-
-    For work that releases the GIL (the bindings' rollouts, d2c's nogil numba
-    kernel), so the threads run in parallel. Started on first use; :meth:`close`
-    ends them.
-    """
+class ThreadedRollout:
+    """A pool of ``nthread`` threads for :meth:`rollout` (started on first use; :meth:`close` ends it)."""
 
     def __init__(self, nthread: int) -> None:
-        self.nthread = max(1, int(nthread))
+        self.nthread = int(nthread)
         self._executor: ThreadPoolExecutor | None = None
+        self._rollouts = [mujoco.rollout.Rollout(nthread=0) for _ in range(self.nthread)]
 
     def close(self) -> None:
         if self._executor is not None:
             self._executor.shutdown(wait=True)
             self._executor = None
-
-    def run(self, n: int, work: Callable[[int, int, int], None], workers: int | None = None) -> None:
-        """Call ``work(k, a, b)`` for chunks [a, b) covering range(n), worker k of at most ``workers``
-        (default: all threads) at a time; after an exception no new chunk starts, and the first one
-        is raised once every worker has stopped (so the outputs are no longer written to)."""
-        workers = max(1, min(self.nthread if workers is None else workers, self.nthread, n))
-        if n == 0:
-            return
-        if workers == 1:
-            work(0, 0, n)
-            return
-        bounds = np.linspace(0, n, min(n, workers * CHUNKS_PER_THREAD) + 1).astype(int)
-        chunks = iter(zip(bounds[:-1], bounds[1:]))
-        lock, failed = threading.Lock(), threading.Event()
-
-        def loop(k: int) -> None:
-            while not failed.is_set():
-                with lock:
-                    chunk = next(chunks, None)
-                if chunk is None:
-                    return
-                try:
-                    work(k, int(chunk[0]), int(chunk[1]))
-                except BaseException:
-                    failed.set()
-                    raise
-
-        if self._executor is None:
-            self._executor = ThreadPoolExecutor(self.nthread, thread_name_prefix="d2c-rollout")
-        futures = [self._executor.submit(loop, k) for k in range(workers)]
-        for f in futures:
-            f.exception()
-        for f in futures:
-            f.result()
-
-
-class ThreadedRollout:
-    """``mujoco.rollout`` with ``nthread=0`` on the threads of a :class:`ChunkPool`."""
-
-    def __init__(self, nthread: int) -> None:
-        self.nthread = int(nthread)
-        self._threads = ChunkPool(nthread)
-        self._rollouts = [mujoco.rollout.Rollout(nthread=0) for _ in range(self._threads.nthread)]
-
-    def close(self) -> None:
-        self._threads.close()
 
     def rollout(self, model: mujoco.MjModel, datas: list[mujoco.MjData], initial_state: np.ndarray,
                 control: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -108,10 +57,35 @@ class ThreadedRollout:
         n, nstep = control.shape[:2]
         state = np.empty((n, nstep, mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS)))
         sensordata = np.empty((n, nstep, model.nsensordata))
+        workers = max(1, min(self.nthread, len(datas), n))
+        bounds = np.linspace(0, n, min(n, workers * CHUNKS_PER_THREAD) + 1).astype(int)
+        chunks = iter(zip(bounds[:-1], bounds[1:]))
+        lock, failed = threading.Lock(), threading.Event()
 
-        def work(k: int, a: int, b: int) -> None:
-            self._rollouts[k].rollout(model, datas[k], initial_state[a:b], control[a:b],
-                                      state=state[a:b], sensordata=sensordata[a:b], skip_checks=False)
+        def work(k: int) -> None:
+            while not failed.is_set():
+                with lock:
+                    chunk = next(chunks, None)
+                if chunk is None:
+                    return
+                a, b = chunk
+                try:
+                    self._rollouts[k].rollout(model, datas[k], initial_state[a:b], control[a:b],
+                                              state=state[a:b], sensordata=sensordata[a:b], skip_checks=False)
+                except BaseException:
+                    failed.set()
+                    raise
 
-        self._threads.run(n, work, workers=len(datas))
+        if n == 0:
+            return state, sensordata
+        if workers == 1:
+            work(0)
+            return state, sensordata
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(self.nthread, thread_name_prefix="d2c-rollout")
+        futures = [self._executor.submit(work, k) for k in range(workers)]
+        for f in futures:  # every thread done before the arrays (or an error) are handed on
+            f.exception()
+        for f in futures:
+            f.result()
         return state, sensordata
