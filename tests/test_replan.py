@@ -3,6 +3,7 @@ better than the LQR under heavy noise, and its CLI options."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -82,6 +83,52 @@ def test_act_gives_the_episode_of_run_episodes(trained):
     np.testing.assert_array_equal(system.state_of(full), ep.x[0, -1])
 
 
+def test_the_sampled_cost_a_replan_is_judged_by_is_the_cost_the_episodes_realise(trained):
+    """noisy_cost_steps of the trained plan from x0 = mean task cost of evaluate's closed loop on the same noise."""
+    from d2c.evaluate import simulate
+    from d2c.optimize.problem import serve
+
+    task, policy = trained["cartpole"]
+    noise = 0.3 * 12.0 * np.random.default_rng(1).standard_normal((6, task.horizon, task.nu))
+    with task.system(1) as system:
+        rp = Replanner(task, policy, ReplanOptions(), system=system)
+        judged = serve(system, rp.noisy_cost_steps(rp.initial_plan, 0, system.full_state(task.x0), noise))
+        xs, sens, _ = simulate(system, policy, task.x0, noise)
+        us = np.stack([np.clip(policy.u_nominal[t] + noise[:, t] + np.einsum("ij,nj->ni", policy.K[t],
+                                                                                   system.diff(xs[:, t], policy.x_nominal[t])),
+                               task.control_low, task.control_high) for t in range(task.horizon)], axis=1)
+        realised = task.cost.total(xs, us, system.sensors(xs.reshape(-1, xs.shape[-1])).reshape(*xs.shape[:2], -1))
+    assert judged == pytest.approx(float(np.mean(realised)), rel=1e-9)
+
+
+@pytest.mark.parametrize("seed, kept", [(0, False), (4, True)])  # one drifted state of each outcome
+def test_a_replan_is_kept_only_if_its_sampled_cost_is_lower(trained, seed, kept):
+    from d2c.optimize.problem import serve
+
+    task, policy = trained["pendulum"]
+    u_max = float(np.max(np.abs(policy.u_nominal)))
+    rng = np.random.default_rng(seed)
+    t = 10
+    x = policy.x_nominal[t] + rng.normal(0, 0.3, policy.x_nominal.shape[1])
+    with task.system(1) as system:
+        opts = ReplanOptions(mode="always", noise_std=0.5 * u_max, select_samples=8)
+        rp = Replanner(task, policy, opts, system=system, seed=seed)
+        full = system.full_state(x)
+        full[0] = t * system.control_dt
+        chosen = serve(system, rp.replan_steps(rp.initial_plan, t, full.copy()))
+        unselected = Replanner(task, policy, dataclasses.replace(opts, select_samples=0), system=system, seed=seed)
+        new = serve(system, unselected.replan_steps(rp.initial_plan, t, full.copy()))
+        w = np.random.default_rng([seed, 0, t, 1]).standard_normal((8, task.horizon - t, task.nu)) * opts.noise_std
+        cost_new = serve(system, rp.noisy_cost_steps(new, t, full, w))
+        cost_old = serve(system, rp.noisy_cost_steps(rp.initial_plan, t, full, w))
+    assert (cost_new <= cost_old) == kept
+    if kept:
+        assert chosen.start == t and chosen.kept_at is None
+        np.testing.assert_array_equal(chosen.u, new.u)
+    else:
+        assert chosen.start == 0 and chosen.kept_at == t and chosen.u is rp.initial_plan.u
+
+
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("replan") / "run"
@@ -95,7 +142,8 @@ def test_evaluate_with_replanning_writes_the_schema(run_dir):
     assert r.returncode == 0, r.stderr
     res = json.loads((run_dir / "evaluation.json").read_text())
     for e in res["levels"]:
-        assert set(e["replanning"]) == {"mean", "std", "median", "diverged", "replans_per_run"}
+        assert set(e["replanning"]) == {"mean", "std", "median", "diverged", "replans_per_run", "kept_per_run"}
+        assert e["replanning"]["kept_per_run"] <= e["replanning"]["replans_per_run"]
     assert res["levels"][0]["replanning"]["replans_per_run"] == 0.0
     assert set(res["replanning_seconds_per_step"]) == {"median", "p95"}
     assert "replanning mean" in r.stdout and (run_dir / "noise.png").is_file()
@@ -105,6 +153,7 @@ def test_evaluate_with_replanning_writes_the_schema(run_dir):
     (["--replan", "sometimes"], "not a replanning mode"),
     (["--replan", "always", "--replan-iterations", "0"], "--replan-iterations"),
     (["--replan", "threshold", "--replan-threshold", "-0.5"], "--replan-threshold"),
+    (["--replan", "threshold", "--replan-select-samples", "-1"], "--replan-select-samples"),
 ])
 def test_bad_replanning_options_are_one_line_errors_and_write_nothing(run_dir, args, needle):
     before = (run_dir / "evaluation.json").read_bytes() if (run_dir / "evaluation.json").exists() else None

@@ -224,6 +224,7 @@ def evaluate_cmd(
     replan_threshold: float = typer.Option(1.0, help="--replan threshold: the LQR-weighted deviation sqrt(dx'P dx) that triggers a replan."),
     replan_iterations: int = typer.Option(3, help="Model-free iLQR iterations per replan."),
     replan_min_interval: int = typer.Option(1, help="Control steps at least between two replans of a run."),
+    replan_select_samples: int = typer.Option(16, help="Keep a replan only if its mean cost over this many sampled noise sequences is below the current plan's (0: keep every replan)."),
 ) -> None:
     """Terminal error vs process noise, closed loop, open loop (and replanning); writes DIR/evaluation.json."""
 
@@ -236,7 +237,7 @@ def evaluate_cmd(
             raise ValueError(f"--runs must be >= 1, got {runs}")
         levels = parse_levels(noise)
         options = _replan(replan, threshold=replan_threshold, iterations=replan_iterations,
-                          min_interval=replan_min_interval)
+                          min_interval=replan_min_interval, select_samples=replan_select_samples)
         policy, task, _ = rundir.load(run_dir)
         with MujocoSystem(policy.model, policy.substeps, nthread=threads) as system:
             res = evaluate(system, policy, task.cost, task.x0, levels, runs, seed,

@@ -139,26 +139,28 @@ def evaluate(
                 "diverged": int(div[i].sum()),
             }
         if replans is not None:
-            entry["replanning"]["replans_per_run"] = float(replans[i].mean())
+            entry["replanning"]["replans_per_run"] = float(replans[0][i].mean())
+            entry["replanning"]["kept_per_run"] = float(replans[1][i].mean())
         result["levels"].append(entry)
     return result
 
 
 def _replanning(system: MujocoSystem, policy: Policy, replan: tuple[Any, Any], x0: np.ndarray, levels: np.ndarray,
                 w: np.ndarray, u_max: float):
-    """Terminal errors (L, runs), diverged (L, runs), replans (L, runs) and seconds per replan of the replanner."""
+    """Terminal errors (L, runs), diverged (L, runs), (re-solves, kept re-solves) (L, runs) each, seconds per replan."""
     from d2c.replan import Replanner, run_episodes
 
     task, options = replan
-    err, div, replans, seconds = [], [], [], []
+    err, div, replans, kept, seconds = [], [], [], [], []
     for i, eps in enumerate(levels):
         opts = dataclasses.replace(options, noise_std=float(eps) * u_max)
         ep = run_episodes(Replanner(task, policy, opts, system=system), float(eps) * u_max * w[i], x0=x0)
         err.append(task.cost.terminal_error(ep.x[:, -1], ep.sensordata))
         div.append(ep.diverged)
         replans.append(ep.replans)
+        kept.append(ep.kept)
         seconds += ep.replan_seconds
-    return np.array(err), np.array(div), np.array(replans), seconds
+    return np.array(err), np.array(div), (np.array(replans), np.array(kept)), seconds
 
 
 def table_lines(result: dict) -> list[str]:

@@ -35,7 +35,7 @@ import numpy as np
 from d2c.lqr import tvlqr
 from d2c.optimize import Problem, ilqr
 from d2c.optimize.batch import serve_many
-from d2c.optimize.problem import serve
+from d2c.optimize.problem import ClosedLoop, serve
 from d2c.policy import Policy
 from d2c.system import MujocoSystem
 
@@ -58,6 +58,13 @@ class ReplanOptions:
     margin: see noise_std.
     min_interval: control steps at least between two replans of a run (the
         long-horizon swimmers: a replan costs about as much as a training).
+    select_samples: with noise (noise_std > 0) and the shrinking horizon, a
+        replan is kept only if its LQR closed loop has a lower mean cost than
+        carrying on with the current plan's, both over this many sampled noise
+        sequences of the known noise model (the same draws for both, from the
+        replanner's own stream: never the episode's noise). 0: always keep it.
+    retry_interval: control steps after a replan that was not kept before the
+        next try (the deviation that triggered it is usually still there).
     """
 
     mode: str = "threshold"
@@ -67,6 +74,8 @@ class ReplanOptions:
     noise_std: float = 0.0
     margin: float = 0.5
     min_interval: int = 1
+    select_samples: int = 16
+    retry_interval: int = 1
 
     def check(self) -> None:
         if self.mode not in MODES:
@@ -79,6 +88,10 @@ class ReplanOptions:
             raise ValueError("noise_std and margin must be finite and >= 0")
         if not (isinstance(self.min_interval, int) and self.min_interval >= 1):
             raise ValueError(f"--replan-min-interval must be a whole number >= 1, got {self.min_interval}")
+        if not (isinstance(self.retry_interval, int) and self.retry_interval >= 1):
+            raise ValueError(f"--replan-retry-interval must be a whole number >= 1, got {self.retry_interval}")
+        if not (isinstance(self.select_samples, int) and self.select_samples >= 0):
+            raise ValueError(f"--replan-select-samples must be a whole number >= 0, got {self.select_samples}")
         if self.window is not None and not (isinstance(self.window, int) and self.window >= 1):
             raise ValueError(f"--replan-window must be a whole number >= 1, got {self.window}")
 
@@ -86,7 +99,8 @@ class ReplanOptions:
 @dataclass
 class Plan:
     """A nominal from step ``start`` on: u (L, nu), x (L+1, nq+nv), K (L, nu, nx), P (L+1, nx, nx),
-    and its linearisation A (L, nx, nx), B (L, nx, nu)."""
+    and its linearisation A (L, nx, nx), B (L, nx, nu). ``kept_at``: the last step at which a replan was judged
+    worse than carrying on with this plan (None: never)."""
 
     start: int
     u: np.ndarray
@@ -95,6 +109,7 @@ class Plan:
     P: np.ndarray
     A: np.ndarray
     B: np.ndarray
+    kept_at: int | None = None
 
     def at(self, t: int) -> int:
         return t - self.start
@@ -136,7 +151,8 @@ class Replanner:
     def reset(self) -> None:
         """Start a new episode from the trained plan."""
         self.plan = self.initial_plan
-        self.replans = 0
+        self.replans = 0  # re-solves
+        self.kept = 0  # of them, the ones that replaced the plan
 
     # ------------------------------------------------------------ decisions
     def deviation(self, plan: Plan, t: int, x: np.ndarray) -> np.ndarray:
@@ -151,7 +167,8 @@ class Replanner:
             return np.zeros(np.shape(x)[:-1], dtype=bool)
         if not plan.covers(t):
             return np.ones(np.shape(x)[:-1], dtype=bool)
-        if t - plan.start < self.options.min_interval:
+        if t - plan.start < self.options.min_interval or (
+                plan.kept_at is not None and t - plan.kept_at < self.options.retry_interval):
             return np.zeros(np.shape(x)[:-1], dtype=bool)
         if self.options.mode == "always":
             return np.ones(np.shape(x)[:-1], dtype=bool)
@@ -193,7 +210,25 @@ class Replanner:
             state = yield from ilqr.step_steps(problem, state, self.ilqr_options)
         fb = self.task.feedback
         K, P = tvlqr(state.A, state.B, fb.Q, fb.R, fb.QT)
-        return Plan(start=t, u=state.u, x=state.x, K=K, P=P, A=state.A, B=state.B)
+        new = Plan(start=t, u=state.u, x=state.x, K=K, P=P, A=state.A, B=state.B)
+        if self.options.select_samples == 0 or self.options.noise_std == 0 or self.options.window is not None:
+            return new
+        # The certainty-equivalent re-solve ignores the noise; judged under sampled noise it is often
+        # worse than the plan it replaces (docs/replanning.md, "Keeping a replan only if it is better").
+        w = np.random.default_rng([self.seed, run, t, 1]).standard_normal(
+            (self.options.select_samples, problem.horizon, self.system.nu)) * self.options.noise_std
+        cost_new = yield from self.noisy_cost_steps(new, t, full, w)
+        cost_old = yield from self.noisy_cost_steps(plan, t, full, w)
+        return new if cost_new <= cost_old else dataclasses.replace(plan, kept_at=t)
+
+    def noisy_cost_steps(self, plan: Plan, t: int, full: np.ndarray, noise: np.ndarray) -> Generator[Any, Any, float]:
+        """Mean task cost from full state ``full`` at step t to the end of the plan under its LQR law and
+        the scaled noise (S, L, nu) added to every control before clipping (a diverged rollout: inf)."""
+        k, horizon = plan.at(t), noise.shape[1]
+        out, U = yield ClosedLoop(full, plan.u[k:k + horizon][None] + noise, plan.K[k:k + horizon],
+                                  plan.x[k:k + horizon], self.task.control_low, self.task.control_high)
+        J = self.task.cost.total(out.x, U, out.sensordata)
+        return float(np.inf) if out.diverged.any() else float(np.mean(J))
 
     def act(self, t: int, x: np.ndarray) -> np.ndarray:
         """The control at step t for the measured state x (nq+nv,) of one episode (replans if due)."""
@@ -203,13 +238,14 @@ class Replanner:
             full[0] = t * self.system.control_dt  # the simulation time of step t
             self.plan = serve(self.system, self.replan_steps(self.plan, t, full))
             self.replans += 1
+            self.kept += self.plan.start == t
         return self.control(self.plan, t, x)
 
 
 @dataclass
 class Episodes:
     """Outcome of :func:`run_episodes`: x (N, T+1, nq+nv), the controls applied u (N, T, nu), sensordata at x_T (N, nsensordata),
-    diverged (N,), replans (N,) per run, replan_seconds: wall time per replan, one entry per batch of replans
+    diverged (N,), replans (N,) re-solves per run, kept (N,) of them those that replaced the plan, replan_seconds: wall time per replan, one entry per batch of replans
     (the batch's time divided by its size)."""
 
     x: np.ndarray
@@ -217,6 +253,7 @@ class Episodes:
     sensordata: np.ndarray
     diverged: np.ndarray
     replans: np.ndarray
+    kept: np.ndarray
     replan_seconds: list[float]
 
 
@@ -283,6 +320,7 @@ def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None 
     xs[:, 0] = system.state_of(sims.full)
     plans = [rp.initial_plan] * n
     replans = np.zeros(n, dtype=int)
+    kept = np.zeros(n, dtype=int)
     seconds: list[float] = []
     us = np.empty((n, horizon, system.nu))
     for t in range(horizon):
@@ -296,11 +334,12 @@ def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None 
             for i, plan in zip(due, new):
                 if isinstance(plan, Exception):  # a replan from a diverging state: keep the old plan
                     continue
-                plans[i] = plan
                 replans[i] += 1
+                kept[i] += plan.start == t  # else the old plan, judged better
+                plans[i] = plan
         u = us[:, t] = np.stack([rp.control(plans[i], t, x[i], noise[i, t]) for i in range(n)])
         sims.step(u)
         xs[:, t + 1] = system.state_of(sims.full)
     sens = sims.sensors(us[:, -1]) if horizon else np.empty((n, system.nsensordata))
     return Episodes(x=xs, u=us, sensordata=sens, diverged=sims.stopped.copy(), replans=replans,
-                    replan_seconds=seconds)
+                    kept=kept, replan_seconds=seconds)
