@@ -1,11 +1,11 @@
-"""Replanning against the LQR closed loop and DDPG: terminal error vs process noise, and replan speed.
+"""Replanning against the LQR closed loop and RL: terminal error vs process noise, and replan speed.
 
 For each task: train D2C (default command), then on the same noise draws
 (common random numbers, :func:`d2c.evaluate.evaluate`) the LQR closed loop, the
 open loop and the replanning controller (mode ``--mode``), at noise 0-100 % in
-steps of 5 %, ``--runs`` runs per level; DDPG's curve is read from the
-committed comparison (benchmarks/results/compare-TASK/comparison.json, the same
-u_max and noise definition). Speed: the median wall time of one replan in mode
+steps of 5 %, ``--runs`` runs per level; the RL algorithms' curves are read
+from the committed comparison (benchmarks/results/compare-TASK/comparison.json,
+the same u_max and noise definition). Speed: the median wall time of one replan in mode
 ``always`` (batched over ``--speed-runs`` runs, each batch's time divided by
 its size) against the control step, and the wall time of the whole
 evaluation.
@@ -40,12 +40,23 @@ LEVELS = {"pendulum": "0:1:0.05", "cartpole": "0:1:0.05", "swimmer3": "0.5"}
 MIN_INTERVAL = {"swimmer3": 25}
 
 
-def ddpg_curve(name: str) -> dict | None:
+def rl_curves(name: str) -> dict | None:
+    """Every RL algorithm's noise curve in the committed comparison: per level the mean over its seeds of each
+    seed's mean terminal error (each over the comparison's runs), and the D2C u_max it was scaled with."""
     path = RESULTS / f"compare-{name}" / "comparison.json"
     if not path.is_file():
         return None
-    noise = json.loads(path.read_text())["noise"]
-    return {"levels": noise["levels"], "mean": noise["ddpg"]["mean"], "u_max": noise["u_max"]}
+    comp = json.loads(path.read_text())
+    curves = {}
+    for algo, rec in comp.get("rl", {}).items():
+        per_level: dict[float, list[float]] = {}
+        for run in rec["runs"]:
+            for e in run["noise"]:
+                if e["mean"] is not None:
+                    per_level.setdefault(round(e["noise"], 9), []).append(e["mean"])
+        curves[algo] = {lv: float(np.mean(v)) for lv, v in per_level.items()}
+    return {"u_max": comp["noise"]["u_max"], "curves": curves,
+            "steps": {a: [r["env_steps"] for r in rec["runs"]] for a, rec in comp.get("rl", {}).items()}}
 
 
 def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, iterations: int, threshold: float) -> dict:
@@ -62,44 +73,58 @@ def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, ite
         sp = evaluate(system, policy, task.cost, task.x0, speed_level, speed_runs, seed=1,
                       replan=(task, ReplanOptions(mode="always", iterations=iterations,
                                                   min_interval=MIN_INTERVAL.get(name, 1))), loops=())
-    ddpg = ddpg_curve(name)
+    rl = rl_curves(name)
+    algos = sorted(rl["curves"]) if rl else []
     rows = []
     for e in ev["levels"]:
+        lv = round(e["noise"], 9)
         row = {"noise": e["noise"], "lqr": e["closed_loop"]["mean"], "open_loop": e["open_loop"]["mean"],
                "replanning": e["replanning"]["mean"], "replanning_std": e["replanning"]["std"],
-               "replans_per_run": e["replanning"]["replans_per_run"], "diverged": e["replanning"]["diverged"],
-               "ddpg": None}
-        if ddpg is not None:
-            match = [m for lv, m in zip(ddpg["levels"], ddpg["mean"]) if abs(lv - e["noise"]) < 1e-9]
-            row["ddpg"] = match[0] if match else None
+               "replans_per_run": e["replanning"]["replans_per_run"], "kept_per_run": e["replanning"]["kept_per_run"],
+               "diverged": e["replanning"]["diverged"],
+               "rl": {a: rl["curves"][a].get(lv) for a in algos}}
+        known = [v for v in row["rl"].values() if v is not None]
+        row["best_rl"] = min(known) if known else None
         rows.append(row)
     per_replan = sp["replanning_seconds_per_step"]
+    ok = lambda r, ref: ref is None or (r["replanning"] is not None and r["replanning"] <= ref)  # noqa: E731
     return {
         "task": name, "horizon": task.horizon, "control_dt": task.control_dt, "u_max": ev["u_max"],
-        "ddpg_u_max": ddpg["u_max"] if ddpg else None, "train_seconds": result.summary["open_loop_seconds"],
+        "rl_u_max": rl["u_max"] if rl else None, "rl_env_steps": rl["steps"] if rl else None,
+        "train_seconds": result.summary["open_loop_seconds"],
         "options": ev["replanning_options"], "runs": runs, "levels": rows, "evaluation_seconds": seconds,
         "replan_seconds_threshold_mode": ev["replanning_seconds_per_step"],
         "replan_seconds_always": per_replan,
         "replan_fraction_of_control_step": per_replan["median"] / task.control_dt if per_replan else None,
-        "wins_vs_lqr": all(r["replanning"] <= r["lqr"] for r in rows if r["replanning"] is not None),
-        "wins_vs_ddpg": all(r["ddpg"] is None or r["replanning"] <= r["ddpg"] for r in rows),
+        "wins_vs_lqr": all(ok(r, r["lqr"]) for r in rows),
+        "wins_vs_rl": {a: all(ok(r, r["rl"][a]) for r in rows) for a in algos},
+        "wins_vs_best_rl": all(ok(r, r["best_rl"]) for r in rows),
     }
 
 
 def markdown(records: list[dict], meta: dict) -> str:
-    out = [f"# Replanning vs LQR vs DDPG ({meta['mode']} mode, {meta['iterations']} iLQR iterations per replan)", ""]
+    out = [f"# Replanning vs LQR vs RL ({meta['mode']} mode, {meta['iterations']} iLQR iterations per replan)", "",
+           "RL: the committed comparison's runs (benchmarks/results/compare-TASK, tuned preset), per level the mean over "
+           "seeds of each seed's mean terminal error; the same noise definition and u_max.", ""]
+    fmt = lambda v: "–" if v is None else f"{v:.3g}"  # noqa: E731
     for r in records:
-        out += [f"## {r['task']} ({r['runs']} runs per level, u_max {r['u_max']:.4g})", "",
-                "| noise | LQR | open loop | replanning | DDPG (committed) | replans per run |", "|---|---|---|---|---|---|"]
-        fmt = lambda v: "–" if v is None else f"{v:.3g}"  # noqa: E731
+        algos = sorted(r["wins_vs_rl"])
+        steps = "; ".join(f"{a.upper()} {', '.join(f'{s:,}' for s in r['rl_env_steps'][a])} env steps"
+                          for a in algos) if algos else "no comparison committed"
+        out += [f"## {r['task']} ({r['runs']} runs per level, u_max {r['u_max']:.4g}; RL u_max "
+                f"{fmt(r['rl_u_max'])}; {steps})", "",
+                "| noise | LQR | open loop | replanning | " + " | ".join(a.upper() for a in algos)
+                + " | replans (kept) per run |", "|---" * (5 + len(algos)) + "|"]
         for row in r["levels"]:
             out.append(f"| {100 * row['noise']:g} % | {fmt(row['lqr'])} | {fmt(row['open_loop'])} | "
-                       f"**{fmt(row['replanning'])}** | {fmt(row['ddpg'])} | {row['replans_per_run']:.1f} |")
+                       f"**{fmt(row['replanning'])}** | " + "".join(f"{fmt(row['rl'][a])} | " for a in algos)
+                       + f"{row['replans_per_run']:.1f} ({row['kept_per_run']:.1f}) |")
         a = r["replan_seconds_always"]
+        wins = "; ".join(f"<= {k.upper()} at every level: {v}" for k, v in r["wins_vs_rl"].items())
         out += ["", f"Evaluation wall time {r['evaluation_seconds']:.1f} s; one replan (mode always, batched): median "
                 f"{1e3 * a['median']:.3g} ms, p95 {1e3 * a['p95']:.3g} ms = {100 * r['replan_fraction_of_control_step']:.3g} % "
                 f"of the {r['control_dt']:g} s control step. Replanning <= LQR at every level: {r['wins_vs_lqr']}; "
-                f"<= DDPG at every level: {r['wins_vs_ddpg']}.", ""]
+                f"{wins}; <= the best RL algorithm at every level: {r['wins_vs_best_rl']}.", ""]
     out.append(f"Machine: {meta['machine']}; load average at start {meta['load_start']:.2f}, at end {meta['load_end']:.2f}. "
                f"Command: `{meta['command']}`.")
     return "\n".join(out) + "\n"
@@ -123,7 +148,7 @@ def main() -> None:
         records.append(rec)
         print(f"{name}: evaluation {rec['evaluation_seconds']:.1f} s, replan median "
               f"{1e3 * rec['replan_seconds_always']['median']:.3g} ms; <= LQR everywhere: {rec['wins_vs_lqr']}, "
-              f"<= DDPG everywhere: {rec['wins_vs_ddpg']}", flush=True)
+              f"<= each RL algorithm everywhere: {rec['wins_vs_rl']}", flush=True)
     meta = {"mode": args.mode, "iterations": args.iterations, "threshold": args.threshold,
             "machine": f"{os.cpu_count()} cores, {platform.platform()}, mujoco {mujoco.__version__}",
             "load_start": load_start, "load_end": os.getloadavg()[0],
