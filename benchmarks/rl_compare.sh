@@ -10,5 +10,8 @@ for task in pendulum cartpole; do
     d2c compare "$task" --algos ddpg,td3,sac --preset tuned --rl-steps "$STEPS" --rl-seeds 3 \
         --noise-runs 100 --out "benchmarks/results/compare-$task"
 done
+# cart-pole's TD3 and SAC were still improving at 50k: continue only those runs to 100k
+d2c compare cartpole --algos ddpg,td3,sac --preset tuned --rl-steps "$STEPS" --rl-steps-for td3=100000 \
+    --rl-steps-for sac=100000 --rl-seeds 3 --noise-runs 100 --out benchmarks/results/compare-cartpole
 d2c compare swimmer3 --algos ddpg,td3,sac --preset tuned --rl-steps "${SWIMMER_STEPS:-200000}" --rl-seeds 1 \
     --noise-runs 100 --out benchmarks/results/compare-swimmer3
