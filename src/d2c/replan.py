@@ -56,15 +56,13 @@ class ReplanOptions:
         clipping of the noise no longer biases the applied control (a nominal
         at +limit gets E[clip(limit + n)] < limit).
     margin: see noise_std.
-    min_interval: control steps at least between two replans of a run (the
-        long-horizon swimmers: a replan costs about as much as a training).
+    min_interval: control steps at least between two re-solves of a run, kept or
+        not (the long-horizon swimmers: a replan costs about as much as a training).
     select_samples: with noise (noise_std > 0) and the shrinking horizon, a
         replan is kept only if its LQR closed loop has a lower mean cost than
         carrying on with the current plan's, both over this many sampled noise
         sequences of the known noise model (the same draws for both, from the
         replanner's own stream: never the episode's noise). 0: always keep it.
-    retry_interval: control steps after a replan that was not kept before the
-        next try (the deviation that triggered it is usually still there).
     """
 
     mode: str = "threshold"
@@ -75,7 +73,6 @@ class ReplanOptions:
     margin: float = 0.5
     min_interval: int = 1
     select_samples: int = 16
-    retry_interval: int = 1
 
     def check(self) -> None:
         if self.mode not in MODES:
@@ -88,8 +85,6 @@ class ReplanOptions:
             raise ValueError("noise_std and margin must be finite and >= 0")
         if not (isinstance(self.min_interval, int) and self.min_interval >= 1):
             raise ValueError(f"--replan-min-interval must be a whole number >= 1, got {self.min_interval}")
-        if not (isinstance(self.retry_interval, int) and self.retry_interval >= 1):
-            raise ValueError(f"--replan-retry-interval must be a whole number >= 1, got {self.retry_interval}")
         if not (isinstance(self.select_samples, int) and self.select_samples >= 0):
             raise ValueError(f"--replan-select-samples must be a whole number >= 0, got {self.select_samples}")
         if self.window is not None and not (isinstance(self.window, int) and self.window >= 1):
@@ -167,8 +162,8 @@ class Replanner:
             return np.zeros(np.shape(x)[:-1], dtype=bool)
         if not plan.covers(t):
             return np.ones(np.shape(x)[:-1], dtype=bool)
-        if t - plan.start < self.options.min_interval or (
-                plan.kept_at is not None and t - plan.kept_at < self.options.retry_interval):
+        last = plan.start if plan.kept_at is None else plan.kept_at  # a re-solve not kept counts too
+        if t - last < self.options.min_interval:
             return np.zeros(np.shape(x)[:-1], dtype=bool)
         if self.options.mode == "always":
             return np.ones(np.shape(x)[:-1], dtype=bool)
