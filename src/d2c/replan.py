@@ -8,9 +8,11 @@ design says it costs) or at every step (mode ``always``), it re-solves the rest
 of the horizon from x_t: a new :class:`d2c.optimize.Problem` with x0 = the
 measured full state and horizon T - t, warm-started from the plan's tail, with
 ``iterations`` model-free iLQR steps on the simulator, and new LQR gains around
-the new nominal (its last identification, as in training). Between replans
-the plan's LQR feedback runs. The replanner only ever sees x_t, never future
-noise.
+the new nominal (its last identification, as in training). Knowing the noise
+model (``noise_std``), it keeps the new plan only if its LQR closed loop has a
+lower mean cost than the current plan's over ``select_samples`` noise sequences
+it draws itself. Between replans the plan's LQR feedback runs. The replanner
+only ever sees x_t, never future noise.
 
 ``window`` (optional) replans over a fixed number of steps W instead of the
 shrinking rest of the horizon, for tasks that should keep running past T: the
