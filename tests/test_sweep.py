@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from conftest import PENDULUM_TOML, PENDULUM_XML, cli_env, d2c, png_size
 
-from d2c.sweep import SweepError, load_sweep
+from d2c.sweep import load_sweep
 from d2c.sweep.job import SWEEP_ID_FILE, publish_files, read_log, run_job
 from d2c.sweep.runner import job_spec, plan
 from d2c.train import TrainConfig, train_to_dir

@@ -256,7 +256,7 @@ def write_video(frames: list[np.ndarray], fps: float, out: str | Path) -> Path:
         fileio.write_bytes(out, buf.getvalue())
         return out
     try:
-        import imageio.v2 as imageio
+        import imageio.v2 as imageio  # noqa: F401  (availability: _write_mp4 imports it again)
         import imageio_ffmpeg  # noqa: F401
     except ImportError:
         raise RenderError("MP4 needs imageio and imageio-ffmpeg: pip install imageio imageio-ffmpeg (or write a .gif)") from None
