@@ -55,22 +55,36 @@ def work(tmp_path_factory) -> Path:
     return d
 
 
+def _killed_mid_run(work: Path, name: str, attempts: int = 3) -> tuple[Path, int]:
+    """A run SIGKILLed after its 3rd checkpoint. The whole run takes about half a second, so on a busy
+    machine it can finish between the poll that saw the checkpoint and the kill: then try again."""
+    for attempt in range(attempts):
+        run = work / f"{name}{attempt}"
+        # checkpoints after every iteration, so the kill lands mid-run at a known one
+        proc = d2c_popen("train", "free_body.toml", "--out", run.name, "--max-iterations", ITERATIONS, "--seed", "3",
+                         "-q", "--checkpoint-seconds", "0", cwd=work)
+        try:
+            killed_at = wait_for_checkpoint(proc, run, 3)
+        except AssertionError:
+            proc.wait(timeout=30)
+            continue
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+        if proc.returncode == -signal.SIGKILL:
+            return run, killed_at
+    raise AssertionError(f"the run finished before the kill in {attempts} attempts")
+
+
 def test_sigkill_then_resume_gives_the_uninterrupted_policy(work: Path) -> None:
-    run = work / "killed"
-    # checkpoints after every iteration, so the kill lands mid-run at a known one
-    proc = d2c_popen("train", "free_body.toml", "--out", "killed", "--max-iterations", ITERATIONS, "--seed", "3",
-                     "-q", "--checkpoint-seconds", "0", cwd=work)
-    killed_at = wait_for_checkpoint(proc, run, 3)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=30)
+    run, killed_at = _killed_mid_run(work, "killed")
     # Only the checkpoint is there (plus, at worst, the temporary file of a write cut short).
     assert not (run / "policy.npz").exists()
     assert {p.name for p in run.iterdir() if not p.name.endswith(".tmp")} == {CHECKPOINT_FILE}
     assert checkpoint_iteration(run) >= killed_at
     # Without --resume the unfinished run is protected.
-    r = d2c("train", "free_body.toml", "--out", "killed", "--max-iterations", ITERATIONS, "--seed", "3", cwd=work)
+    r = d2c("train", "free_body.toml", "--out", run.name, "--max-iterations", ITERATIONS, "--seed", "3", cwd=work)
     assert r.returncode == 2 and "unfinished run" in r.stderr and "--resume" in r.stderr
-    r = d2c("train", "free_body.toml", "--out", "killed", "--max-iterations", ITERATIONS, "--seed", "3", "--resume",
+    r = d2c("train", "free_body.toml", "--out", run.name, "--max-iterations", ITERATIONS, "--seed", "3", "--resume",
             "-q", cwd=work)
     assert r.returncode == 0, r.stderr
     ref, got = policy_arrays(work / "ref"), policy_arrays(run)
