@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 import queue as queue_module
 import sys
 from dataclasses import dataclass
@@ -54,6 +55,10 @@ def _log(message: str) -> None:
 def _init_worker(queue) -> None:
     global _QUEUE
     _QUEUE = queue
+    # Ctrl-C reaches the whole process group. The parent turns it into the one-line message and
+    # terminates the pool; a worker raising KeyboardInterrupt itself (e.g. while idle between two
+    # jobs) would print multiprocessing's traceback. A checkpoint is published whole or not at all.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _noise_curve(task, run, noise: NoiseSettings) -> list[dict]:
