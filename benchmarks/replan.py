@@ -29,6 +29,7 @@ import mujoco
 import numpy as np
 
 from d2c import fileio, tasks
+from d2c.compare_report import pooled_noise
 from d2c.evaluate import evaluate, parse_levels
 from d2c.replan import ReplanOptions
 from d2c.train import TrainConfig, train
@@ -41,20 +42,16 @@ MIN_INTERVAL = {"swimmer3": 25}
 
 
 def rl_curves(name: str) -> dict | None:
-    """Every RL algorithm's noise curve in the committed comparison: per level the mean over its seeds of each
-    seed's mean terminal error (each over the comparison's runs), and the D2C u_max it was scaled with."""
+    """Every RL algorithm's noise curve in the committed comparison, pooled over its seeds as the comparison's
+    own Fig. 2 pools them (:func:`d2c.compare_report.pooled_noise`), and the D2C u_max it was scaled with."""
     path = RESULTS / f"compare-{name}" / "comparison.json"
     if not path.is_file():
         return None
     comp = json.loads(path.read_text())
     curves = {}
     for algo, rec in comp.get("rl", {}).items():
-        per_level: dict[float, list[float]] = {}
-        for run in rec["runs"]:
-            for e in run["noise"]:
-                if e["mean"] is not None:
-                    per_level.setdefault(round(e["noise"], 9), []).append(e["mean"])
-        curves[algo] = {lv: float(np.mean(v)) for lv, v in per_level.items()}
+        levels, mean, _ = pooled_noise(rec["runs"])
+        curves[algo] = {round(float(lv), 9): float(m) for lv, m in zip(levels, mean) if np.isfinite(m)}
     return {"u_max": comp["noise"]["u_max"], "curves": curves,
             "steps": {a: [r["env_steps"] for r in rec["runs"]] for a, rec in comp.get("rl", {}).items()}}
 
