@@ -121,9 +121,9 @@ def evaluate(
         xs, sens, div = simulate(system, policy, x0, noise, feedback=fb)
         err = cost.terminal_error(xs[:, -1], sens).reshape(len(levels), runs)
         stats[name] = (err, div.reshape(len(levels), runs))
-    replans = None
+    replans = kept = None
     if replan is not None:
-        err, div, replans, seconds = _replanning(system, policy, replan, x0, levels, w, u_max)
+        err, div, replans, kept, seconds = _replanning(system, policy, replan, x0, levels, w, u_max)
         stats["replanning"] = (err, div)
         result["replanning_options"] = dataclasses.asdict(replan[1])
         result["replanning_seconds_per_step"] = (
@@ -139,15 +139,15 @@ def evaluate(
                 "diverged": int(div[i].sum()),
             }
         if replans is not None:
-            entry["replanning"]["replans_per_run"] = float(replans[0][i].mean())
-            entry["replanning"]["kept_per_run"] = float(replans[1][i].mean())
+            entry["replanning"]["replans_per_run"] = float(replans[i].mean())
+            entry["replanning"]["kept_per_run"] = float(kept[i].mean())
         result["levels"].append(entry)
     return result
 
 
 def _replanning(system: MujocoSystem, policy: Policy, replan: tuple[Any, Any], x0: np.ndarray, levels: np.ndarray,
                 w: np.ndarray, u_max: float):
-    """Terminal errors (L, runs), diverged (L, runs), (re-solves, kept re-solves) (L, runs) each, seconds per replan."""
+    """Terminal errors, diverged, re-solves and kept re-solves, each (L, runs), and seconds per replan."""
     from d2c.replan import Replanner, run_episodes
 
     task, options = replan
@@ -160,7 +160,7 @@ def _replanning(system: MujocoSystem, policy: Policy, replan: tuple[Any, Any], x
         replans.append(ep.replans)
         kept.append(ep.kept)
         seconds += ep.replan_seconds
-    return np.array(err), np.array(div), (np.array(replans), np.array(kept)), seconds
+    return np.array(err), np.array(div), np.array(replans), np.array(kept), seconds
 
 
 def table_lines(result: dict) -> list[str]:
