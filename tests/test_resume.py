@@ -66,7 +66,9 @@ def _killed_mid_run(work: Path, name: str, attempts: int = 3) -> tuple[Path, int
         try:
             killed_at = wait_for_checkpoint(proc, run, 3)
         except AssertionError:
-            proc.wait(timeout=30)
+            if proc.poll() is None:  # no checkpoint in time: a real failure, not the race
+                proc.kill()
+                raise
             continue
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
