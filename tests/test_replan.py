@@ -111,7 +111,7 @@ def test_a_replan_is_kept_only_if_its_sampled_cost_is_lower(trained, seed, kept)
     t = 10
     x = policy.x_nominal[t] + rng.normal(0, 0.3, policy.x_nominal.shape[1])
     with task.system(1) as system:
-        opts = ReplanOptions(mode="always", noise_std=0.5 * u_max, select_samples=8)
+        opts = ReplanOptions(mode="always", noise_std=0.5 * u_max, select_samples=8, select_stop_z=None)
         rp = Replanner(task, policy, opts, system=system, seed=seed)
         full = system.full_state(x)
         full[0] = t * system.control_dt
@@ -127,6 +127,49 @@ def test_a_replan_is_kept_only_if_its_sampled_cost_is_lower(trained, seed, kept)
         np.testing.assert_array_equal(chosen.u, new.u)
     else:
         assert chosen.start == 0 and chosen.kept_at == t and chosen.u is rp.initial_plan.u
+
+
+def test_clear_difference_is_a_paired_z_test():
+    from d2c.replan import clear_difference
+
+    d = np.array([1.0, 1.2, 0.9, 1.1])  # mean 1.05, standard error 0.065
+    assert clear_difference(d, 2.0) and clear_difference(-d, 2.0) and not clear_difference(d, 20.0)
+    assert not clear_difference(np.array([1.0, -1.0, 2.0, -2.0]), 0.1)  # mean 0
+    assert not clear_difference(np.array([1.0, np.inf, 1.0, 1.0]), 0.0)  # a diverged draw: roll out the rest
+    assert not clear_difference(np.array([1.0]), 0.0)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_sequential_judgement_decides_on_the_first_half_only_when_it_is_clear(trained, seed):
+    """With the early stop, the decision is the first half's when its paired difference is clear,
+    else the one over all draws, which is exactly the decision without the early stop."""
+    from d2c.optimize.problem import serve
+    from d2c.replan import clear_difference
+
+    task, policy = trained["cartpole"]
+    u_max = float(np.max(np.abs(policy.u_nominal)))
+    rng = np.random.default_rng(seed)
+    t = 8
+    x = policy.x_nominal[t] + rng.normal(0, 0.2, policy.x_nominal.shape[1])
+    with task.system(1) as system:
+        opts = ReplanOptions(mode="always", noise_std=0.5 * u_max, select_samples=16, select_stop_z=2.0)
+        rp = Replanner(task, policy, opts, system=system, seed=seed)
+        full = system.full_state(x)
+        full[0] = t * system.control_dt
+        chosen = serve(system, rp.replan_steps(rp.initial_plan, t, full.copy()))
+        every = Replanner(task, policy, dataclasses.replace(opts, select_stop_z=None), system=system, seed=seed)
+        chosen_all = serve(system, every.replan_steps(rp.initial_plan, t, full.copy()))
+        new = serve(system, Replanner(task, policy, dataclasses.replace(opts, select_samples=0), system=system,
+                                      seed=seed).replan_steps(rp.initial_plan, t, full.copy()))
+        w = np.random.default_rng([seed, 0, t, 1]).standard_normal((16, task.horizon - t, task.nu)) * opts.noise_std
+        d = (serve(system, rp.noisy_costs_steps(new, t, full, w))
+             - serve(system, rp.noisy_costs_steps(rp.initial_plan, t, full, w)))
+    early = clear_difference(d[:8], 2.0)
+    expect_kept = (d[:8].mean() if early else d.mean()) <= 0
+    assert (chosen.start == t) == expect_kept
+    assert (chosen_all.start == t) == (d.mean() <= 0)
+    if not early:
+        assert chosen.start == chosen_all.start
 
 
 @pytest.fixture(scope="module")
@@ -154,6 +197,8 @@ def test_evaluate_with_replanning_writes_the_schema(run_dir):
     (["--replan", "always", "--replan-iterations", "0"], "--replan-iterations"),
     (["--replan", "threshold", "--replan-threshold", "-0.5"], "--replan-threshold"),
     (["--replan", "threshold", "--replan-select-samples", "-1"], "--replan-select-samples"),
+    (["--replan", "threshold", "--replan-select-stop-z", "-1"], "--replan-select-stop-z"),
+    (["--replan", "threshold", "--replan-select-stop-z", "often"], "--replan-select-stop-z"),
 ])
 def test_bad_replanning_options_are_one_line_errors_and_write_nothing(run_dir, args, needle):
     before = (run_dir / "evaluation.json").read_bytes() if (run_dir / "evaluation.json").exists() else None

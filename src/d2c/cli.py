@@ -82,6 +82,16 @@ def _replan(mode: str | None, **options):
     return replan
 
 
+def _stop_z(text: str) -> float | None:
+    """--replan-select-stop-z: a number, or 'off'."""
+    if text.strip().lower() == "off":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"--replan-select-stop-z must be a number >= 0 or 'off', got {text!r}") from None
+
+
 def load_task(name_or_path: str):
     """A built-in task by name, or a TOML task file by path."""
     from d2c import taskfile, tasks
@@ -225,6 +235,7 @@ def evaluate_cmd(
     replan_iterations: int = typer.Option(3, help="Model-free iLQR iterations per replan."),
     replan_min_interval: int = typer.Option(1, help="Control steps at least between two replans of a run."),
     replan_select_samples: int = typer.Option(16, help="Keep a replan only if its mean cost over this many sampled noise sequences is below the current plan's (0: keep every replan)."),
+    replan_select_stop_z: str = typer.Option("2", help="Judge a replan on the first half of those sequences when their paired cost difference is this many standard errors from zero, else on all ('off': always all)."),
 ) -> None:
     """Terminal error vs process noise, closed loop, open loop (and replanning); writes DIR/evaluation.json."""
 
@@ -237,7 +248,8 @@ def evaluate_cmd(
             raise ValueError(f"--runs must be >= 1, got {runs}")
         levels = parse_levels(noise)
         options = _replan(replan, threshold=replan_threshold, iterations=replan_iterations,
-                          min_interval=replan_min_interval, select_samples=replan_select_samples)
+                          min_interval=replan_min_interval, select_samples=replan_select_samples,
+                          select_stop_z=_stop_z(replan_select_stop_z))
         policy, task, _ = rundir.load(run_dir)
         with MujocoSystem(policy.model, policy.substeps, nthread=threads) as system:
             res = evaluate(system, policy, task.cost, task.x0, levels, runs, seed,

@@ -42,6 +42,16 @@ from d2c.policy import Policy
 from d2c.system import MujocoSystem
 
 MODES = ("threshold", "always")
+# The sequential judgement splits the draws in halves only from this many per half on.
+_MIN_FIRST = 4
+
+
+def clear_difference(d: np.ndarray, z: float) -> bool:
+    """Whether paired cost differences d (n,) have a mean more than z standard errors from zero (all finite)."""
+    if d.size < 2 or not np.all(np.isfinite(d)):
+        return False
+    se = float(np.std(d, ddof=1)) / np.sqrt(d.size)
+    return abs(float(np.mean(d))) > z * se
 
 
 @dataclass
@@ -65,6 +75,9 @@ class ReplanOptions:
         carrying on with the current plan's, both over this many sampled noise
         sequences of the known noise model (the same draws for both, from the
         replanner's own stream: never the episode's noise). 0: always keep it.
+    select_stop_z: the judgement rolls out the first half of the draws, and the
+        second half only if the mean paired cost difference of the first is within
+        this many standard errors of zero (None: always all of them).
     """
 
     mode: str = "threshold"
@@ -75,6 +88,7 @@ class ReplanOptions:
     margin: float = 0.5
     min_interval: int = 1
     select_samples: int = 16
+    select_stop_z: float | None = 2.0
 
     def check(self) -> None:
         if self.mode not in MODES:
@@ -89,6 +103,9 @@ class ReplanOptions:
             raise ValueError(f"--replan-min-interval must be a whole number >= 1, got {self.min_interval}")
         if not (isinstance(self.select_samples, int) and self.select_samples >= 0):
             raise ValueError(f"--replan-select-samples must be a whole number >= 0, got {self.select_samples}")
+        z = self.select_stop_z
+        if z is not None and not (isinstance(z, (int, float)) and np.isfinite(z) and z >= 0):
+            raise ValueError(f"--replan-select-stop-z must be a finite number >= 0 (or off), got {z}")
         if self.window is not None and not (isinstance(self.window, int) and self.window >= 1):
             raise ValueError(f"--replan-window must be a whole number >= 1, got {self.window}")
 
@@ -212,20 +229,34 @@ class Replanner:
             return new
         # The certainty-equivalent re-solve ignores the noise; judged under sampled noise it is often
         # worse than the plan it replaces (docs/replanning.md, "Keeping a replan only if it is better").
+        S = self.options.select_samples
         w = np.random.default_rng([self.seed, run, t, 1]).standard_normal(
-            (self.options.select_samples, problem.horizon, self.system.nu)) * self.options.noise_std
-        cost_new = yield from self.noisy_cost_steps(new, t, full, w)
-        cost_old = yield from self.noisy_cost_steps(plan, t, full, w)
-        return new if cost_new <= cost_old else dataclasses.replace(plan, kept_at=t)
+            (S, problem.horizon, self.system.nu)) * self.options.noise_std
+        # Sequential: the first half of the draws decides when the paired difference is clear; only close
+        # calls roll out the second half (then the decision is the one over all S, as without this rule).
+        first = S // 2 if S >= 2 * _MIN_FIRST and self.options.select_stop_z is not None else S
+        J_new = yield from self.noisy_costs_steps(new, t, full, w[:first])
+        J_old = yield from self.noisy_costs_steps(plan, t, full, w[:first])
+        if first < S and not clear_difference(J_new - J_old, self.options.select_stop_z):
+            more_new = yield from self.noisy_costs_steps(new, t, full, w[first:])
+            more_old = yield from self.noisy_costs_steps(plan, t, full, w[first:])
+            J_new, J_old = np.concatenate([J_new, more_new]), np.concatenate([J_old, more_old])
+        return new if np.mean(J_new) <= np.mean(J_old) else dataclasses.replace(plan, kept_at=t)
 
-    def noisy_cost_steps(self, plan: Plan, t: int, full: np.ndarray, noise: np.ndarray) -> Generator[Any, Any, float]:
-        """Mean task cost from full state ``full`` at step t to the end of the plan under its LQR law and
+    def noisy_costs_steps(self, plan: Plan, t: int, full: np.ndarray,
+                          noise: np.ndarray) -> Generator[Any, Any, np.ndarray]:
+        """Task costs (S,) from full state ``full`` at step t to the end of the plan under its LQR law and
         the scaled noise (S, L, nu) added to every control before clipping (a diverged rollout: inf)."""
         k, horizon = plan.at(t), noise.shape[1]
         out, U = yield ClosedLoop(full, plan.u[k:k + horizon][None] + noise, plan.K[k:k + horizon],
                                   plan.x[k:k + horizon], self.task.control_low, self.task.control_high)
-        J = self.task.cost.total(out.x, U, out.sensordata)
-        return float(np.inf) if out.diverged.any() else float(np.mean(J))
+        J = np.asarray(self.task.cost.total(out.x, U, out.sensordata), dtype=float)
+        return np.where(out.diverged, np.inf, J)
+
+    def noisy_cost_steps(self, plan: Plan, t: int, full: np.ndarray, noise: np.ndarray) -> Generator[Any, Any, float]:
+        """The mean of :meth:`noisy_costs_steps` (inf if a rollout diverged)."""
+        J = yield from self.noisy_costs_steps(plan, t, full, noise)
+        return float(np.mean(J))
 
     def act(self, t: int, x: np.ndarray) -> np.ndarray:
         """The control at step t for the measured state x (nq+nv,) of one episode (replans if due)."""
