@@ -106,8 +106,15 @@ def pushed(n: int, horizon: int, which: int) -> np.ndarray:
     return u
 
 
+@pytest.fixture(params=["compile", "interpret"])
+def jit(request, monkeypatch):
+    """The compiled closed-loop kernel, and its interpreted twin (d2c._jit), which must fail the same way."""
+    monkeypatch.setenv("D2C_JIT", request.param)
+    return request.param
+
+
 @pytest.mark.parametrize("nthread", [1, 2])
-def test_closed_loop_raises_mujoco_error_at_the_step_plain_mujoco_fails(nthread):
+def test_closed_loop_raises_mujoco_error_at_the_step_plain_mujoco_fails(nthread, jit):
     model = walled_model()
     horizon, x_ref = 40, np.zeros((40, 2))
     with MujocoSystem(model, substeps=5, nthread=nthread) as system:
@@ -121,7 +128,7 @@ def test_closed_loop_raises_mujoco_error_at_the_step_plain_mujoco_fails(nthread)
     assert str(exc).endswith('raise <size memory="..."/> in the model (now 6500; MuJoCo\'s arena and stack share it)')
 
 
-def test_after_a_mujoco_error_the_same_system_gives_the_same_results_as_a_fresh_one():
+def test_after_a_mujoco_error_the_same_system_gives_the_same_results_as_a_fresh_one(jit):
     model = walled_model()
     u_ff, x_ref = np.ones((3, 20, 1)), np.zeros((20, 2))
     K = np.full((20, 1, 2), -0.5)
@@ -160,7 +167,7 @@ def test_open_loop_and_one_step_rollouts_raise_mujoco_error(nthread):
         assert not out.diverged.any() and np.all(out.x[:, :, 0] < 0.56)
 
 
-def test_warnings_of_guarded_rollouts_still_reach_the_warning_hook():
+def test_warnings_of_guarded_rollouts_still_reach_the_warning_hook(jit):
     # Less memory: the contacts do not fit the arena, which MuJoCo only warns about. The
     # guard's handler passes warnings on to the handler they went to before.
     model = walled_model(memory="4000")

@@ -193,6 +193,8 @@ def test_the_estimate_is_near_the_memory_a_training_uses(pendulum_dir: Path) -> 
         "from d2c import taskfile, resources\n"
         "from d2c.train import TrainConfig, train\n"
         "task = taskfile.load('long.toml')\n"
+        "from d2c import _jit\n"
+        "_jit.prepare(10**9)\n"  # the kernels' code (before d2c._jit loaded on import) is not training memory
         "rss = lambda: int(open('/proc/self/statm').read().split()[1]) * os.sysconf('SC_PAGE_SIZE')\n"
         "hwm = lambda: 1024 * int(next(l for l in open('/proc/self/status') if l.startswith('VmHWM')).split()[1])\n"
         "base = rss()\n"

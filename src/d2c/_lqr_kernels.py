@@ -14,7 +14,13 @@ a kernel split over two files could run a stale copy of its callee.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, types
+from numba import types
+
+from d2c._jit import decorator_for
+
+# numba.njit here; the identity in this file's interpreted twin (d2c._jit: same code, run by Python
+# while the compiled kernels are not in the cache yet).
+njit = decorator_for(__name__)
 
 # Explicit loops instead of slice assignment (``a[:] = b``) and array comparisons: numba
 # compiles a broadcast check with its error-message formatting for each of those, which
@@ -115,8 +121,11 @@ _bv, _iv = types.boolean[::1], types.int64[::1]
 
 # Explicit signatures for the kernels Python calls: compiled (or loaded from
 # numba's cache) when this module is imported, not inside the first timed call.
-@njit(types.Tuple((types.boolean, types.int64, types.boolean))(_m, _v, _v, _v, _v,
-      types.int64, types.float64, _bv, _m, _iv, _bv, _m), cache=True, nogil=True)
+BOX_QP_SIGNATURE = types.Tuple((types.boolean, types.int64, types.boolean))(_m, _v, _v, _v, _v, types.int64,
+                                                                            types.float64, _bv, _m, _iv, _bv, _m)
+
+
+@njit(BOX_QP_SIGNATURE, cache=True, nogil=True)
 def _box_qp(H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray, x: np.ndarray,
             max_iterations: int, tol: float, free: np.ndarray, L: np.ndarray, idx: np.ndarray,
             previous: np.ndarray, work: np.ndarray) -> tuple[bool, int, bool]:
@@ -223,8 +232,11 @@ def _add_tmul_vec(c: np.ndarray, X: np.ndarray, v: np.ndarray, out: np.ndarray) 
 # One compiled loop over t, longer than d2c's other functions on purpose: the Q blocks and the
 # box-QP are helper kernels already; what is left is the value update, kept inline so the loop
 # over t stays one function without array round trips per step.
-@njit(types.Tuple((types.int64, types.int64, types.float64, types.float64))(
-      _a3, _a3, _m, _a3, _m, _a3, _a3, types.float64, types.boolean, _m, _m, _m, _m, _a3, _a3), cache=True, nogil=True)
+BACKWARD_SIGNATURE = types.Tuple((types.int64, types.int64, types.float64, types.float64))(
+    _a3, _a3, _m, _a3, _m, _a3, _a3, types.float64, types.boolean, _m, _m, _m, _m, _a3, _a3)
+
+
+@njit(BACKWARD_SIGNATURE, cache=True, nogil=True)
 def _backward(A: np.ndarray, B: np.ndarray, lx: np.ndarray, lxx: np.ndarray, lu: np.ndarray, luu: np.ndarray,
               lux: np.ndarray, mu: float, state: bool, du_low: np.ndarray, du_high: np.ndarray, k_warm: np.ndarray,
               k: np.ndarray, K: np.ndarray, P: np.ndarray) -> tuple[int, int, float, float]:

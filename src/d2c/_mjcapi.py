@@ -120,6 +120,11 @@ def layout_problems(model: mujoco.MjModel, data: mujoco.MjData) -> list[str]:
     return problems
 
 
+def cache_key() -> str:
+    """The installed mujoco as compiled code is keyed on: the bindings' version / the library's (``CApi.version``)."""
+    return f"{mujoco.__version__}/{mujoco.mj_versionString()}"
+
+
 @functools.cache
 def load() -> CApi:
     """Check the layout on a real MjData, make libmujoco's symbols (and the guarded
@@ -145,7 +150,7 @@ def load() -> CApi:
     _llvm.load_library_permanently(path)
     _mjguard.install()  # needs libmujoco's symbols loaded for LLVM (just above)
     return CApi(
-        version=f"{mujoco.__version__}/{core}",
+        version=cache_key(),
         full=int(mujoco.mjtState.mjSTATE_FULLPHYSICS),
         ctrl=int(mujoco.mjtState.mjSTATE_CTRL),
         warning_bytes=8 * int(mujoco.mjtWarning.mjNWARNING),

@@ -35,7 +35,7 @@ import numba
 import numpy as np
 from numba import types
 
-from d2c import _mjcapi
+from d2c import _jit, _mjcapi
 from d2c._mjcapi import memcpy, mj_differentiatePos, mj_getState, mj_resetData, mj_setState, mju_copy
 from d2c._mjguard import MESSAGE_BYTES, mj_step_guarded
 
@@ -51,14 +51,27 @@ _SIGNATURE = types.void(
 
 
 @functools.cache
-def _kernel():
+def compiled_kernel():
     """The kernel for the installed mujoco (its layout checked first, see :mod:`d2c._mjcapi`)."""
     return compile_kernel(_mjcapi.load().version)
+
+
+def kernel_is_cached() -> bool:
+    """Whether numba's on-disk cache holds the kernel for the installed mujoco (see :mod:`d2c._jit`)."""
+    return _jit.is_cached(kernel_source(_mjcapi.cache_key()), _SIGNATURE)
+
+
+_jit.register(__name__, kernel_is_cached, compiled_kernel)
 
 
 def compile_kernel(cache_key: str):
     """The closed-loop kernel, compiled, or loaded from numba's on-disk cache if
     one was compiled from this source under the same ``cache_key``."""
+    return numba.njit(_SIGNATURE, cache=True, nogil=True, parallel=True)(kernel_source(cache_key))
+
+
+def kernel_source(cache_key: str):
+    """The kernel as a plain Python function (a closure over ``cache_key``), before numba compiles it."""
     # numba keys a cached kernel on its source file (timestamp), bytecode and
     # signature, and on the values of the closure variables it references; not
     # on the mujoco it was compiled against. The kernel references cache_key
@@ -70,7 +83,6 @@ def compile_kernel(cache_key: str):
     # are arguments, so the cached code holds no value of the mujoco it was
     # compiled with beyond the C functions' signatures, which the key covers.
     # (The kernel is this function's body, hence its length.)
-    @numba.njit(_SIGNATURE, cache=True, nogil=True, parallel=True)
     def kernel(model, datas, sensors, warnings, full_spec, ctrl_spec, warning_bytes, substeps, qpos_at, qvel_at,
                nq, nv, quaternions, full0, u_ff, K, x_ref, group, low, high, full_out, u_out, sens_out, warned,
                messages, failed_at):
@@ -138,6 +150,61 @@ def compile_kernel(cache_key: str):
     return kernel
 
 
+def interpreted_kernel(model, datas, substeps, qpos_at, qvel_at, nq, nv, quaternions, full0, u_ff, K, x_ref, group,
+                       low, high, full_out, u_out, sens_out, warned, failed_at) -> dict[int, str]:
+    """The kernel of :func:`kernel_source` step for step on MuJoCo's Python bindings (the same C calls and
+    arithmetic in the same order, so bit-identical results), for small problems while the compiled kernel is
+    not in numba's cache (see :mod:`d2c._jit`). Fills the same outputs; returns MuJoCo's error message per
+    trajectory that raised one."""
+    full_spec, ctrl_spec = mujoco.mjtState.mjSTATE_FULLPHYSICS, mujoco.mjtState.mjSTATE_CTRL
+    n, horizon, nu = u_ff.shape
+    nsens = sens_out.shape[2]
+    errors: dict[int, str] = {}
+    dx = np.empty(2 * nv)
+    dq = dx[:nv]
+    for i in range(n):
+        g, d = int(group[i]), datas[i]
+        stopped = False
+        mujoco.mj_resetData(model, d)
+        mujoco.mj_setState(model, d, full0[i], full_spec)
+        full_out[i, 0] = full0[i]
+        for t in range(horizon + 1):
+            row = full_out[i, t]
+            if t < horizon:
+                if quaternions:
+                    mujoco.mj_differentiatePos(model, dq, 1.0, x_ref[g, t, :nq], row[qpos_at:qpos_at + nq])
+                else:
+                    np.subtract(row[qpos_at:qpos_at + nq], x_ref[g, t, :nq], out=dx[:nq])
+                np.subtract(row[qvel_at:qvel_at + nv], x_ref[g, t, nq:nq + nv], out=dx[nv:])
+                d_list = dx.tolist()
+                for a in range(nu):
+                    v = float(u_ff[i, t, a])
+                    for kj, dj in zip(K[g, t, a].tolist(), d_list):  # summed in the kernel's order
+                        v += kj * dj
+                    u_out[i, t, a] = min(max(v, low[a]), high[a])
+                mujoco.mj_setState(model, d, u_out[i, t], ctrl_spec)
+            if stopped:
+                sens_out[i, t] = sens_out[i, t - 1]
+                if t < horizon:
+                    full_out[i, t + 1] = row
+                continue
+            try:
+                mujoco.mj_step(model, d)
+                if nsens:
+                    sens_out[i, t] = d.sensordata
+                if t == horizon:
+                    break
+                if substeps > 1:
+                    mujoco.mj_step(model, d, substeps - 1)
+            except mujoco.FatalError as exc:
+                failed_at[i], errors[i] = t, str(exc)
+                break
+            mujoco.mj_getState(model, d, full_out[i, t + 1], full_spec)
+            stopped = bool(d.warning.number.any() or d.warning.lastinfo.any())
+        warned[i] = stopped
+    return errors
+
+
 class FeedbackRollout:
     """Reusable closed-loop rollouts on one model (plain values of a :class:`d2c.system.MujocoSystem`).
 
@@ -153,8 +220,8 @@ class FeedbackRollout:
 
     def __init__(self, model: mujoco.MjModel, substeps: int, nthread: int, nq: int, nv: int, nstate: int,
                  qpos_at: int, qvel_at: int, has_quaternions: bool) -> None:
-        self._api = _mjcapi.load()
-        self._kernel = _kernel()
+        self._api: _mjcapi.CApi | None = None
+        self._kernel = None  # compiled on the first call that runs compiled (d2c._jit decides)
         self.model = model
         self.substeps, self.nthread = int(substeps), int(nthread)
         self.nq, self.nv, self.nu, self.nstate = int(nq), int(nv), int(model.nu), int(nstate)
@@ -217,14 +284,24 @@ class FeedbackRollout:
         warned = np.zeros(n, dtype=bool)
         messages = np.zeros((n, MESSAGE_BYTES), dtype=np.uint8)
         failed_at = np.full(n, -1, dtype=np.int64)
+        low, high = np.ascontiguousarray(low, dtype=float), np.ascontiguousarray(high, dtype=float)
+        if not _jit.use_compiled(horizon * (nx + nu) ** 2):
+            errors = interpreted_kernel(self.model, self._datas, self.substeps, self.qpos_at, self.qvel_at, nq, nv,
+                                        self.has_quaternions, full0, u_ff, K, x_ref, group, low, high, full, u,
+                                        sens, warned, failed_at)
+            failed = np.flatnonzero(failed_at >= 0)
+            return full, u, sens, warned, (None if not failed.size else
+                                           (int(failed_at[failed[0]]), errors[int(failed[0])]))
+        if self._kernel is None:
+            self._api, self._kernel = _mjcapi.load(), compiled_kernel()
         api = self._api
         previous = numba.get_num_threads()
         numba.set_num_threads(max(1, min(self.nthread, n, numba.config.NUMBA_NUM_THREADS)))
         try:
             self._kernel(_mjcapi.address(self.model), self._addresses, self._sensors, self._warnings, api.full,
                          api.ctrl, api.warning_bytes, self.substeps, self.qpos_at, self.qvel_at, nq, nv,
-                         self.has_quaternions, full0, u_ff, K, x_ref, group, np.ascontiguousarray(low, dtype=float),
-                         np.ascontiguousarray(high, dtype=float), full, u, sens, warned, messages, failed_at)
+                         self.has_quaternions, full0, u_ff, K, x_ref, group, low, high, full, u, sens, warned,
+                         messages, failed_at)
         finally:
             numba.set_num_threads(previous)
         failed = np.flatnonzero(failed_at >= 0)

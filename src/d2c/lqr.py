@@ -20,7 +20,8 @@ limits on du_t. Two views of it:
 
 Sign convention: the optimal law is du_t = K_t dx_t, i.e. u_t = ubar_t + K_t (x_t (-) xbar_t),
 so K_t is the *negative* of the textbook gain. The compiled kernels are in
-:mod:`d2c._lqr_kernels`.
+:mod:`d2c._lqr_kernels` (interpreted on small problems until numba's cache holds them, see
+:mod:`d2c._jit`).
 """
 
 from __future__ import annotations
@@ -29,7 +30,29 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from d2c._lqr_kernels import _backward, _box_qp
+from d2c import _jit
+
+
+def _kernels_cached() -> bool:
+    twin = _jit.twin("d2c._lqr_kernels")  # the plain functions: importing the module itself would compile
+    return (_jit.is_cached(twin._box_qp, twin.BOX_QP_SIGNATURE)
+            and _jit.is_cached(twin._backward, twin.BACKWARD_SIGNATURE))
+
+
+def _load_kernels() -> None:
+    from d2c import _lqr_kernels  # noqa: F401 (explicit signatures: compiled or loaded on import)
+
+
+_jit.register(__name__, _kernels_cached, _load_kernels)
+
+
+def _kernels(size: int):
+    """The kernel module for a problem of size T (nx + nu)^2: compiled, or its interpreted twin (d2c._jit)."""
+    if _jit.use_compiled(size):
+        from d2c import _lqr_kernels
+
+        return _lqr_kernels
+    return _jit.twin("d2c._lqr_kernels")
 
 
 def _per_step(M: np.ndarray, horizon: int, n: int, name: str) -> np.ndarray:
@@ -104,7 +127,7 @@ def box_qp(
     lower, upper = (_kernel_array(np.broadcast_to(np.asarray(b, dtype=float), (n,))) for b in (lower, upper))
     x = np.zeros(n) if x0 is None else np.array(np.broadcast_to(np.asarray(x0, dtype=float), (n,)))
     free, L = np.ones(n, dtype=bool), np.zeros((n, n))
-    ok, nf, factored = _box_qp(H, g, lower, upper, x, int(max_iterations), float(tol), free, L,
+    ok, nf, factored = _kernels(n * n)._box_qp(H, g, lower, upper, x, int(max_iterations), float(tol), free, L,
                                np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool), np.empty((3, n)))
     return BoxQPResult(x=x, free=free, chol=L[:nf, :nf].copy() if ok and factored else None, ok=bool(ok))
 
@@ -176,8 +199,8 @@ def riccati(
                                for a in (du_low, du_high, 0.0 if k_warm is None else k_warm))
     k, K = np.zeros((horizon, nu)), np.zeros((horizon, nu, nx))
     P = np.empty((horizon + 1 if cost_to_go else 0, nx, nx))
-    failed_at, clamped, e1, e2 = _backward(A, B, lx, lxx, lu, luu, lux, float(mu), regularization == "state",
-                                           du_low, du_high, k_warm, k, K, P)
+    failed_at, clamped, e1, e2 = _kernels(horizon * (nx + nu) ** 2)._backward(
+        A, B, lx, lxx, lu, luu, lux, float(mu), regularization == "state", du_low, du_high, k_warm, k, K, P)
     return BackwardPass(k=k, K=K, expected=np.array([e1, e2]), failed_at=int(failed_at), clamped=int(clamped),
                         P=P if cost_to_go else None)
 

@@ -35,7 +35,8 @@ from typing import Any, Callable
 import mujoco
 import numpy as np
 
-from d2c import checkpoint, fileio, resources, rundir, runlock, starts
+from d2c import _jit, checkpoint, fileio, resources, rundir, runlock, starts
+from d2c import feedback_rollout  # noqa: F401 (registers the closed-loop kernel with d2c._jit before the first run)
 from d2c.mjwarnings import MujocoWarnings
 from d2c.identify import collect_perturbations, identify_ltv
 from d2c.lqr import tvlqr
@@ -200,6 +201,9 @@ def train(
     # Separate streams, so changing one stage's sample count leaves the others alone.
     rng_init, rng_open, rng_id = (np.random.default_rng(s) for s in rng.bit_generator.seed_seq.spawn(3))
     race = None
+    # A kernel load or compile is not training time; and before the BLAS limit, which holds only for the
+    # libraries loaded when it is set (numba's load brings one more).
+    _jit.prepare(task.horizon * (task.nx + task.nu) ** 2)
     with task.system(config.threads) as system, threadpool_limits(limits=1, user_api="blas"):
         u0 = initial_controls(task, rng_init)
         problem = Problem.from_task(task, system)

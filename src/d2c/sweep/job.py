@@ -34,6 +34,7 @@ import json
 import os
 import shutil
 import socket
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -270,11 +271,11 @@ def numba_cache_stats() -> dict[str, Any]:
     """How d2c's numba kernels got into this process so far: loaded from the on-disk cache, or compiled."""
     from numba.core.registry import CPUDispatcher
 
-    from d2c import _lqr_kernels, feedback_rollout
-
     hits = misses = 0
     where = None
-    for mod in (_lqr_kernels, feedback_rollout):
+    # only what the job loaded: importing the kernels here would compile them after a job that ran
+    # them interpreted (d2c._jit)
+    for mod in filter(None, (sys.modules.get("d2c._lqr_kernels"), sys.modules.get("d2c.feedback_rollout"))):
         for obj in vars(mod).values():
             if isinstance(obj, CPUDispatcher):
                 hits += sum(obj.stats.cache_hits.values())
