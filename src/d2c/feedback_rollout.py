@@ -19,9 +19,10 @@ searches 15-40 % and cart-pole's 30-90 % slower). Each trajectory is one continu
 simulation, as in ``mujoco.rollout`` (warmstart carried from step to step), so
 with K = 0 the result is bit-identical to :meth:`MujocoSystem.rollout_full`.
 
-The kernel is compiled by the first :class:`FeedbackRollout` and cached on
-disk by numba (about 3 s, once per installation and mujoco version; later
-processes load it). What it needs of MuJoCo's C API (the functions, the raw
+The kernel is compiled on the first call that runs compiled and cached on disk
+by numba (about 3 s, once per installation and mujoco version; later processes
+load it). Until the cache holds it, small problems run :func:`interpreted_kernel`,
+the same steps on MuJoCo's bindings (bit-identical; :mod:`d2c._jit` decides). What it needs of MuJoCo's C API (the functions, the raw
 addresses, the layout of the memory it reads) comes from :mod:`d2c._mjcapi`,
 which checks it against the installed mujoco first.
 """
@@ -215,7 +216,8 @@ class FeedbackRollout:
             has_quaternions: whether state differences need mj_differentiatePos.
 
     Holds one MjData per trajectory of the largest batch seen so far. The
-    kernel is compiled (or loaded from the cache) by the first instance.
+    kernel is compiled (or loaded from the cache) on the first call that runs
+    it compiled (see :mod:`d2c._jit`).
     """
 
     def __init__(self, model: mujoco.MjModel, substeps: int, nthread: int, nq: int, nv: int, nstate: int,
