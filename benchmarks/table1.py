@@ -193,7 +193,7 @@ def markdown(rows: list[dict], meta: dict) -> str:
     lines.append("")
     lines.append(f"Machine: {meta['cpu_count']} cores, {meta['platform']}, mujoco {meta['mujoco']}, "
                  f"load average at start {fmt(meta['loadavg_start'][0])}, at end {fmt(meta['loadavg_end'][0])} "
-                 f"(the machine was shared). Command: `{meta['command']}`.")
+                 f"(the benchmark's own threads count in it). Command: `{meta['command']}`.")
     return "\n".join(lines) + "\n"
 
 
