@@ -169,7 +169,12 @@ def test_ctrl_c_keeps_the_rl_checkpoints_and_a_rerun_goes_on_from_them(tmp_path)
     import time
 
     out = tmp_path / "c"
-    args = [sys.executable, "-m", "d2c.cli", "compare", "pendulum", "--algos", "td3", "--rl-seeds", "2",
+    # Ctrl-C in a terminal reaches a foreground job, whose SIGINT is not ignored. A test run started in the
+    # background of a non-interactive shell (how CI may start it) hands SIGINT down ignored, and a process
+    # that starts with it ignored never sees the signal: the child restores Python's handler first.
+    terminal = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+                "sys.argv[0] = 'd2c'; runpy.run_module('d2c.cli', run_name='__main__')")
+    args = [sys.executable, "-c", terminal, "compare", "pendulum", "--algos", "td3", "--rl-seeds", "2",
             "--rl-steps", "100000", "--rl-set", "learning_starts=60", "--rl-set", "chunk_steps=120",
             "--noise", "0", "--noise-runs", "2", "--max-iterations", "10", "--out", str(out)]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
