@@ -101,24 +101,41 @@ def test_the_sampled_cost_a_replan_is_judged_by_is_the_cost_the_episodes_realise
     assert judged == pytest.approx(float(np.mean(realised)), rel=1e-9)
 
 
+def drifted_full(system, policy, t: int, seed: int, std: float) -> np.ndarray:
+    """A full state at step t off the nominal by normal noise of this std, at the simulation time of step t."""
+    x = policy.x_nominal[t] + np.random.default_rng(seed).normal(0, std, policy.x_nominal.shape[1])
+    full = system.full_state(x)
+    full[0] = t * system.control_dt
+    return full
+
+
+def unselected_replan(task, policy, opts: ReplanOptions, system, seed: int, t: int, full: np.ndarray):
+    """The re-solve a replan at t judges (the same replan with the judgement off)."""
+    from d2c.optimize.problem import serve
+
+    rp = Replanner(task, policy, dataclasses.replace(opts, select_samples=0), system=system, seed=seed)
+    return serve(system, rp.replan_steps(rp.initial_plan, t, full.copy()))
+
+
+def judgement_draws(seed: int, t: int, samples: int, task, opts: ReplanOptions) -> np.ndarray:
+    """The noise a replan of run 0 at step t judges on (the replanner's own stream, scaled)."""
+    return np.random.default_rng([seed, 0, t, 1]).standard_normal((samples, task.horizon - t, task.nu)) * opts.noise_std
+
+
 @pytest.mark.parametrize("seed, kept", [(0, False), (4, True)])  # one drifted state of each outcome
 def test_a_replan_is_kept_only_if_its_sampled_cost_is_lower(trained, seed, kept):
     from d2c.optimize.problem import serve
 
     task, policy = trained["pendulum"]
     u_max = float(np.max(np.abs(policy.u_nominal)))
-    rng = np.random.default_rng(seed)
     t = 10
-    x = policy.x_nominal[t] + rng.normal(0, 0.3, policy.x_nominal.shape[1])
     with task.system(1) as system:
         opts = ReplanOptions(mode="always", noise_std=0.5 * u_max, select_samples=8, select_stop_z=None)
         rp = Replanner(task, policy, opts, system=system, seed=seed)
-        full = system.full_state(x)
-        full[0] = t * system.control_dt
+        full = drifted_full(system, policy, t, seed, 0.3)
         chosen = serve(system, rp.replan_steps(rp.initial_plan, t, full.copy()))
-        unselected = Replanner(task, policy, dataclasses.replace(opts, select_samples=0), system=system, seed=seed)
-        new = serve(system, unselected.replan_steps(rp.initial_plan, t, full.copy()))
-        w = np.random.default_rng([seed, 0, t, 1]).standard_normal((8, task.horizon - t, task.nu)) * opts.noise_std
+        new = unselected_replan(task, policy, opts, system, seed, t, full)
+        w = judgement_draws(seed, t, 8, task, opts)
         cost_new = serve(system, rp.noisy_cost_steps(new, t, full, w))
         cost_old = serve(system, rp.noisy_cost_steps(rp.initial_plan, t, full, w))
     assert (cost_new <= cost_old) == kept
@@ -148,20 +165,16 @@ def test_the_sequential_judgement_decides_on_the_first_half_only_when_it_is_clea
 
     task, policy = trained["cartpole"]
     u_max = float(np.max(np.abs(policy.u_nominal)))
-    rng = np.random.default_rng(seed)
     t = 8
-    x = policy.x_nominal[t] + rng.normal(0, 0.2, policy.x_nominal.shape[1])
     with task.system(1) as system:
         opts = ReplanOptions(mode="always", noise_std=0.5 * u_max, select_samples=16, select_stop_z=2.0)
         rp = Replanner(task, policy, opts, system=system, seed=seed)
-        full = system.full_state(x)
-        full[0] = t * system.control_dt
+        full = drifted_full(system, policy, t, seed, 0.2)
         chosen = serve(system, rp.replan_steps(rp.initial_plan, t, full.copy()))
         every = Replanner(task, policy, dataclasses.replace(opts, select_stop_z=None), system=system, seed=seed)
         chosen_all = serve(system, every.replan_steps(rp.initial_plan, t, full.copy()))
-        new = serve(system, Replanner(task, policy, dataclasses.replace(opts, select_samples=0), system=system,
-                                      seed=seed).replan_steps(rp.initial_plan, t, full.copy()))
-        w = np.random.default_rng([seed, 0, t, 1]).standard_normal((16, task.horizon - t, task.nu)) * opts.noise_std
+        new = unselected_replan(task, policy, opts, system, seed, t, full)
+        w = judgement_draws(seed, t, 16, task, opts)
         d = (serve(system, rp.noisy_costs_steps(new, t, full, w))
              - serve(system, rp.noisy_costs_steps(rp.initial_plan, t, full, w)))
     early = clear_difference(d[:8], 2.0)

@@ -20,9 +20,10 @@ hold them yet:
 ``D2C_JIT=interpret`` always interprets (for tests of the twins).
 
 The modules that own kernels register them (:func:`register`: how to probe, how
-to load); this module knows none of them. The cache is probed through numba's own cache object (``FunctionCache``); if
-that probe fails for any reason (another numba), the cache counts as warm,
-i.e. the behaviour is the old one: compile or load in the foreground.
+to load); this module knows none of them. The cache is probed through numba's
+own cache object (``FunctionCache``); if that probe fails for any reason
+(another numba), the cache counts as warm, i.e. the behaviour is the old one:
+compile or load in the foreground.
 """
 
 from __future__ import annotations
@@ -102,11 +103,16 @@ def cache_is_warm() -> bool:
     if now - _last_probe[0] < _REPROBE_SECONDS:
         return _last_probe[1]
     try:
-        warm = all(is_cached() for _, is_cached, _ in _kernels)
+        warm = all(probe() for _, probe, _ in _kernels)
     except Exception:  # noqa: BLE001 (numba internals changed: behave as before, compile in the foreground)
         warm = True
     _last_probe = (now, warm)
     return warm
+
+
+def problem_size(horizon: int, nx: int, nu: int) -> int:
+    """The size :func:`use_compiled` decides on: T (nx + nu)^2, what a backward pass's work grows with."""
+    return horizon * (nx + nu) ** 2
 
 
 def use_compiled(size: int) -> bool:
@@ -142,8 +148,9 @@ def start_background_compile() -> None:
         return
     try:
         _background = subprocess.Popen(
-            [sys.executable, "-m", "d2c._jit", *(m for m, _, _ in _kernels)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL, start_new_session=True, close_fds=True, env=dict(os.environ, D2C_JIT="compile"))
+            [sys.executable, "-m", "d2c._jit", *(m for m, _, _ in _kernels)], stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, close_fds=True,
+            env=dict(os.environ, D2C_JIT="compile"))
     except OSError:
         _background = None  # no process to spare: the next large problem compiles in the foreground
 

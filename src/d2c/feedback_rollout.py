@@ -22,9 +22,10 @@ with K = 0 the result is bit-identical to :meth:`MujocoSystem.rollout_full`.
 The kernel is compiled on the first call that runs compiled and cached on disk
 by numba (about 3 s, once per installation and mujoco version; later processes
 load it). Until the cache holds it, small problems run :func:`interpreted_kernel`,
-the same steps on MuJoCo's bindings (bit-identical; :mod:`d2c._jit` decides). What it needs of MuJoCo's C API (the functions, the raw
-addresses, the layout of the memory it reads) comes from :mod:`d2c._mjcapi`,
-which checks it against the installed mujoco first.
+the same steps on MuJoCo's bindings (bit-identical; :mod:`d2c._jit` decides).
+What it needs of MuJoCo's C API (the functions, the raw addresses, the layout
+of the memory it reads) comes from :mod:`d2c._mjcapi`, which checks it against
+the installed mujoco first.
 """
 
 from __future__ import annotations
@@ -152,15 +153,14 @@ def kernel_source(cache_key: str):
 
 
 def interpreted_kernel(model, datas, substeps, qpos_at, qvel_at, nq, nv, quaternions, full0, u_ff, K, x_ref, group,
-                       low, high, full_out, u_out, sens_out, warned, failed_at) -> dict[int, str]:
+                       low, high, full_out, u_out, sens_out, warned, messages, failed_at) -> None:
     """The kernel of :func:`kernel_source` step for step on MuJoCo's Python bindings (the same C calls and
     arithmetic in the same order, so bit-identical results), for small problems while the compiled kernel is
-    not in numba's cache (see :mod:`d2c._jit`). Fills the same outputs; returns MuJoCo's error message per
-    trajectory that raised one."""
+    not in numba's cache (see :mod:`d2c._jit`). Fills the same outputs, MuJoCo's error message too (NUL-ended
+    bytes in ``messages``, as the kernel's guard writes it)."""
     full_spec, ctrl_spec = mujoco.mjtState.mjSTATE_FULLPHYSICS, mujoco.mjtState.mjSTATE_CTRL
     n, horizon, nu = u_ff.shape
     nsens = sens_out.shape[2]
-    errors: dict[int, str] = {}
     dx = np.empty(2 * nv)
     dq = dx[:nv]
     for i in range(n):
@@ -198,12 +198,13 @@ def interpreted_kernel(model, datas, substeps, qpos_at, qvel_at, nq, nv, quatern
                 if substeps > 1:
                     mujoco.mj_step(model, d, substeps - 1)
             except mujoco.FatalError as exc:
-                failed_at[i], errors[i] = t, str(exc)
+                failed_at[i] = t
+                text = str(exc).encode()[: messages.shape[1] - 1]
+                messages[i, :len(text)] = np.frombuffer(text, dtype=np.uint8)
                 break
             mujoco.mj_getState(model, d, full_out[i, t + 1], full_spec)
             stopped = bool(d.warning.number.any() or d.warning.lastinfo.any())
         warned[i] = stopped
-    return errors
 
 
 class FeedbackRollout:
@@ -287,25 +288,23 @@ class FeedbackRollout:
         messages = np.zeros((n, MESSAGE_BYTES), dtype=np.uint8)
         failed_at = np.full(n, -1, dtype=np.int64)
         low, high = np.ascontiguousarray(low, dtype=float), np.ascontiguousarray(high, dtype=float)
-        if not _jit.use_compiled(horizon * (nx + nu) ** 2):
-            errors = interpreted_kernel(self.model, self._datas, self.substeps, self.qpos_at, self.qvel_at, nq, nv,
-                                        self.has_quaternions, full0, u_ff, K, x_ref, group, low, high, full, u,
-                                        sens, warned, failed_at)
-            failed = np.flatnonzero(failed_at >= 0)
-            return full, u, sens, warned, (None if not failed.size else
-                                           (int(failed_at[failed[0]]), errors[int(failed[0])]))
-        if self._kernel is None:
-            self._api, self._kernel = _mjcapi.load(), compiled_kernel()
-        api = self._api
-        previous = numba.get_num_threads()
-        numba.set_num_threads(max(1, min(self.nthread, n, numba.config.NUMBA_NUM_THREADS)))
-        try:
-            self._kernel(_mjcapi.address(self.model), self._addresses, self._sensors, self._warnings, api.full,
-                         api.ctrl, api.warning_bytes, self.substeps, self.qpos_at, self.qvel_at, nq, nv,
-                         self.has_quaternions, full0, u_ff, K, x_ref, group, low, high, full, u, sens, warned,
-                         messages, failed_at)
-        finally:
-            numba.set_num_threads(previous)
+        if _jit.use_compiled(_jit.problem_size(horizon, nx, nu)):
+            if self._kernel is None:
+                self._api, self._kernel = _mjcapi.load(), compiled_kernel()
+            api = self._api
+            previous = numba.get_num_threads()
+            numba.set_num_threads(max(1, min(self.nthread, n, numba.config.NUMBA_NUM_THREADS)))
+            try:
+                self._kernel(_mjcapi.address(self.model), self._addresses, self._sensors, self._warnings, api.full,
+                             api.ctrl, api.warning_bytes, self.substeps, self.qpos_at, self.qvel_at, nq, nv,
+                             self.has_quaternions, full0, u_ff, K, x_ref, group, low, high, full, u, sens, warned,
+                             messages, failed_at)
+            finally:
+                numba.set_num_threads(previous)
+        else:
+            interpreted_kernel(self.model, self._datas, self.substeps, self.qpos_at, self.qvel_at, nq, nv,
+                               self.has_quaternions, full0, u_ff, K, x_ref, group, low, high, full, u, sens, warned,
+                               messages, failed_at)
         failed = np.flatnonzero(failed_at >= 0)
         error = None
         if failed.size:

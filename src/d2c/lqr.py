@@ -47,7 +47,8 @@ _jit.register(__name__, _kernels_cached, _load_kernels)
 
 
 def _kernels(size: int):
-    """The kernel module for a problem of size T (nx + nu)^2: compiled, or its interpreted twin (d2c._jit)."""
+    """The kernel module for a problem of this size (:func:`d2c._jit.problem_size`): compiled, or its
+    interpreted twin."""
     if _jit.use_compiled(size):
         from d2c import _lqr_kernels
 
@@ -199,7 +200,7 @@ def riccati(
                                for a in (du_low, du_high, 0.0 if k_warm is None else k_warm))
     k, K = np.zeros((horizon, nu)), np.zeros((horizon, nu, nx))
     P = np.empty((horizon + 1 if cost_to_go else 0, nx, nx))
-    failed_at, clamped, e1, e2 = _kernels(horizon * (nx + nu) ** 2)._backward(
+    failed_at, clamped, e1, e2 = _kernels(_jit.problem_size(horizon, nx, nu))._backward(
         A, B, lx, lxx, lu, luu, lux, float(mu), regularization == "state", du_low, du_high, k_warm, k, K, P)
     return BackwardPass(k=k, K=K, expected=np.array([e1, e2]), failed_at=int(failed_at), clamped=int(clamped),
                         P=P if cost_to_go else None)

@@ -203,7 +203,7 @@ def train(
     race = None
     # A kernel load or compile is not training time; and before the BLAS limit, which holds only for the
     # libraries loaded when it is set (numba's load brings one more).
-    _jit.prepare(task.horizon * (task.nx + task.nu) ** 2)
+    _jit.prepare(_jit.problem_size(task.horizon, task.nx, task.nu))
     with task.system(config.threads) as system, threadpool_limits(limits=1, user_api="blas"):
         u0 = initial_controls(task, rng_init)
         problem = Problem.from_task(task, system)
