@@ -4,10 +4,10 @@ Each part is timed by wrapping its function with a wall-clock timer (a few
 microseconds per call, unlike cProfile, which slows every small numpy call and
 distorts the shares):
 
-- identification, one-step rollouts: ``MujocoSystem.step`` (the physics of
-  the perturbed one-step rollouts at every t);
+- identification, one-step rollouts: ``MujocoSystem.step_flagged`` (the
+  physics of the perturbed one-step rollouts at every t, of every start);
 - identification, the rest: directions, tangent-space maps and the least
-  squares (``collect_perturbations`` minus the rollouts, plus ``identify_ltv``);
+  squares (``plan_perturbations``, ``PerturbationPlan.finish``, ``identify_ltv``);
 - line search: the compiled closed-loop rollouts of the candidate steps
   (``MujocoSystem.closed_loop``; their costs count as "other");
 - backward pass: ``ilqr_backward`` (compiled);
@@ -30,7 +30,7 @@ import os
 import time
 from pathlib import Path
 
-from d2c import cost, tasks
+from d2c import cost, identify, tasks
 from d2c.optimize import ilqr
 from d2c.system import MujocoSystem
 from d2c.train import TrainConfig, train
@@ -57,12 +57,12 @@ def _timed(seconds: dict, key: str, fn):
 
 
 def profile(name: str, seed: int) -> dict:
-    seconds = dict.fromkeys(["step", "collect", "identify", "forward", "backward", "cost"], 0.0)
+    keys = ["step", "plan", "finish", "identify", "forward", "backward", "cost"]
+    seconds = dict.fromkeys(keys, 0.0)
     patches = [
-        (MujocoSystem, "step"), (ilqr, "collect_perturbations"), (ilqr, "identify_ltv"),
-        (MujocoSystem, "closed_loop"), (ilqr, "ilqr_backward"), (cost.Cost, "derivatives"),
+        (MujocoSystem, "step_flagged"), (ilqr, "plan_perturbations"), (identify.PerturbationPlan, "finish"),
+        (ilqr, "identify_ltv"), (MujocoSystem, "closed_loop"), (ilqr, "ilqr_backward"), (cost.Cost, "derivatives"),
     ]
-    keys = ["step", "collect", "identify", "forward", "backward", "cost"]
     originals = [getattr(owner, attr) for owner, attr in patches]
     for (owner, attr), key, fn in zip(patches, keys, originals):
         setattr(owner, attr, _timed(seconds, key, fn))
@@ -76,7 +76,7 @@ def profile(name: str, seed: int) -> dict:
             setattr(owner, attr, fn)
     parts = {
         "step": seconds["step"],
-        "collect": seconds["collect"] - seconds["step"] + seconds["identify"],
+        "collect": seconds["plan"] + seconds["finish"] + seconds["identify"],
         "forward": seconds["forward"],
         "backward": seconds["backward"],
         "cost": seconds["cost"],

@@ -45,6 +45,7 @@ memcpy = types.ExternalFunction("memcpy", types.voidptr(types.voidptr, _ptr, typ
 mj_differentiatePos = types.ExternalFunction(
     "mj_differentiatePos", types.void(_ptr, types.voidptr, types.double, types.voidptr, types.voidptr)
 )
+mj_integratePos = types.ExternalFunction("mj_integratePos", types.void(_ptr, types.voidptr, types.voidptr, types.double))
 
 
 class MujocoABIError(RuntimeError):

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING
 import mujoco
 import numpy as np
 
+from d2c import tangent
 from d2c.rollout_threads import ThreadedRollout
 
 if TYPE_CHECKING:
@@ -209,28 +210,23 @@ class MujocoSystem:
         x = np.asarray(x, dtype=float)
         x_ref = np.broadcast_to(np.asarray(x_ref, dtype=float), x.shape)
         nq = self.nq
-        dv = x[..., nq:] - x_ref[..., nq:]
-        if not self.has_quaternions:
-            return np.concatenate([x[..., :nq] - x_ref[..., :nq], dv], axis=-1)
-        q, qr = x[..., :nq].reshape(-1, nq), x_ref[..., :nq].reshape(-1, nq)
-        dq = np.empty((q.shape[0], self.nv))
-        for i in range(q.shape[0]):
-            mujoco.mj_differentiatePos(self.model, dq[i], 1.0, qr[i], q[i])
-        return np.concatenate([dq.reshape(x.shape[:-1] + (self.nv,)), dv], axis=-1)
+        if self.has_quaternions:
+            return tangent.diff(self.model, x, x_ref, self._tangent_size(x.shape))
+        return np.concatenate([x[..., :nq] - x_ref[..., :nq], x[..., nq:] - x_ref[..., nq:]], axis=-1)
 
     def add(self, x_ref: np.ndarray, dx: np.ndarray) -> np.ndarray:
         """Tangent-space sum x = x_ref (+) dx (quaternions stay unit)."""
         dx = np.asarray(dx, dtype=float)
         x_ref = np.broadcast_to(np.asarray(x_ref, dtype=float), dx.shape[:-1] + (self.nq + self.nv,))
         nq, nv = self.nq, self.nv
-        vel = x_ref[..., nq:] + dx[..., nv:]
-        if not self.has_quaternions:
-            return np.concatenate([x_ref[..., :nq] + dx[..., :nv], vel], axis=-1)
-        qr, dq = x_ref[..., :nq].reshape(-1, nq), dx[..., :nv].reshape(-1, nv)
-        q = qr.copy()
-        for i in range(q.shape[0]):
-            mujoco.mj_integratePos(self.model, q[i], dq[i], 1.0)
-        return np.concatenate([q.reshape(dx.shape[:-1] + (nq,)), vel], axis=-1)
+        if self.has_quaternions:
+            return tangent.add(self.model, x_ref, dx, self._tangent_size(dx.shape))
+        return np.concatenate([x_ref[..., :nq] + dx[..., :nv], x_ref[..., nq:] + dx[..., nv:]], axis=-1)
+
+    def _tangent_size(self, shape: tuple[int, ...]) -> int:
+        # what d2c._jit decides compiled-or-interpreted on: an identification's states
+        # (about T (nx + nu) of them) times nx + nu make a problem size T (nx + nu)^2
+        return int(np.prod(shape[:-1], dtype=np.int64)) * (self.nx + self.nu)
 
     # -------------------------------------------------------------- rollouts
     def _diverged(self, t0: np.ndarray, times: np.ndarray, dt: float, *arrays: np.ndarray) -> np.ndarray:

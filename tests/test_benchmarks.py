@@ -1,0 +1,43 @@
+"""The benchmark scripts still measure what they say (they import d2c's internals by name)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_profile_times_every_part(tmp_path, monkeypatch):
+    # A timer wrapped around a function training no longer calls would read 0 s: every part must see time.
+    profile_ilqr = _load("profile_ilqr")
+    monkeypatch.setattr(sys, "argv", ["profile_ilqr.py", "--tasks", "pendulum", "--out", str(tmp_path)])
+    profile_ilqr.main()
+    (row,) = json.loads((tmp_path / "profile_ilqr.json").read_text())
+    parts = row["parts_seconds"]
+    assert set(parts) == {"step", "collect", "forward", "backward", "cost", "other"}
+    for key in ("step", "collect", "forward", "backward", "cost"):
+        assert parts[key] > 0, key
+    assert sum(parts.values()) == pytest.approx(row["total_seconds"])
+    assert parts["other"] >= 0
+    assert (tmp_path / "profile_ilqr.md").read_text().startswith("| part | pendulum")
+
+
+def test_variants_counts_are_those_of_a_single_start(tmp_path):
+    ilqr_variants = _load("ilqr_variants")
+    row = ilqr_variants.run("pendulum", 0, {})
+    assert row["iterations"] > 0 and row["physics_steps"] > 0
+    assert row["within_1pc_iteration"] <= row["iterations"]
+    again = ilqr_variants.run("pendulum", 0, {})
+    assert (again["cost"], again["physics_steps"]) == (row["cost"], row["physics_steps"])
