@@ -94,3 +94,62 @@ def test_cartpole_rk4_matches_central_differences_of_mj_step():
         Bref = ((step(x, ut + h) - step(x, ut - h)) / (2 * h))[:, None]
         np.testing.assert_allclose(A[t], Aref, atol=1e-5 * (1 + np.abs(Aref).max()))
         np.testing.assert_allclose(B[t], Bref, atol=1e-5 * (1 + np.abs(Bref).max()))
+
+
+LIMITS_AND_CONTACTS = """
+<mujoco><worldbody>
+  <geom type="plane" size="1 1 0.1"/>
+  <body pos="0 0 0.5"><joint name="slide" type="slide" axis="0 0 1" range="-0.4 0.4"/><geom size="0.1"/></body>
+</worldbody><actuator><motor joint="slide" ctrlrange="-1 1"/></actuator></mujoco>
+"""
+
+
+@pytest.mark.parametrize("name", tasks.names())
+def test_a_model_that_restarts_exactly_reproduces_its_recorded_nominal(name):
+    # The assumption behind reuse_nominal, on every registered task that claims it: one control step
+    # restarted from a recorded full state ends where the continuous simulation did, bit for bit.
+    task = tasks.load(name)
+    with task.system(1) as system:
+        if not system.restarts_exactly:
+            pytest.skip("constraints may be active: every baseline step is rolled out")
+        u = initial_controls(task, np.random.default_rng(1))
+        u = u + 0.3 * (task.control_high - task.control_low) * np.random.default_rng(2).standard_normal(u.shape)
+        full = system.rollout_full(system.full_state(task.x0), task.clip(u)).full[0]
+        np.testing.assert_array_equal(system.step(full[:-1], task.clip(u)), system.state_of(full[1:]))
+
+
+def test_restarts_exactly_is_conservative():
+    model = mujoco.MjModel.from_xml_string(LIMITS_AND_CONTACTS)
+    from d2c.system import MujocoSystem
+    assert not MujocoSystem(model).restarts_exactly  # a joint limit and a contact can be active
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_WARMSTART)
+    assert MujocoSystem(model).restarts_exactly  # no warmstart: nothing a restart could miss
+    model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_WARMSTART)
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
+    assert MujocoSystem(model).restarts_exactly
+    assert tasks.load("pendulum").system(1).restarts_exactly
+    assert not tasks.load("cartpole").system(1).restarts_exactly  # its rail limit
+
+
+@pytest.mark.parametrize("name", ["pendulum", "acrobot"])
+def test_reusing_the_nominal_gives_the_same_data_with_fewer_rollouts(name):
+    from d2c.identify import plan_perturbations
+
+    task = tasks.load(name)
+    with task.system(1) as system:
+        u = task.clip(0.6 * task.control_high * np.sin(np.arange(task.horizon))[:, None] * np.ones(task.nu))
+        u[::4] = task.control_high  # at the limit: the centre moves inside, so those steps are rolled out
+        full = system.rollout_full(system.full_state(task.x0), u).full[0]
+        half = 0.5 * (task.control_high - task.control_low)
+        data, sizes = [], []
+        for reuse in (False, True):
+            plan = plan_perturbations(system, full, u, rng=np.random.default_rng(5), sigma_x=1e-7, sigma_u=1e-7 * half,
+                                      control_low=task.control_low, control_high=task.control_high, central=False,
+                                      reuse_nominal=reuse)
+            data.append(plan.finish(system, system.step(plan.starts, plan.controls)))
+            sizes.append(plan.rollouts)
+        for a, b in zip(*data):
+            np.testing.assert_array_equal(a, b)
+        at_limit = int(np.any(u >= task.control_high, axis=1).sum())
+        n = system.nx + task.nu
+        assert sizes == [(n + 1) * task.horizon, n * task.horizon + at_limit]

@@ -152,6 +152,10 @@ class PerturbationPlan:
     starts: np.ndarray
     controls: np.ndarray
     central: bool
+    # forward differences: the unperturbed end states (T, nq+nv), of which the rows
+    # ``rerun`` are rolled out (the first rows of the plan) and the others are the nominal's own
+    baseline: np.ndarray | None = None
+    rerun: np.ndarray | None = None
 
     @property
     def rollouts(self) -> int:
@@ -164,8 +168,11 @@ class PerturbationPlan:
             x_end = x_end.reshape(2, n, horizon, -1)
             dX_next = 0.5 * system.diff(x_end[0], x_end[1])
         else:
-            x_end = x_end.reshape(n + 1, horizon, -1)
-            dX_next = system.diff(x_end[1:], x_end[:1])
+            assert self.baseline is not None and self.rerun is not None
+            k = self.rerun.size
+            baseline = self.baseline.copy()
+            baseline[self.rerun] = x_end[:k]
+            dX_next = system.diff(x_end[k:].reshape(n, horizon, -1), baseline[None])
         return self.dX, self.dU, dX_next
 
 
@@ -182,8 +189,17 @@ def plan_perturbations(
     control_high: np.ndarray | None = None,
     kind: str = "orthogonal",
     central: bool = True,
+    reuse_nominal: bool | None = None,
 ) -> PerturbationPlan:
-    """The perturbations and one-step rollouts of :func:`collect_perturbations` (same arguments), not yet run."""
+    """The perturbations and one-step rollouts of :func:`collect_perturbations` (same arguments), not yet run.
+
+    ``reuse_nominal`` (forward differences; None: ``system.restarts_exactly``):
+    the unperturbed end state of step t is the nominal's own x_{t+1} wherever its
+    control is the perturbation centre, instead of a one-step rollout from
+    xbar_t. Bit for bit the same data when the model restarts exactly (no
+    constraint can be active, so the solver's warmstart, which a full physics
+    state does not hold, is never read): 1 of the N + 1 rollouts per step fewer.
+    """
     horizon, nu = u_nominal.shape
     nx = system.nx
     n = samples or nx + nu
@@ -203,14 +219,25 @@ def plan_perturbations(
     if control_low is not None and control_high is not None:
         margin = 4.0 * np.max(np.abs(dU), axis=(0, 1)) if kind == "orthogonal" else 4.0 * sig[nx:]
         u_centre = np.clip(u_centre, control_low + margin, control_high - margin)
-    full_nominal = full_nominal[:horizon]
+    full_next, full_nominal = full_nominal, full_nominal[:horizon]
     x_nominal = system.state_of(full_nominal)  # (T, nq+nv)
     # Initial full states: the nominal's (time, act, mocap...) with x replaced.
     if central:
         starts = np.stack([system.with_x(full_nominal, system.add(x_nominal[None], s * dX)) for s in (1.0, -1.0)])
         controls = np.stack([u_centre[None] + s * dU for s in (1.0, -1.0)])  # (2, n, T, nu)
-    else:  # the unperturbed step (the same for every sample: rolled out once), then the perturbed ones
-        starts = np.concatenate([full_nominal[None], system.with_x(full_nominal, system.add(x_nominal[None], dX))])
-        controls = np.concatenate([u_centre[None], u_centre[None] + dU])  # (n + 1, T, nu)
-    return PerturbationPlan(dX=dX, dU=dU, starts=starts.reshape(-1, system.nstate), controls=controls.reshape(-1, nu),
-                            central=central)
+        return PerturbationPlan(dX=dX, dU=dU, starts=starts.reshape(-1, system.nstate),
+                                controls=controls.reshape(-1, nu), central=True)
+    # Forward: the unperturbed step (the same for every sample: rolled out once, or the
+    # nominal's own next state), then the perturbed ones.
+    if reuse_nominal is None:
+        reuse_nominal = system.restarts_exactly
+    baseline = np.zeros_like(x_nominal)
+    rerun = np.arange(horizon)
+    if reuse_nominal and full_next.shape[0] == horizon + 1:
+        baseline = system.state_of(full_next[1:])
+        rerun = np.flatnonzero(np.any(u_centre != np.asarray(u_nominal, float), axis=1))
+    starts = np.concatenate([full_nominal[rerun], system.with_x(full_nominal, system.add(x_nominal[None], dX))
+                            .reshape(-1, system.nstate)])
+    controls = np.concatenate([u_centre[rerun], (u_centre[None] + dU).reshape(-1, nu)])
+    return PerturbationPlan(dX=dX, dU=dU, starts=starts, controls=controls, central=False, baseline=baseline,
+                            rerun=rerun)

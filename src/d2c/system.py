@@ -151,6 +151,21 @@ class MujocoSystem:
         """Dimension of a state difference (tangent space)."""
         return 2 * self.nv
 
+    @property
+    def restarts_exactly(self) -> bool:
+        """Whether a rollout restarted from a recorded full state continues the recorded simulation bit
+        for bit, because no constraint can ever be active (constraints disabled, or no limits, equality,
+        friction loss, flex or contacts) or the solver's warmstart is off: the warmstart is the one thing
+        a step reads that a full physics state does not hold. A conservative test of the model alone."""
+        m, flags = self.model, int(self.model.opt.disableflags)
+        if flags & int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT) or flags & int(mujoco.mjtDisableBit.mjDSBL_WARMSTART):
+            return True
+        return bool(
+            m.neq == 0 and getattr(m, "nflex", 0) == 0 and not np.any(m.jnt_limited) and not np.any(m.tendon_limited)
+            and not np.any(m.dof_frictionloss) and not np.any(m.tendon_frictionloss)
+            and flags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+        )
+
     # ------------------------------------------------------------ lifecycle
     def close(self) -> None:
         if self._pool is not None:
