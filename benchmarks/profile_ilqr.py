@@ -95,6 +95,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = ap.parse_args()
     rows = []
+    # Kernel loads, thread pools and first calls happen once per process: not in the first task's parts.
+    for name in args.tasks:
+        train(tasks.load(name), TrainConfig(task=name, seed=args.seed, max_iterations=1))
     for name in args.tasks:
         row = profile(name, args.seed)
         rows.append(row)

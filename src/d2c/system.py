@@ -21,6 +21,7 @@ analytic derivatives of the dynamics are used anywhere except in
 from __future__ import annotations
 
 import copy
+import functools
 import os
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -151,7 +152,7 @@ class MujocoSystem:
         """Dimension of a state difference (tangent space)."""
         return 2 * self.nv
 
-    @property
+    @functools.cached_property
     def restarts_exactly(self) -> bool:
         """Whether a rollout restarted from a recorded full state continues the recorded simulation bit
         for bit, because no constraint can ever be active (constraints disabled, or no limits, equality,
