@@ -128,6 +128,11 @@ def run_one(name: str, method: str, seed: int, threads: int, gd_cap: float, work
     error = replay_error(out, task)
     solved_below = SOLVED.get(name, 0.05)
     within = next((t for t, c in stamps if c <= s["final_cost"] + 0.01 * abs(s["final_cost"])), None)
+    if within is not None and stamps:
+        # on the clock of open_loop_seconds, which starts after the kernel loads and the simulator's set-up
+        # (the first task of a process loads numba: 0.3 s that "total" does not count either); the last
+        # stamp is the end of the open loop
+        within = max(0.0, within - (stamps[-1][0] - s["open_loop_seconds"]))
     row = {
         "task": name,
         "method": method,

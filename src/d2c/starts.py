@@ -192,7 +192,7 @@ def solve(method: ModuleType, problem: Problem, task: Task, options: Any, n: int
             checkpoint({**d, "ms_labels": labels, "ms_warm": warm})
 
     race = multistart.solve(method, race_stages, u0s, options, rngs, multistart.RaceOptions(rung=RUNG, merge=MERGE), callback,
-                            save, resume)
+                            save if checkpoint is not None else None, resume)
     record = _record(race, labels, goals, warm)
     record["winner_stage_history"] = race.stage_history.get(race.best, [])
     winner = optimize.result(race.starts[race.best])
