@@ -1,7 +1,8 @@
 """Compiled kernels, or their interpreted twins while a background process compiles them.
 
 d2c's kernels (the Riccati recursion and its box-QP in :mod:`d2c._lqr_kernels`,
-the closed loop in :mod:`d2c.feedback_rollout`) are compiled by numba and cached
+the closed loop in :mod:`d2c.feedback_rollout`, the tangent-space arithmetic in
+:mod:`d2c._tangent_kernels`) are compiled by numba and cached
 on disk. Compiling them takes about 9 s, once per installation, which used to be
 most of a newcomer's first ``d2c train pendulum``. Now, when the cache does not
 hold them yet:
