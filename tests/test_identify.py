@@ -127,6 +127,8 @@ def test_restarts_exactly_is_conservative():
     model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_WARMSTART)
     model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
     assert MujocoSystem(model).restarts_exactly
+    model.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+    assert not MujocoSystem(model).restarts_exactly  # sleeping trees: more state a restart would miss
     assert tasks.load("pendulum").system(1).restarts_exactly
     assert not tasks.load("cartpole").system(1).restarts_exactly  # its rail limit
 

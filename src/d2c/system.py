@@ -159,6 +159,9 @@ class MujocoSystem:
         friction loss, flex or contacts) or the solver's warmstart is off: the warmstart is the one thing
         a step reads that a full physics state does not hold. A conservative test of the model alone."""
         m, flags = self.model, int(self.model.opt.disableflags)
+        sleep = getattr(mujoco.mjtEnableBit, "mjENBL_SLEEP", None)
+        if sleep is not None and int(m.opt.enableflags) & int(sleep):
+            return False  # which trees sleep, and since when, is not part of a full physics state either
         if flags & int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT) or flags & int(mujoco.mjtDisableBit.mjDSBL_WARMSTART):
             return True
         return bool(
