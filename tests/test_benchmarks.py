@@ -34,7 +34,7 @@ def test_profile_times_every_part(tmp_path, monkeypatch):
     assert (tmp_path / "profile_ilqr.md").read_text().startswith("| part | pendulum")
 
 
-def test_variants_counts_are_those_of_a_single_start(tmp_path):
+def test_variants_counts_are_those_of_a_single_start():
     ilqr_variants = _load("ilqr_variants")
     row = ilqr_variants.run("pendulum", 0, {})
     assert row["iterations"] > 0 and row["physics_steps"] > 0

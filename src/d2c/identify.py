@@ -219,7 +219,7 @@ def plan_perturbations(
     if control_low is not None and control_high is not None:
         margin = 4.0 * np.max(np.abs(dU), axis=(0, 1)) if kind == "orthogonal" else 4.0 * sig[nx:]
         u_centre = np.clip(u_centre, control_low + margin, control_high - margin)
-    full_next, full_nominal = full_nominal, full_nominal[:horizon]
+    full_trajectory, full_nominal = full_nominal, full_nominal[:horizon]  # (T+1 or T rows), (T rows)
     x_nominal = system.state_of(full_nominal)  # (T, nq+nv)
     # Initial full states: the nominal's (time, act, mocap...) with x replaced.
     if central:
@@ -233,8 +233,8 @@ def plan_perturbations(
         reuse_nominal = system.restarts_exactly
     baseline = np.zeros_like(x_nominal)
     rerun = np.arange(horizon)
-    if reuse_nominal and full_next.shape[0] == horizon + 1:
-        baseline = system.state_of(full_next[1:])
+    if reuse_nominal and full_trajectory.shape[0] == horizon + 1:
+        baseline = system.state_of(full_trajectory[1:])
         rerun = np.flatnonzero(np.any(u_centre != np.asarray(u_nominal, float), axis=1))
     starts = np.concatenate([full_nominal[rerun], system.with_x(full_nominal, system.add(x_nominal[None], dX))
                             .reshape(-1, system.nstate)])
