@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from d2c import optimize, tasks
-from d2c.checkpoint import decode, encode
+from d2c.checkpoint import FORMAT, decode, encode
 from d2c.fileio import write_npz
 from d2c.optimize import Problem, ilqr
 from d2c.optimize import multistart as ms
@@ -185,6 +185,27 @@ def test_resume_a_race_from_any_round_is_bit_for_bit(tmp_path: Path, warm: str, 
         assert _same_policy(ref, got), k
         assert got.summary["cost_history"] == ref.summary["cost_history"]
         assert json.dumps(got.summary["race"], sort_keys=True) == json.dumps(ref.summary["race"], sort_keys=True)
+
+
+def test_each_stage_has_its_own_iteration_cap(tmp_path: Path):
+    """The unwrapped stage must converge: it gets warm_stage_cap(cap) iterations, the task's own stage the
+    cap; a checkpoint in the unwrapped stage past the cap resumes (the CLI's check counts per stage)."""
+    from d2c.starts import warm_stage_cap
+    from d2c.train import _resume_state, checkpoint_meta
+
+    task = tasks.load("pendulum")
+    config = TrainConfig(task="pendulum", starts=3, warm_start="unwrap", seed=2, threads=1, max_iterations=4)
+    states = []
+    result = train(task, config, checkpoint=states.append)
+    warm_history, = result.summary["race"]["winner_stage_history"]
+    assert 4 < len(warm_history) - 1 <= warm_stage_cap(4) == 20  # past the cap, within its own
+    assert len(result.summary["cost_history"]) - 1 == 4 and result.summary["stop_reason"] == "iteration cap reached"
+    late = next(s for s in states if s["race_stage"] == 0 and len(s[f"s{s['race_alive'][0]}/history"]) - 1 > 4)
+    path = tmp_path / "checkpoint.npz"
+    write_npz(path, encode({"format": FORMAT, **checkpoint_meta(task, config)}, late))
+    assert _resume_state(path, task, config, tmp_path)["race_round"] == late["race_round"]
+    got = train(task, config, resume=late)
+    assert _same_policy(result, got)
 
 
 # ------------------------------------------------------------------ the CLI

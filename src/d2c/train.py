@@ -70,7 +70,8 @@ class TrainConfig:
         ``ilqr-model`` (iLQR on MuJoCo's derivatives), ``gd`` (the paper's).
     seed: seed of every random number the run draws.
     threads: rollout threads (default: all cores).
-    max_iterations: open-loop iteration cap (default: the method's own).
+    max_iterations: open-loop iteration cap (default: the method's own); a race's
+        stages get one each.
     learning_rate: gd's Adam step as a fraction of the control half-range
         (default 0.03); ignored by the iLQR methods.
     id_samples: perturbations per time step for the final identification
@@ -298,13 +299,30 @@ def _resume_state(path: Path, task: Task, config: TrainConfig, out: Path) -> dic
                 f"({resume_command(same, out)}) or start over with --overwrite"
             )
     # The cap only says when to stop: any cap the checkpoint has not passed continues the same run.
-    cap, at = method_options(config)[1].max_iterations, int(state.get("iteration", 0))
+    cap, at = method_options(config)[1].max_iterations, _stage_iterations(state)
+    if state.get("race_stage") == 0 and _has_warm_stage(task, config):
+        cap = starts.warm_stage_cap(cap)  # the checkpoint is in the unwrapped stage, which has its own cap
     if cap < at:
         raise TrainError(
-            f"{path} is at iteration {at}, past --max-iterations {cap}; resume with --max-iterations {at} or more "
+            f"{path} is at iteration {at}{' of its current stage' if 'race_alive' in state else ''}, past "
+            f"--max-iterations {cap}; resume with --max-iterations {at} or more "
             "(or start over with --overwrite)"
         )
     return state
+
+
+def _has_warm_stage(task: Task, config: TrainConfig) -> bool:
+    """Whether the run races through the unwrapped stage before the task's own cost."""
+    n = config.starts if config.starts is not None else starts.default_starts(task, config.method)
+    return starts.resolve_warm_start(config.warm_start, task, n) == "unwrap" and task.cost.goal_copies(task.x0) != [{}]
+
+
+def _stage_iterations(state: dict) -> int:
+    """The most iterations any live start of a checkpoint has taken on its current stage's problem (the count
+    an iteration cap applies to; a single solve: its iteration)."""
+    if "race_alive" not in state:
+        return int(state.get("iteration", 0))
+    return max((len(state[f"s{i}/history"]) - 1 for i in state["race_alive"]), default=0)
 
 
 def _checkpoint_iteration(path: Path) -> Any:

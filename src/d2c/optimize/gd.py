@@ -36,7 +36,7 @@ import numpy as np
 
 from d2c.identify import perturbation_directions
 from d2c.optimize.problem import OpenLoop, Problem, serve
-from d2c.optimize.state import Counts, copy_rng
+from d2c.optimize.state import Counts, copy_rng, stage_iterations
 from d2c.system import SimulationDiverged
 
 _BETA1, _BETA2 = 0.9, 0.999  # Adam's moment decay rates
@@ -46,7 +46,7 @@ _BETA1, _BETA2 = 0.9, 0.999  # Adam's moment decay rates
 class GDOptions:
     """Settings of the gradient-descent optimiser.
 
-    max_iterations: iteration cap.
+    max_iterations: iteration cap, per stage of a race (see ILQROptions).
     directions: perturbation directions per iteration (default min(T nu, 64)).
     sigma: perturbation size as a fraction of the control half-range.
     learning_rate: Adam step size, as a fraction of the control half-range.
@@ -158,7 +158,7 @@ def step_steps(problem: Problem, state: GDState, options: GDOptions) -> Generato
     """The generator behind :func:`step`."""
     if state.done:
         return state
-    if state.iteration >= options.max_iterations:
+    if stage_iterations(state) >= options.max_iterations:
         return dataclasses.replace(state, done=True)
     it = state.iteration + 1
     rng, counts = copy_rng(state.rng), Counts(state.rollouts, state.physics_steps, state.diverged)

@@ -49,7 +49,7 @@ from d2c.lqr import BackwardPass, ilqr_backward
 from d2c.model_derivatives import transition_jacobians
 from d2c.optimize.line_search import Candidate, search
 from d2c.optimize.problem import OneStep, OpenLoop, Problem, serve
-from d2c.optimize.state import Counts, copy_rng
+from d2c.optimize.state import Counts, copy_rng, stage_iterations
 from d2c.system import SimulationDiverged
 
 DERIVATIVES = ("rollouts", "model")
@@ -63,7 +63,8 @@ class ILQROptions:
     """Settings of the iLQR optimiser.
 
     derivatives: ``rollouts`` (model-free identification) or ``model``.
-    max_iterations: iteration cap (an iteration = one accepted step).
+    max_iterations: iteration cap (an iteration = one accepted step), per problem: each
+        stage of a race gets its own (:func:`d2c.optimize.state.stage_iterations`).
     id_samples: perturbations per time step (default nx + nu, the fewest that
         determine A_t, B_t; orthogonal directions make that exact).
     id_sigma: perturbation size (states; controls: times the half-range).
@@ -217,7 +218,7 @@ def init(problem: Problem, u0: np.ndarray, options: ILQROptions, rng: np.random.
 
 def _stopped(state: ILQRState, options: ILQROptions) -> tuple[bool, str] | None:
     """(converged, message) if the run ends before another iteration, else None."""
-    if state.iteration >= options.max_iterations:
+    if stage_iterations(state) >= options.max_iterations:
         return False, "iteration cap reached"
     cost = state.cost
     # A full, unregularised step that gained less than tol: converged. With

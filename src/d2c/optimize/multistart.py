@@ -29,7 +29,7 @@ multi-start runs are checkpointed and resumed bit for bit too.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from types import ModuleType
 from typing import Any, Callable, Sequence
 
@@ -65,11 +65,14 @@ class Stage:
         start is done; the last stage always runs to the end).
     eliminate: whether the rung eliminations happen during this stage (a stage
         whose early costs do not predict its final ones should not race).
+    max_iterations: every start's iteration cap in this stage (None: the
+        optimiser options' own; each stage counts its own iterations).
     """
 
     problems: Sequence[Problem]
     rounds: int | None = None
     eliminate: bool = True
+    max_iterations: int | None = None
 
 
 def merged(starts: list[Any], alive: list[int], problems: Sequence[Problem], merge: float) -> list[int]:
@@ -175,9 +178,10 @@ def step(method: ModuleType, stages: Sequence[Stage], race: RaceState, options: 
          race_options: RaceOptions) -> RaceState:
     """One round: an iteration of every live start (batched), an elimination if a rung is complete,
     and the move to the next stage at the end of one."""
-    problems = stages[race.stage].problems
+    problems, cap = stages[race.stage].problems, stages[race.stage].max_iterations
+    stage_options = options if cap is None else replace(options, max_iterations=cap)
     live = [i for i in race.alive if not race.starts[i].done]
-    new = serve_many(problems[0].system, [method.step_steps(problems[i], race.starts[i], options) for i in live])
+    new = serve_many(problems[0].system, [method.step_steps(problems[i], race.starts[i], stage_options) for i in live])
     starts = list(race.starts)
     for i, s in zip(live, new):
         starts[i] = s

@@ -23,6 +23,12 @@ def copy_rng(rng: np.random.Generator) -> np.random.Generator:
     return np.random.Generator(bit_generator)
 
 
+def stage_iterations(state: Any) -> int:
+    """Iterations a state has taken on its current problem: its cost history restarts when a race
+    rebases it onto the next stage's, so an iteration cap holds per stage (in a single solve: all of them)."""
+    return len(state.history) - 1
+
+
 def to_dict(state: Any) -> dict[str, Any]:
     """The checkpoint dict of an optimiser state (the generator as its bit-generator state)."""
     out = {}
