@@ -41,3 +41,20 @@ def test_variants_counts_are_those_of_a_single_start():
     assert row["within_1pc_iteration"] <= row["iterations"]
     again = ilqr_variants.run("pendulum", 0, {})
     assert (again["cost"], again["physics_steps"]) == (row["cost"], row["physics_steps"])
+
+
+def test_heldout_writes_loadable_task_files_and_solves_the_small_ones(tmp_path):
+    # Every held-out task is a task file d2c loads as a user's would; the two single-start ones are
+    # solved on a replay of the saved policy (the cart-pole variants race for 7-14 s: the benchmark's job).
+    from d2c import taskfile
+
+    heldout = _load("heldout")
+    for name in heldout.TASKS:
+        path, solved_below = heldout.write_task(name, tmp_path)
+        task = taskfile.load(path)
+        assert task.name == name and solved_below > 0
+    heldout.main(["--tasks", "reacher", "point_mass", "--seeds", "0", "--out", str(tmp_path), "--name", "h"])
+    summary = json.loads((tmp_path / "h.json").read_text())["summary"]
+    assert [s["task"] for s in summary] == ["reacher", "point_mass"]
+    assert all(s["solved"] == s["seeds"] == 1 for s in summary)
+    assert "| reacher | 1 of 1" in (tmp_path / "h.md").read_text()
