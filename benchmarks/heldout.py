@@ -14,6 +14,11 @@ built-in uses, or uses differently, and were not used to choose any default:
 - ``cartpole2``: two poles on the suite's cart (the suite's own double-pole
   variant: the second pole on the tip of the first), swing both up from hanging
   and balance them over the rail centre in 100 x 0.05 s, force +-40 N;
+- ``cheetah``: the suite's half-cheetah (contacts with the floor), dropped from
+  its initial height, torso 1 m forward and upright after 150 x 0.01 s;
+- ``finger``: the suite's finger (contacts, friction loss on the spinner),
+  flick the spinner a quarter turn and stop it there in 150 x 0.01 s: the
+  initial controls never touch the spinner, a plateau for a local method;
 - ``reacher``: the suite's two-link reacher, fingertip from the stretched-out
   arm to a point on the other side of the shoulder in 60 x 0.02 s (its wrist is
   limited, so the identification cannot reuse the nominal's steps);
@@ -47,6 +52,7 @@ import statistics
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import mujoco
@@ -126,6 +132,34 @@ def _cartpole_heavy() -> tuple[mujoco.MjSpec, dict, float]:
     return spec, config, 0.1
 
 
+def _cheetah() -> tuple[mujoco.MjSpec, dict, float]:
+    spec = load_spec("cheetah.xml")
+    config = {
+        "name": "cheetah", "description": "land from the drop and move the torso 1 m forward, upright",
+        "horizon": 150, "control_dt": 0.01, "init_noise": 0.1,
+        "cost": {
+            "control": 0.1,
+            "term": [{"kind": "body", "name": "torso", "target": [1.0, 0.0], "running": 1.0, "terminal": 1000.0},
+                     {"kind": "joint", "name": "rooty", "target": 0.0, "running": 5.0, "terminal": 100.0}],
+        },
+    }
+    return spec, config, 0.1
+
+
+def _finger() -> tuple[mujoco.MjSpec, dict, float]:
+    spec = load_spec("finger.xml")
+    config = {
+        "name": "finger", "description": "flick the spinner a quarter turn and stop it there",
+        "horizon": 150, "control_dt": 0.01, "init_noise": 0.1,
+        "cost": {
+            "control": 0.01,
+            "term": [{"kind": "joint", "name": "hinge", "target": PI / 2, "running": 1.0, "terminal": 1000.0,
+                      "velocity_terminal": 100.0}],
+        },
+    }
+    return spec, config, 0.1
+
+
 def _reacher() -> tuple[mujoco.MjSpec, dict, float]:
     spec = load_spec("reacher.xml")
     config = {
@@ -157,14 +191,17 @@ def _point_mass() -> tuple[mujoco.MjSpec, dict, float]:
     return spec, config, 0.01
 
 
-TASKS = {"pendulum_pump": _pendulum_pump, "cartpole_heavy": _cartpole_heavy, "cartpole2": _cartpole2, "reacher": _reacher, "point_mass": _point_mass}
+TASKS = {"pendulum_pump": _pendulum_pump, "cartpole_heavy": _cartpole_heavy, "cartpole2": _cartpole2, "cheetah": _cheetah, "finger": _finger, "reacher": _reacher, "point_mass": _point_mass}
 
 
 def write_task(name: str, where: Path) -> tuple[Path, float]:
     """Write NAME.xml and NAME.toml into ``where``; (the task file, its solved-below threshold)."""
     spec, config, solved_below = TASKS[name]()
-    spec.compile()
-    (where / f"{name}.xml").write_text(spec.to_xml())
+    with warnings.catch_warnings():
+        # the suite's cheetah.xml uses settotalmass, which mujoco deprecates (the written XML keeps the masses)
+        warnings.simplefilter("ignore", UserWarning)
+        spec.compile()
+        (where / f"{name}.xml").write_text(spec.to_xml())
     path = where / f"{name}.toml"
     path.write_text(taskfile.to_toml(config, model=f"{name}.xml"))
     return path, solved_below
@@ -186,7 +223,7 @@ def run_one(path: Path, seed: int, threads: int, starts: int | None, warm: str, 
         "iterations": s["iterations"], "physics_steps": s["physics_steps"],
         "starts": s["starts"], "warm_start": s["warm_start"],
         "winner_draw": race["per_start"][race["winner"]]["draw"] if race else "task",
-        "converged": s.get("converged"), "loadavg": os.getloadavg()[0],
+        "converged": s.get("converged"), "plateau_fallback": s["plateau_fallback"], "loadavg": os.getloadavg()[0],
     }
     print(f"{task.name:12s} seed {seed}: cost {row['final_cost']:10.6g}  err {row['terminal_error_replay']:.4f}  "
           f"{row['train_seconds']:7.2f} s  it {row['iterations']:4d}  N={row['starts']} {row['warm_start']}  "
@@ -211,7 +248,7 @@ def markdown(rows: list[dict], summary: list[dict], meta: dict) -> str:
     for r in rows:
         out.append(f"| {r['task']} | {r['starts']} / {r['warm_start']} | {r['seed']} | {r['final_cost']:.6g} | "
                    f"{r['terminal_error_replay']:.3g} | {r['train_seconds']:.3g} | {r['iterations']} | "
-                   f"{r['physics_steps']} | {r['winner_draw']} |")
+                   f"{r['physics_steps']} | {r['winner_draw']}{' (after a plateau)' if r['plateau_fallback'] else ''} |")
     out += ["", "| task | solved (terminal error below) | cost min - max | spread (max / min) | median / max train s |",
             "|---|---|---|---|---|"]
     for s in summary:

@@ -208,6 +208,38 @@ def test_each_stage_has_its_own_iteration_cap(tmp_path: Path):
     assert _same_policy(result, got)
 
 
+def _finger_turn(horizon: int = 80):
+    """The suite's finger, spinner a quarter turn: its initial controls never touch the spinner, so
+    the controls do not change the cost locally (a plateau)."""
+    from d2c.tasks._suite import load_spec
+
+    config = {"horizon": horizon, "control_dt": 0.01, "init_noise": 0.1,
+              "cost": {"control": 0.01, "term": [{"kind": "joint", "name": "hinge", "target": np.pi / 2,
+                                                  "running": 1.0, "terminal": 1000.0, "velocity_terminal": 100.0}]}}
+    return build_task(load_spec("finger.xml"), config, name="finger")
+
+
+def test_a_plateau_falls_back_to_the_sampled_warm_start_and_resumes_bit_for_bit():
+    task = _finger_turn()
+    stuck = train(task, TrainConfig(task="finger", warm_start="none", threads=1))
+    assert stuck.summary["iterations"] == 0 and stuck.summary["converged"]
+    assert stuck.summary["final_cost"] == stuck.summary["initial_cost"] and not stuck.summary["plateau_fallback"]
+    config = TrainConfig(task="finger", threads=1)
+    states = []
+    moved = train(task, config, checkpoint=states.append)
+    s = moved.summary
+    assert s["plateau_fallback"] and s["warm_start"] == "cem" and s["starts"] == 5
+    assert s["plateau_cost"] == stuck.summary["final_cost"] and s["final_cost"] < 0.2 * s["plateau_cost"]
+    assert s["rollouts"] > s["race"]["rollouts"]  # the plateau's solve counts too
+    # checkpoints of the first race (it reached its last stage without a step) and of the sampled one
+    first = [st for st in states if st["ms_warm"]["kind"] == "unwrap"]
+    sampled = [st for st in states if st["ms_warm"]["kind"] == "cem"]
+    assert first and sampled and len(first) + len(sampled) == len(states)
+    for state in (first[-1], sampled[len(sampled) // 2]):
+        got = train(task, config, resume=state)
+        assert _same_policy(moved, got) and got.summary["plateau_fallback"]
+
+
 # ------------------------------------------------------------------ the CLI
 def test_cli_race_survives_sigkill_and_resumes_to_the_uninterrupted_policy(tmp_path: Path):
     import signal

@@ -211,6 +211,14 @@ def train_cmd(
             f"open loop {s['open_loop_seconds']:.2f} s ({s['iterations']} it{race}), closed loop {s['closed_loop_seconds']:.2f} s, "
             f"{s['rollouts']} rollouts -> {out}"
         )
+        if s.get("plateau_fallback"):
+            was = "" if s.get("plateau_cost") is None else f" (cost {s['plateau_cost']:.6g})"
+            typer.echo(f"note: the initial controls were a plateau{was}: no iLQR step lowered the cost, so a sampled "
+                       f"warm start (--warm-start cem, {s['starts']} starts) took over", err=True)
+        elif s.get("iterations") == 0 and s.get("converged"):
+            typer.echo("note: the open loop did not move from its initial controls: along them the controls barely "
+                       "change the cost; try --warm-start cem, a larger init_noise, or a cost term that leads there",
+                       err=True)
         if s.get("diverged_rollouts") or s.get("mujoco_warnings"):
             typer.echo(
                 f"note: {s.get('diverged_rollouts', 0)} rollouts diverged and were rejected "

@@ -26,7 +26,10 @@ Warm starts (``W``):
   replace the noise draws.
 - ``none``: the starts as drawn.
 - ``auto`` (default): ``unwrap`` when the task has wrapped angle goals and more
-  than one start, else ``none``.
+  than one start, else ``none``; and when no start takes a single step (a
+  plateau, :func:`on_plateau`: e.g. a finger that does not yet touch what it
+  must turn), the solve is redone with ``cem`` and at least
+  :data:`PLATEAU_STARTS` starts.
 
 The measurements behind these choices and the default count are in
 docs/multistart.md.
@@ -50,6 +53,8 @@ WARM_STARTS = ("auto", "none", "unwrap", "cem")
 # pendulum): the unwrapped stage found cart-pole's best basin from 91 % of
 # draws at 0.05-0.1 and from 36-50 % at 0.3-1.0 (docs/multistart.md).
 EXTRA_NOISE = 0.1
+# Starts of the sampled warm start that follows a plateau (see on_plateau).
+PLATEAU_STARTS = 5
 # Rounds between eliminations in the race on the task's cost.
 RUNG = 3
 # Two starts whose controls agree within this fraction of the half-range at every
@@ -138,6 +143,17 @@ def plan(task: Task, problem: Problem, n: int, warm_start: str, u0: np.ndarray, 
         warm.update(best_cost=found.costs[0] if found.costs else None, history=found.history,
                     rollouts=found.rollouts, physics_steps=found.physics_steps, diverged=found.diverged)
     return Plan(labels=labels, u0s=u0s, rngs=rngs, warm=warm)
+
+
+def on_plateau(result: OpenLoopResult, race: dict | None, method: str) -> bool:
+    """Whether an iLQR solve (or every start of a race) converged without a single step: the predicted
+    decrease of the first backward pass was already below tol, i.e. the controls barely change the
+    cost along the initial trajectory. Local steps cannot leave such a plateau; samples can."""
+    if method == "gd" or not result.converged:
+        return False
+    if race is None:
+        return result.iterations == 0
+    return all(s["iterations"] == 0 for s in race["per_start"] if not s["failed"])
 
 
 def warm_stage_cap(max_iterations: int) -> int:

@@ -27,7 +27,7 @@ rollout threads use would slow the rollouts down (oversubscription).
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from types import ModuleType
 from typing import Any, Callable
@@ -209,12 +209,26 @@ def train(
         u0 = initial_controls(task, rng_init)
         problem = Problem.from_task(task, system)
         t0 = time.perf_counter()
-        if n == 1 and warm == "none":
-            result = optimize.solve(method, problem, u0, opts, rng_open, callback, checkpoint=checkpoint,
-                                    resume=resume)
-        else:
+        # A checkpoint of the sampled warm start that follows a plateau (below) resumes that, not the first solve.
+        resumed_fallback = resume is not None and resume.get("ms_warm", {}).get("kind") == "cem" and warm != "cem"
+        plateau = None
+        if not resumed_fallback:
+            if n == 1 and warm == "none":
+                result = optimize.solve(method, problem, u0, opts, rng_open, callback, checkpoint=checkpoint,
+                                        resume=resume)
+            else:
+                result, race = starts.solve(method, problem, task, opts, n, warm, config.seed, u0, rng_open,
+                                            callback, checkpoint, resume)
+        if resumed_fallback or (config.warm_start == "auto" and starts.on_plateau(result, race, config.method)):
+            # No start moved: along its controls the controls barely change the cost (e.g. a finger that
+            # does not yet touch what it must turn), so no local step exists. Sample instead (docs/multistart.md).
+            plateau = None if resumed_fallback else result
+            n, warm = max(n, starts.PLATEAU_STARTS), "cem"
             result, race = starts.solve(method, problem, task, opts, n, warm, config.seed, u0, rng_open, callback,
-                                        checkpoint, resume)
+                                        checkpoint, resume if resumed_fallback else None)
+            if plateau is not None:
+                result = replace(result, rollouts=result.rollouts + plateau.rollouts,
+                                             physics_steps=result.physics_steps + plateau.physics_steps)
         t1 = time.perf_counter()
         K, A, B, id_rollouts = feedback_design(task, system, result, config, rng_id)
         t2 = time.perf_counter()
@@ -247,6 +261,8 @@ def train(
         "config": asdict(config),
         "starts": n,
         "warm_start": warm,
+        "plateau_fallback": plateau is not None or resumed_fallback,
+        "plateau_cost": None if plateau is None else plateau.cost,
         "race": race,
     }
     return TrainResult(policy=policy, open_loop=result, summary=summary)
