@@ -10,6 +10,7 @@ import pytest
 from conftest import PENDULUM_TOML, d2c
 
 from d2c.policy import Policy
+from d2c.starts import warm_stage_cap
 
 
 def assert_one_line_error(r, *needles: str) -> str:
@@ -137,7 +138,10 @@ def test_out_on_a_finished_run_refuses_without_overwrite(finished_run: Path) -> 
     r = d2c("train", "task.toml", "--out", "run", "-q", "--max-iterations", "4", "--overwrite", cwd=finished_run.parent)
     assert r.returncode == 0, r.stderr
     assert sorted(p.name for p in finished_run.iterdir()) == ["model.xml", "policy.npz", "summary.json", "task.json"]
-    assert json.loads((finished_run / "summary.json").read_text())["iterations"] == 4
+    summary = json.loads((finished_run / "summary.json").read_text())
+    # the new run, with its cap in every stage of its race (the unwrapped stage has its own, 5x)
+    assert summary["config"]["max_iterations"] == 4 and len(summary["cost_history"]) - 1 <= 4
+    assert all(len(h) - 1 <= warm_stage_cap(4) for h in summary["race"]["winner_stage_history"])
 
 
 def test_out_on_a_folder_that_is_not_a_run_refuses_even_with_overwrite(pendulum_dir: Path) -> None:

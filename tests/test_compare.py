@@ -13,6 +13,7 @@ from typer.testing import CliRunner  # noqa: E402
 
 from d2c.cli import app  # noqa: E402
 from d2c.compare import CompareConfig, compare  # noqa: E402
+from d2c.starts import warm_stage_cap  # noqa: E402
 
 
 SMALL = {"learning_starts": 60, "chunk_steps": 120, "eval_every": 60, "buffer_size": 5000}
@@ -86,7 +87,12 @@ def test_compare_writes_the_schema_and_reuses_rl_runs(tmp_path):
     logs.clear()
     config.d2c_max_iterations, config.retrain_rl = 30, False
     rec5 = compare(config, out, log=logs.append)
-    assert not any("D2C (ilqr): reusing" in m for m in logs) and rec5["d2c"]["iterations"] <= 30
+    assert not any("D2C (ilqr): reusing" in m for m in logs)
+    retrained = json.loads((out / "d2c" / "summary.json").read_text())
+    # the new cap holds in every stage of the race (the unwrapped stage has its own, 5x)
+    assert retrained["config"]["max_iterations"] == 30 and len(retrained["cost_history"]) - 1 <= 30
+    assert all(len(h) - 1 <= warm_stage_cap(30) for h in retrained["race"]["winner_stage_history"])
+    assert rec5["d2c"]["iterations"] == retrained["iterations"]
     logs.clear()
     rec6 = compare(config, out, log=logs.append)
     assert any("D2C (ilqr): reusing" in m for m in logs)
