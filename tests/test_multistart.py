@@ -224,6 +224,9 @@ def test_a_plateau_falls_back_to_the_sampled_warm_start_and_resumes_bit_for_bit(
     stuck = train(task, TrainConfig(task="finger", warm_start="none", threads=1))
     assert stuck.summary["iterations"] == 0 and stuck.summary["converged"]
     assert stuck.summary["final_cost"] == stuck.summary["initial_cost"] and not stuck.summary["plateau_fallback"]
+    # an explicit --starts 1 is the plain single solve, plateau or not
+    one = train(task, TrainConfig(task="finger", starts=1, threads=1))
+    assert one.summary["iterations"] == 0 and not one.summary["plateau_fallback"] and one.summary["race"] is None
     config = TrainConfig(task="finger", threads=1)
     states = []
     moved = train(task, config, checkpoint=states.append)

@@ -29,7 +29,9 @@ Warm starts (``W``):
   than one start, else ``none``; and when no start takes a single step (a
   plateau, :func:`on_plateau`: e.g. a finger that does not yet touch what it
   must turn), the solve is redone with ``cem`` and at least
-  :data:`PLATEAU_STARTS` starts.
+  :data:`PLATEAU_STARTS` starts (unless ``--starts`` was given). The race keeps
+  the plateau's own start, so the answer is never worse; an initial guess that
+  is already optimal costs the sampling's time.
 
 The measurements behind these choices and the default count are in
 docs/multistart.md.

@@ -219,7 +219,9 @@ def train(
             else:
                 result, race = starts.solve(method, problem, task, opts, n, warm, config.seed, u0, rng_open,
                                             callback, checkpoint, resume)
-        if resumed_fallback or (config.warm_start == "auto" and starts.on_plateau(result, race, config.method)):
+        # Only where the user left both to d2c: --starts 1 stays the plain single solve.
+        if resumed_fallback or (config.starts is None and config.warm_start == "auto"
+                                and starts.on_plateau(result, race, config.method)):
             # No start moved: along its controls the controls barely change the cost (e.g. a finger that
             # does not yet touch what it must turn), so no local step exists. Sample instead (docs/multistart.md).
             plateau = None if resumed_fallback else result
