@@ -12,7 +12,6 @@ and writes benchmarks/results/gd_swimmers.{json,md}.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time

@@ -44,7 +44,7 @@ do where they were not chosen.
 from __future__ import annotations
 
 import argparse
-import json
+import copy
 import math
 import os
 import platform
@@ -58,11 +58,11 @@ from pathlib import Path
 import mujoco
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from table1 import replay_error  # noqa: E402
+from seeds import machine_line, row_lines, train_and_replay, write_results  # noqa: E402
 
-from d2c import rundir, taskfile  # noqa: E402
+from d2c import taskfile  # noqa: E402
+from d2c.tasks import cartpole  # noqa: E402
 from d2c.tasks._suite import load_spec  # noqa: E402
-from d2c.train import TrainConfig, train  # noqa: E402
 
 PI = math.pi
 
@@ -119,15 +119,7 @@ def _cartpole_heavy() -> tuple[mujoco.MjSpec, dict, float]:
         "name": "cartpole_heavy", "description": "swing a heavy pole up at the suite's timestep",
         "horizon": 40, "control_dt": 0.1,
         "initial": {"qpos": [0.0, PI], "qvel": [0.0, 0.0]},
-        "cost": {
-            "control": 0.005,
-            "term": [
-                {"kind": "joint", "name": "slider", "target": 0.0, "running": 10.0, "terminal": 2700.0,
-                 "velocity_running": 1.0, "velocity_terminal": 2700.0},
-                {"kind": "joint", "name": "hinge_1", "target": 0.0, "running": 40.0, "terminal": 9000.0,
-                 "velocity_running": 1.5, "velocity_terminal": 2700.0},
-            ],
-        },
+        "cost": copy.deepcopy(cartpole.CONFIG["cost"]),  # the built-in's weights, as a user copying them would
     }
     return spec, config, 0.1
 
@@ -208,27 +200,7 @@ def write_task(name: str, where: Path) -> tuple[Path, float]:
 
 
 def run_one(path: Path, seed: int, threads: int, starts: int | None, warm: str, workdir: Path) -> dict:
-    task = taskfile.load(path)
-    config = TrainConfig(task=str(path), seed=seed, threads=threads, starts=starts, warm_start=warm)
-    t0 = time.perf_counter()
-    result = train(task, config)
-    seconds = time.perf_counter() - t0
-    s = result.summary
-    run = rundir.write(workdir / f"{task.name}-{seed}", task, result.policy, s, seed)
-    race = s["race"] or {}
-    row = {
-        "task": task.name, "seed": seed, "seconds": seconds,
-        "train_seconds": s["open_loop_seconds"] + s["closed_loop_seconds"],
-        "final_cost": s["final_cost"], "terminal_error_replay": replay_error(run, task),
-        "iterations": s["iterations"], "physics_steps": s["physics_steps"],
-        "starts": s["starts"], "warm_start": s["warm_start"],
-        "winner_draw": race["per_start"][race["winner"]]["draw"] if race else "task",
-        "converged": s.get("converged"), "plateau_fallback": s["plateau_fallback"], "loadavg": os.getloadavg()[0],
-    }
-    print(f"{task.name:12s} seed {seed}: cost {row['final_cost']:10.6g}  err {row['terminal_error_replay']:.4f}  "
-          f"{row['train_seconds']:7.2f} s  it {row['iterations']:4d}  N={row['starts']} {row['warm_start']}  "
-          f"load {row['loadavg']:.2f}", flush=True)
-    return row
+    return train_and_replay(taskfile.load(path), str(path), seed, threads, starts, warm, workdir)
 
 
 def summarise(name: str, rows: list[dict], solved_below: float) -> dict:
@@ -243,21 +215,14 @@ def summarise(name: str, rows: list[dict], solved_below: float) -> dict:
 
 
 def markdown(rows: list[dict], summary: list[dict], meta: dict) -> str:
-    out = ["| task | N / warm start | seed | final cost | terminal error (replay) | train s | iterations | physics steps | winner |",
-           "|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        out.append(f"| {r['task']} | {r['starts']} / {r['warm_start']} | {r['seed']} | {r['final_cost']:.6g} | "
-                   f"{r['terminal_error_replay']:.3g} | {r['train_seconds']:.3g} | {r['iterations']} | "
-                   f"{r['physics_steps']} | {r['winner_draw']}{' (after a plateau)' if r['plateau_fallback'] else ''} |")
+    out = row_lines(rows)
     out += ["", "| task | solved (terminal error below) | cost min - max | spread (max / min) | median / max train s |",
             "|---|---|---|---|---|"]
     for s in summary:
         out.append(f"| {s['task']} | {s['solved']} of {s['seeds']} (< {s['solved_below']:g}) | "
                    f"{s['min_cost']:.6g} - {s['max_cost']:.6g} | {s['spread']:.4f} | "
                    f"{s['median_seconds']:.3g} / {s['max_seconds']:.3g} |")
-    out += ["", f"Machine: {meta['cpu_count']} cores, {meta['platform']}, mujoco {meta['mujoco']}, load average "
-            f"{meta['loadavg_start'][0]:.2f} at the start, {meta['loadavg_end'][0]:.2f} at the end. "
-            f"Command: `{meta['command']}`."]
+    out += ["", machine_line(meta)]
     return "\n".join(out) + "\n"
 
 
@@ -284,12 +249,7 @@ def main(argv=None) -> int:
             mine = [run_one(path, seed, args.threads, args.starts, args.warm_start, Path(tmp)) for seed in args.seeds]
             rows += mine
             summary.append(summarise(name, mine, solved_below))
-    meta["loadavg_end"] = list(os.getloadavg())
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"{args.name}.json").write_text(json.dumps({"meta": meta, "rows": rows, "summary": summary}, indent=2) + "\n")
-    text = markdown(rows, summary, meta)
-    (args.out / f"{args.name}.md").write_text(text)
-    print(text)
+    write_results(args.out, args.name, rows, summary, meta, markdown)
     return 0
 
 

@@ -46,8 +46,14 @@ MEDIAN_SECONDS = {"acrobot": 3.0, "fish": 10.0}
 
 
 def run_one(name: str, seed: int, threads: int, starts: int | None, warm: str, workdir: Path) -> dict:
-    task = tasks.load(name)
-    config = TrainConfig(task=name, seed=seed, threads=threads, starts=starts, warm_start=warm)
+    return train_and_replay(tasks.load(name), name, seed, threads, starts, warm, workdir)
+
+
+def train_and_replay(task, task_arg: str, seed: int, threads: int, starts: int | None, warm: str,
+                     workdir: Path) -> dict:
+    """``d2c train TASK_ARG --seed SEED`` (the task already built), its run directory, the replay: one row."""
+    name = task.name
+    config = TrainConfig(task=task_arg, seed=seed, threads=threads, starts=starts, warm_start=warm)
     t0 = time.perf_counter()
     result = train(task, config)
     seconds = time.perf_counter() - t0
@@ -61,7 +67,7 @@ def run_one(name: str, seed: int, threads: int, starts: int | None, warm: str, w
         "iterations": s["iterations"], "rollouts": s["rollouts"], "physics_steps": s["physics_steps"],
         "starts": s["starts"], "warm_start": s["warm_start"], "winner": race.get("winner"),
         "winner_draw": race["per_start"][race["winner"]]["draw"] if race else "task",
-        "loadavg": os.getloadavg()[0],
+        "converged": s["converged"], "plateau_fallback": s["plateau_fallback"], "loadavg": os.getloadavg()[0],
     }
     print(f"{name:14s} seed {seed}: cost {row['final_cost']:10.6g}  err {row['terminal_error_replay']:.4f}  "
           f"{row['train_seconds']:7.2f} s  it {row['iterations']:4d}  N={row['starts']} {row['warm_start']}  "
@@ -88,22 +94,32 @@ def summarise(name: str, rows: list[dict]) -> dict:
             "checks": checks}
 
 
-def markdown(rows: list[dict], summary: list[dict], meta: dict) -> str:
+def row_lines(rows: list[dict]) -> list[str]:
+    """The per-(task, seed) table."""
     out = ["| task | N / warm start | seed | final cost | terminal error (replay) | train s | iterations | physics steps | winner |",
            "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         out.append(f"| {r['task']} | {r['starts']} / {r['warm_start']} | {r['seed']} | {r['final_cost']:.6g} | "
                    f"{r['terminal_error_replay']:.3g} | {r['train_seconds']:.3g} | {r['iterations']} | "
-                   f"{r['physics_steps']} | {r['winner_draw']} |")
+                   f"{r['physics_steps']} | {r['winner_draw']}{' (after a plateau)' if r['plateau_fallback'] else ''} |")
+    return out
+
+
+def machine_line(meta: dict) -> str:
+    return (f"Machine: {meta['cpu_count']} cores, {meta['platform']}, mujoco {meta['mujoco']}, load average "
+            f"{meta['loadavg_start'][0]:.2f} at the start, {meta['loadavg_end'][0]:.2f} at the end. "
+            f"Command: `{meta['command']}`.")
+
+
+def markdown(rows: list[dict], summary: list[dict], meta: dict) -> str:
+    out = row_lines(rows)
     out += ["", "| task | cost min - max | spread (max / min) | max terminal error | median / max train s | targets |",
             "|---|---|---|---|---|---|"]
     for s in summary:
         checks = "; ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in s["checks"].items())
         out.append(f"| {s['task']} | {s['min_cost']:.6g} - {s['max_cost']:.6g} | {s['spread']:.4f} | "
                    f"{s['max_error']:.3g} (< {s['solved_below']:g}) | {s['median_seconds']:.3g} / {s['max_seconds']:.3g} | {checks} |")
-    out += ["", f"Machine: {meta['cpu_count']} cores, {meta['platform']}, mujoco {meta['mujoco']}, load average "
-            f"{meta['loadavg_start'][0]:.2f} at the start, {meta['loadavg_end'][0]:.2f} at the end. "
-            f"Command: `{meta['command']}`."]
+    out += ["", machine_line(meta)]
     return "\n".join(out) + "\n"
 
 
@@ -126,13 +142,18 @@ def main(argv=None) -> int:
             mine = [run_one(name, seed, args.threads, args.starts, args.warm_start, Path(tmp)) for seed in args.seeds]
             rows += mine
             summary.append(summarise(name, mine))
-    meta["loadavg_end"] = list(os.getloadavg())
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"{args.name}.json").write_text(json.dumps({"meta": meta, "rows": rows, "summary": summary}, indent=2) + "\n")
-    text = markdown(rows, summary, meta)
-    (args.out / f"{args.name}.md").write_text(text)
-    print(text)
+    write_results(args.out, args.name, rows, summary, meta, markdown)
     return 0
+
+
+def write_results(out: Path, name: str, rows: list[dict], summary: list[dict], meta: dict, markdown) -> None:
+    """OUT/NAME.json (meta, rows, summary) and OUT/NAME.md (``markdown(rows, summary, meta)``, also printed)."""
+    meta["loadavg_end"] = list(os.getloadavg())
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}.json").write_text(json.dumps({"meta": meta, "rows": rows, "summary": summary}, indent=2) + "\n")
+    text = markdown(rows, summary, meta)
+    (out / f"{name}.md").write_text(text)
+    print(text)
 
 
 if __name__ == "__main__":

@@ -39,7 +39,7 @@ from d2c import rundir, tasks
 from d2c.evaluate import simulate
 from d2c.policy import Policy
 from d2c.system import MujocoSystem
-from d2c.train import TrainConfig, initial_controls, train
+from d2c.train import TrainConfig, train
 
 # Table I of the paper (training seconds, D2C open / closed loop) and the
 # authors' D2C 2.0 logs (facts.md sections 1 and 2); None: not reported.
