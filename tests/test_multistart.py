@@ -281,3 +281,23 @@ def test_cli_refuses_bad_race_options_in_one_line(tmp_path: Path, flag: str, val
     r = d2c("train", "pendulum", "--out", "run", flag, value, cwd=tmp_path)
     assert r.returncode == 2 and r.stderr.strip() == f"d2c: error: {message}" and "Traceback" not in r.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_cli_says_when_a_plateau_was_left_and_what_to_try_when_not(tmp_path: Path):
+    from conftest import d2c
+
+    from d2c.taskfile import to_toml
+    from d2c.tasks._suite import suite_dir
+
+    config = {"horizon": 80, "control_dt": 0.01, "init_noise": 0.1,
+              "cost": {"control": 0.01, "term": [{"kind": "joint", "name": "hinge", "target": float(np.pi / 2),
+                                                  "running": 1.0, "terminal": 1000.0, "velocity_terminal": 100.0}]}}
+    (tmp_path / "finger.toml").write_text(to_toml(config, model=str(suite_dir() / "finger.xml")))
+    r = d2c("train", "finger.toml", "--out", "auto", "-q", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "note: the initial controls were a plateau (cost " in r.stderr and "--warm-start cem, 5 starts" in r.stderr
+    assert json.loads((tmp_path / "auto" / "summary.json").read_text())["plateau_fallback"]
+    r = d2c("train", "finger.toml", "--out", "none", "-q", "--warm-start", "none", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "note: the open loop did not move from its initial controls" in r.stderr and "--warm-start cem" in r.stderr
+    assert json.loads((tmp_path / "none" / "summary.json").read_text())["iterations"] == 0
