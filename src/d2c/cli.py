@@ -158,7 +158,9 @@ def train_cmd(
         1.0, help="Rewrite DIR/checkpoint.npz after an iteration at most this often (0: after every iteration)."
     ),
     starts: Optional[int] = typer.Option(None, help="Initial control sequences raced side by side (default: a rule by task, docs/multistart.md; 1: one start)."),
-    warm_start: str = typer.Option("auto", help="Stage before the race: auto, none, unwrap (angle goals without the wrap first), cem (sampling)."),
+    warm_start: str = typer.Option(
+        "auto", help="Stage before the race: auto, none, unwrap (angle goals without the wrap first), cem (sampling). "
+                     "auto: unwrap on angle goals, and cem when no start can take a step (a plateau)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     plot: bool = typer.Option(False, "--plot", help="Also draw the cost per iteration to DIR/cost.png."),
 ) -> None:
