@@ -238,9 +238,12 @@ def test_a_plateau_falls_back_to_the_sampled_warm_start_and_resumes_bit_for_bit(
     first = [st for st in states if st["ms_warm"]["kind"] == "unwrap"]
     sampled = [st for st in states if st["ms_warm"]["kind"] == "cem"]
     assert first and sampled and len(first) + len(sampled) == len(states)
+    assert all("plateau" not in st for st in first) and all(st["plateau"]["cost"] == s["plateau_cost"] for st in sampled)
     for state in (first[-1], sampled[len(sampled) // 2]):
         got = train(task, config, resume=state)
-        assert _same_policy(moved, got) and got.summary["plateau_fallback"]
+        assert _same_policy(moved, got)
+        same = ("plateau_fallback", "plateau_cost", "rollouts", "physics_steps", "final_cost", "race")
+        assert {k: got.summary[k] for k in same} == {k: s[k] for k in same}
 
 
 # ------------------------------------------------------------------ the CLI

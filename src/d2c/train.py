@@ -201,7 +201,6 @@ def train(
     rng = np.random.default_rng(config.seed)
     # Separate streams, so changing one stage's sample count leaves the others alone.
     rng_init, rng_open, rng_id = (np.random.default_rng(s) for s in rng.bit_generator.seed_seq.spawn(3))
-    race = None
     # A kernel load or compile is not training time; and before the BLAS limit, which holds only for the
     # libraries loaded when it is set (numba's load brings one more).
     _jit.prepare(_jit.problem_size(task.horizon, task.nx, task.nu))
@@ -209,28 +208,8 @@ def train(
         u0 = initial_controls(task, rng_init)
         problem = Problem.from_task(task, system)
         t0 = time.perf_counter()
-        # A checkpoint of the sampled warm start that follows a plateau (below) resumes that, not the first solve.
-        resumed_fallback = resume is not None and resume.get("ms_warm", {}).get("kind") == "cem" and warm != "cem"
-        plateau = None
-        if not resumed_fallback:
-            if n == 1 and warm == "none":
-                result = optimize.solve(method, problem, u0, opts, rng_open, callback, checkpoint=checkpoint,
-                                        resume=resume)
-            else:
-                result, race = starts.solve(method, problem, task, opts, n, warm, config.seed, u0, rng_open,
-                                            callback, checkpoint, resume)
-        # Only where the user left both to d2c: --starts 1 stays the plain single solve.
-        if resumed_fallback or (config.starts is None and config.warm_start == "auto"
-                                and starts.on_plateau(result, race, config.method)):
-            # No start moved: along its controls the controls barely change the cost (e.g. a finger that
-            # does not yet touch what it must turn), so no local step exists. Sample instead (docs/multistart.md).
-            plateau = None if resumed_fallback else result
-            n, warm = max(n, starts.PLATEAU_STARTS), "cem"
-            result, race = starts.solve(method, problem, task, opts, n, warm, config.seed, u0, rng_open, callback,
-                                        checkpoint, resume if resumed_fallback else None)
-            if plateau is not None:
-                result = replace(result, rollouts=result.rollouts + plateau.rollouts,
-                                             physics_steps=result.physics_steps + plateau.physics_steps)
+        result, race, n, warm, plateau = _open_loop(method, problem, task, opts, config, n, warm, u0, rng_open,
+                                                    callback, checkpoint, resume)
         t1 = time.perf_counter()
         K, A, B, id_rollouts = feedback_design(task, system, result, config, rng_id)
         t2 = time.perf_counter()
@@ -263,11 +242,46 @@ def train(
         "config": asdict(config),
         "starts": n,
         "warm_start": warm,
-        "plateau_fallback": plateau is not None or resumed_fallback,
-        "plateau_cost": None if plateau is None else plateau.cost,
+        "plateau_fallback": plateau is not None,
+        "plateau_cost": None if plateau is None else plateau["cost"],
         "race": race,
     }
     return TrainResult(policy=policy, open_loop=result, summary=summary)
+
+
+def _open_loop(method: ModuleType, problem: Problem, task: Task, opts: Any, config: TrainConfig, n: int, warm: str,
+               u0: np.ndarray, rng_open: np.random.Generator, callback: Callable | None,
+               checkpoint: Callable[[dict], None] | None,
+               resume: dict | None) -> tuple[OpenLoopResult, dict | None, int, str, dict | None]:
+    """The open-loop solve: one start, or a race of n. Where no start took a single step (a plateau: along
+    the initial controls the controls barely change the cost, e.g. a finger that does not yet touch what it
+    must turn, so no local step exists) and the user left both ``--starts`` and ``--warm-start`` to d2c,
+    the race again from the sampled warm start (cem) with at least PLATEAU_STARTS starts.
+
+    Returns (result, race record or None, starts, warm start, the plateau's cost, rollouts and physics
+    steps or None). The sampled race's checkpoints carry the plateau's record, so they resume that race.
+    """
+    plateau = None if resume is None else resume.get("plateau")
+    if plateau is None:
+        race = None
+        if n == 1 and warm == "none":
+            result = optimize.solve(method, problem, u0, opts, rng_open, callback, checkpoint=checkpoint, resume=resume)
+        else:
+            result, race = starts.solve(method, problem, task, opts, n, warm, config.seed, u0, rng_open, callback,
+                                        checkpoint, resume)
+        if not (config.starts is None and config.warm_start == "auto" and starts.on_plateau(result, race, config.method)):
+            return result, race, n, warm, None
+        plateau, resume = {"cost": result.cost, "rollouts": result.rollouts, "physics_steps": result.physics_steps}, None
+    n, warm = max(n, starts.PLATEAU_STARTS), "cem"
+
+    def save(d: dict) -> None:
+        checkpoint({**d, "plateau": plateau})
+
+    result, race = starts.solve(method, problem, task, opts, n, warm, config.seed, u0, rng_open, callback,
+                                save if checkpoint is not None else None, resume)
+    result = replace(result, rollouts=result.rollouts + plateau["rollouts"],
+                     physics_steps=result.physics_steps + plateau["physics_steps"])
+    return result, race, n, warm, plateau
 
 
 # ------------------------------------------------------- into a run directory
