@@ -219,7 +219,7 @@ def _finger_turn(horizon: int = 80):
     return build_task(load_spec("finger.xml"), config, name="finger")
 
 
-def test_a_plateau_falls_back_to_the_sampled_warm_start_and_resumes_bit_for_bit():
+def test_a_plateau_falls_back_to_the_sampled_warm_start_and_resumes_bit_for_bit(tmp_path: Path):
     task = _finger_turn()
     stuck = train(task, TrainConfig(task="finger", warm_start="none", threads=1))
     assert stuck.summary["iterations"] == 0 and stuck.summary["converged"]
@@ -239,6 +239,16 @@ def test_a_plateau_falls_back_to_the_sampled_warm_start_and_resumes_bit_for_bit(
     sampled = [st for st in states if st["ms_warm"]["kind"] == "cem"]
     assert first and sampled and len(first) + len(sampled) == len(states)
     assert all("plateau" not in st for st in first) and all(st["plateau"]["cost"] == s["plateau_cost"] for st in sampled)
+    # the sampled race is one stage with the plain cap: resuming below its iterations is refused
+    from d2c.train import TrainError, _resume_state, checkpoint_meta
+
+    late = sampled[-1]
+    at = max(len(late[f"s{i}/history"]) - 1 for i in late["race_alive"])
+    path = tmp_path / "checkpoint.npz"
+    write_npz(path, encode({"format": FORMAT, **checkpoint_meta(task, config)}, late))
+    lower = TrainConfig(task="finger", threads=1, max_iterations=at - 1)
+    with pytest.raises(TrainError, match=f"is at iteration {at} of its current stage, past --max-iterations {at - 1}"):
+        _resume_state(path, task, lower, tmp_path)
     for state in (first[-1], sampled[len(sampled) // 2]):
         got = train(task, config, resume=state)
         assert _same_policy(moved, got)

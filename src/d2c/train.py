@@ -332,8 +332,9 @@ def _resume_state(path: Path, task: Task, config: TrainConfig, out: Path) -> dic
             )
     # The cap only says when to stop: any cap the checkpoint has not passed continues the same run.
     cap, at = method_options(config)[1].max_iterations, _stage_iterations(state)
-    if state.get("race_stage") == 0 and _has_warm_stage(task, config):
-        cap = starts.warm_stage_cap(cap)  # the checkpoint is in the unwrapped stage, which has its own cap
+    # In the unwrapped stage, which has its own cap (not the sampled race after a plateau: one stage).
+    if state.get("race_stage") == 0 and "plateau" not in state and _has_warm_stage(task, config):
+        cap = starts.warm_stage_cap(cap)
     if cap < at:
         raise TrainError(
             f"{path} is at iteration {at}{' of its current stage' if 'race_alive' in state else ''}, past "
