@@ -7,6 +7,7 @@ it gives; racing only decides who goes on.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -191,7 +192,7 @@ def test_each_stage_has_its_own_iteration_cap(tmp_path: Path):
     """The unwrapped stage must converge: it gets warm_stage_cap(cap) iterations, the task's own stage the
     cap; a checkpoint in the unwrapped stage past the cap resumes (the CLI's check counts per stage)."""
     from d2c.starts import warm_stage_cap
-    from d2c.train import _resume_state, checkpoint_meta
+    from d2c.train import TrainError, _resume_state, checkpoint_meta
 
     task = tasks.load("pendulum")
     config = TrainConfig(task="pendulum", starts=3, warm_start="unwrap", seed=2, threads=1, max_iterations=4)
@@ -204,6 +205,14 @@ def test_each_stage_has_its_own_iteration_cap(tmp_path: Path):
     path = tmp_path / "checkpoint.npz"
     write_npz(path, encode({"format": FORMAT, **checkpoint_meta(task, config)}, late))
     assert _resume_state(path, task, config, tmp_path)["race_round"] == late["race_round"]
+    # below it the refusal names the cap the user must give (the unwrapped stage's is 5x it): 12 iterations
+    # in it need --max-iterations 3 (a cap of 15 there), 2 (10) is refused
+    twelve = next(s for s in states if s["race_stage"] == 0 and len(s[f"s{s['race_alive'][0]}/history"]) - 1 == 12)
+    write_npz(path, encode({"format": FORMAT, **checkpoint_meta(task, config)}, twelve))
+    assert _resume_state(path, task, dataclasses.replace(config, max_iterations=3), tmp_path) is not None
+    with pytest.raises(TrainError, match="is at iteration 12 of its unwrapped stage .*past --max-iterations 2; "
+                                         "resume with --max-iterations 3 or more"):
+        _resume_state(path, task, dataclasses.replace(config, max_iterations=2), tmp_path)
     got = train(task, config, resume=late)
     assert _same_policy(result, got)
 

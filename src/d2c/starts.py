@@ -163,14 +163,19 @@ def warm_stage_cap(max_iterations: int) -> int:
     return WARM_STAGE_ITERATIONS * max_iterations
 
 
+def has_warm_stage(task: Task, warm_start: str) -> bool:
+    """Whether a race with (resolved) warm start ``warm_start`` runs the unwrapped stage before the task's cost."""
+    return warm_start == "unwrap" and task.cost.goal_copies(task.x0) != [{}]
+
+
 def stages(task: Task, problem: Problem, n: int, warm_start: str,
            max_iterations: int) -> tuple[list[multistart.Stage], list[dict]]:
     """The race's stages and every start's unwrapped goal ({} without the unwrap stage); the final stage
     has the optimiser's iteration cap ``max_iterations``, the unwrapped one :func:`warm_stage_cap`."""
     final = multistart.Stage([problem] * n)
-    copies = task.cost.goal_copies(task.x0)
-    if warm_start != "unwrap" or copies == [{}]:
+    if not has_warm_stage(task, warm_start):
         return [final], [{} for _ in range(n)]
+    copies = task.cost.goal_copies(task.x0)
     goals = [copies[k % len(copies)] for k in range(n)]
     # one problem per goal copy, shared: starts on the same problem can merge
     per_copy = [dataclasses.replace(problem, cost=task.cost.with_targets(c)) for c in copies]

@@ -195,8 +195,7 @@ def train(
         raise TrainError(f"--starts must be a whole number >= 1, got {config.starts!r}")
     if config.warm_start not in starts.WARM_STARTS:
         raise TrainError(f"--warm-start must be one of {', '.join(starts.WARM_STARTS)}, got {config.warm_start!r}")
-    n = config.starts if config.starts is not None else starts.default_starts(task, config.method)
-    warm = starts.resolve_warm_start(config.warm_start, task, n)
+    n, warm = _starts_and_warm(task, config)
     check_memory(task, config)
     rng = np.random.default_rng(config.seed)
     # Separate streams, so changing one stage's sample count leaves the others alone.
@@ -333,21 +332,24 @@ def _resume_state(path: Path, task: Task, config: TrainConfig, out: Path) -> dic
     # The cap only says when to stop: any cap the checkpoint has not passed continues the same run.
     cap, at = method_options(config)[1].max_iterations, _stage_iterations(state)
     # In the unwrapped stage, which has its own cap (not the sampled race after a plateau: one stage).
-    if state.get("race_stage") == 0 and "plateau" not in state and _has_warm_stage(task, config):
-        cap = starts.warm_stage_cap(cap)
-    if cap < at:
+    warm_stage = (state.get("race_stage") == 0 and "plateau" not in state
+                  and starts.has_warm_stage(task, _starts_and_warm(task, config)[1]))
+    limit = starts.warm_stage_cap(cap) if warm_stage else cap
+    if limit < at:
+        need = -(-at // starts.WARM_STAGE_ITERATIONS) if warm_stage else at
+        where = f" of its unwrapped stage (cap: {starts.WARM_STAGE_ITERATIONS}x --max-iterations)" if warm_stage else (
+            " of its current stage" if "race_alive" in state else "")
         raise TrainError(
-            f"{path} is at iteration {at}{' of its current stage' if 'race_alive' in state else ''}, past "
-            f"--max-iterations {cap}; resume with --max-iterations {at} or more "
-            "(or start over with --overwrite)"
+            f"{path} is at iteration {at}{where}, past --max-iterations {cap}; resume with --max-iterations "
+            f"{need} or more (or start over with --overwrite)"
         )
     return state
 
 
-def _has_warm_stage(task: Task, config: TrainConfig) -> bool:
-    """Whether the run races through the unwrapped stage before the task's own cost."""
+def _starts_and_warm(task: Task, config: TrainConfig) -> tuple[int, str]:
+    """The number of starts and the resolved warm start of a run (before any plateau)."""
     n = config.starts if config.starts is not None else starts.default_starts(task, config.method)
-    return starts.resolve_warm_start(config.warm_start, task, n) == "unwrap" and task.cost.goal_copies(task.x0) != [{}]
+    return n, starts.resolve_warm_start(config.warm_start, task, n)
 
 
 def _stage_iterations(state: dict) -> int:
