@@ -47,18 +47,16 @@ import argparse
 import copy
 import math
 import os
-import platform
 import statistics
 import sys
 import tempfile
-import time
 import warnings
 from pathlib import Path
 
 import mujoco
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from seeds import machine_line, row_lines, train_and_replay, write_results  # noqa: E402
+from seeds import machine_line, row_lines, start_meta, train_and_replay, write_results  # noqa: E402
 
 from d2c import taskfile  # noqa: E402
 from d2c.tasks import cartpole  # noqa: E402
@@ -237,9 +235,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     ap.add_argument("--keep", type=Path, default=None, help="write the task files and models here and keep them")
     args = ap.parse_args(argv)
-    meta = {"command": "PYTHONPATH=src python benchmarks/heldout.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-            "cpu_count": os.cpu_count(), "platform": platform.platform(), "mujoco": mujoco.__version__,
-            "loadavg_start": list(os.getloadavg()), "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    meta = start_meta("heldout.py", argv)
     rows, summary = [], []
     with tempfile.TemporaryDirectory() as tmp:
         files = args.keep or Path(tmp) / "tasks"

@@ -133,9 +133,7 @@ def main(argv=None) -> int:
     ap.add_argument("--name", default="seeds", help="output file names: NAME.json, NAME.md")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = ap.parse_args(argv)
-    meta = {"command": "PYTHONPATH=src python benchmarks/seeds.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-            "cpu_count": os.cpu_count(), "platform": platform.platform(), "mujoco": mujoco.__version__,
-            "loadavg_start": list(os.getloadavg()), "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    meta = start_meta("seeds.py", argv)
     rows, summary = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.tasks:
@@ -144,6 +142,13 @@ def main(argv=None) -> int:
             summary.append(summarise(name, mine))
     write_results(args.out, args.name, rows, summary, meta, markdown)
     return 0
+
+
+def start_meta(script: str, argv: list[str] | None) -> dict:
+    """The machine and command of a run of benchmarks/SCRIPT, and the load at its start."""
+    return {"command": f"PYTHONPATH=src python benchmarks/{script} " + " ".join(argv if argv is not None else sys.argv[1:]),
+            "cpu_count": os.cpu_count(), "platform": platform.platform(), "mujoco": mujoco.__version__,
+            "loadavg_start": list(os.getloadavg()), "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 
 def write_results(out: Path, name: str, rows: list[dict], summary: list[dict], meta: dict, markdown) -> None:
