@@ -1,15 +1,20 @@
 """A MuJoCo *error* (not a warning) in a rollout: a MujocoError, one line in the CLI, the process alive.
 
-The model: a cart pushed into a wall, with ``<size memory="6500"/>``. Free, it
-needs little memory; once it touches the wall, the constraint solver's stack
+The model: a cart pushed into a wall, with a small ``<size memory="..."/>``. Free,
+it needs little memory; once it touches the wall, the constraint solver's stack
 does not fit and MuJoCo raises "mj_stackAlloc: out of memory" (an error: with
-less memory it would warn that the arena is full instead, with more it is fine).
-Before d2c guarded its rollouts this ended the whole process (exit 1, MuJoCo's
-lines on stderr, a fresh run's lock file and MUJOCO_LOG.TXT left behind).
+somewhat less memory it would warn that the arena is full instead, with more it
+is fine). Before d2c guarded its rollouts this ended the whole process (exit 1,
+MuJoCo's lines on stderr, a fresh run's lock file and MUJOCO_LOG.TXT left behind).
+
+How much memory is too small depends on the MuJoCo release (6500 bytes on 4.0.1,
+1100 on 4.2.0), so the sizes are found by probing the installed one
+(:func:`memory_sizes`), not written down.
 """
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import mujoco
@@ -36,8 +41,8 @@ WALLED_XML = """<mujoco model="walled">
   <actuator><motor name="push" joint="x" gear="1" ctrlrange="-1 1"/></actuator>
 </mujoco>
 """
-TOO_SMALL = "6500"
 STACK_MESSAGE = "mj_stackAlloc: out of memory"
+ENOUGH = "64K"
 
 # Reach x = 0.5 in 1.5 s. With the wall at 0.72 the free cart never touches it, but one of
 # iLQR's closed-loop line-search candidates does (the open-loop rollouts before it do not).
@@ -58,12 +63,56 @@ velocity_terminal = 10.0
 THROWN = "[initial]\nqvel = [3.0]"
 
 
-def walled_model(memory: str = TOO_SMALL, wall: float = 0.72) -> mujoco.MjModel:
-    return mujoco.MjModel.from_xml_string(WALLED_XML.format(memory=memory, wall=wall))
+def _thrown_outcome(memory: int, wall: float) -> str:
+    """What 300 plain mj_steps of the cart thrown at the wall (qvel 3, full push) give:
+    ``error`` (the stack message, mid-trajectory), ``warning``, ``ok``, or ``other``."""
+    try:
+        model = mujoco.MjModel.from_xml_string(WALLED_XML.format(memory=memory, wall=wall))
+    except ValueError:
+        return "other"  # too small to load at all
+    d = mujoco.MjData(model)
+    d.qvel[0], d.ctrl[0] = 3.0, 1.0
+    for t in range(300):
+        try:
+            mujoco.mj_step(model, d)
+        except mujoco.FatalError as exc:
+            return "error" if STACK_MESSAGE in str(exc) and t >= 15 else "other"
+        if any(w.number for w in d.warning):
+            return "warning"
+    return "ok"
 
 
-def write_task(folder: Path, memory: str = TOO_SMALL, initial: str = "") -> Path:
-    (folder / "walled.xml").write_text(WALLED_XML.format(memory=memory, wall=0.72))
+@functools.cache
+def memory_sizes() -> tuple[str, str]:
+    """(too small, warns): the smallest ``<size memory>`` (bytes, in steps of 100) with which the free cart runs
+    clean but the cart at the wall raises the stack error, and one with which it only warns that the arena is
+    full. Probed on the installed MuJoCo; the far wall (x = 100) is never reached."""
+    with MujocoWarnings():  # collected, not printed (nor written to MUJOCO_LOG.TXT)
+        return _probe_sizes()
+
+
+def _probe_sizes() -> tuple[str, str]:
+    too_small = warns = None
+    for memory in range(100, 20001, 100):
+        if _thrown_outcome(memory, wall=100.0) != "ok":
+            continue
+        hit = _thrown_outcome(memory, wall=0.72)
+        if hit == "warning" and warns is None:
+            warns = memory
+        if hit == "error" and too_small is None:
+            too_small = memory
+        if too_small is not None and warns is not None:
+            return str(too_small), str(warns)
+    raise AssertionError(f"no memory size makes this MuJoCo raise the stack error on contact only "
+                         f"(too small: {too_small}, warns: {warns})")
+
+
+def walled_model(memory: str | None = None, wall: float = 0.72) -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_string(WALLED_XML.format(memory=memory or memory_sizes()[0], wall=wall))
+
+
+def write_task(folder: Path, memory: str | None = None, initial: str = "") -> Path:
+    (folder / "walled.xml").write_text(WALLED_XML.format(memory=memory or memory_sizes()[0], wall=0.72))
     (folder / "walled.toml").write_text(WALLED_TOML.format(initial=initial))
     return folder / "walled.toml"
 
@@ -72,19 +121,20 @@ def python_error_step(model: mujoco.MjModel, qvel: float, u: float, substeps: in
     """The control step at which plain mj_step (the bindings) raises MuJoCo's error."""
     d = mujoco.MjData(model)
     d.qvel[0], d.ctrl[0] = qvel, u
-    for t in range(1000):
-        for _ in range(substeps):
-            try:
-                mujoco.mj_step(model, d)
-            except mujoco.FatalError as exc:
-                assert STACK_MESSAGE in str(exc)
-                return t
+    with MujocoWarnings():  # an arena warning may come first (4.2.0): not printed, nor in MUJOCO_LOG.TXT
+        for t in range(1000):
+            for _ in range(substeps):
+                try:
+                    mujoco.mj_step(model, d)
+                except mujoco.FatalError as exc:
+                    assert STACK_MESSAGE in str(exc)
+                    return t
     raise AssertionError("no MuJoCo error")
 
 
 def test_the_model_really_raises_a_mujoco_error_only_on_contact():
     assert python_error_step(walled_model(), qvel=3.0, u=1.0, substeps=5) >= 3  # mid-trajectory, not at once
-    model = walled_model(memory="64K")  # enough memory: the same push just bounces off the wall
+    model = walled_model(memory=ENOUGH)  # enough memory: the same push just bounces off the wall
     d = mujoco.MjData(model)
     d.qvel[0] = 3.0
     for _ in range(300):
@@ -106,6 +156,14 @@ def pushed(n: int, horizon: int, which: int) -> np.ndarray:
     return u
 
 
+@pytest.fixture(autouse=True)
+def collected_warnings():
+    """MuJoCo 4.2.0 warns that the arena is full just before the stack error: collected, so that the
+    rollouts called here without d2c's CLI around them neither print it nor write MUJOCO_LOG.TXT."""
+    with MujocoWarnings() as warnings:
+        yield warnings
+
+
 @pytest.fixture(params=["compile", "interpret"])
 def jit(request, monkeypatch):
     """The compiled closed-loop kernel, and its interpreted twin (d2c._jit), which must fail the same way."""
@@ -125,7 +183,8 @@ def test_closed_loop_raises_mujoco_error_at_the_step_plain_mujoco_fails(nthread,
     assert exc.step == python_error_step(model, qvel=3.0, u=1.0, substeps=5)
     assert STACK_MESSAGE in exc.mujoco_message and "\n" not in str(exc)
     assert str(exc).startswith(f"MuJoCo error in a closed-loop rollout at control step {exc.step}: {STACK_MESSAGE}")
-    assert str(exc).endswith('raise <size memory="..."/> in the model (now 6500; MuJoCo\'s arena and stack share it)')
+    assert str(exc).endswith(f'raise <size memory="..."/> in the model (now {memory_sizes()[0]}; MuJoCo\'s arena and '
+                             "stack share it)")
 
 
 def test_after_a_mujoco_error_the_same_system_gives_the_same_results_as_a_fresh_one(jit):
@@ -170,7 +229,7 @@ def test_open_loop_and_one_step_rollouts_raise_mujoco_error(nthread):
 def test_warnings_of_guarded_rollouts_still_reach_the_warning_hook(jit):
     # Less memory: the contacts do not fit the arena, which MuJoCo only warns about. The
     # guard's handler passes warnings on to the handler they went to before.
-    model = walled_model(memory="4000")
+    model = walled_model(memory=memory_sizes()[1])
     with MujocoSystem(model, substeps=5, nthread=2) as system, MujocoWarnings() as warnings:
         out, _ = system.closed_loop(thrown(system, 2, which=1), pushed(2, 40, 1), None, np.zeros((40, 2)),
                                     [-1.0], [1.0])
@@ -187,8 +246,9 @@ def assert_left_as_it_was(folder: Path, names: list[str]) -> None:
 def test_train_stops_with_one_line_when_mujoco_errors_in_an_open_loop_rollout(tmp_path: Path) -> None:
     write_task(tmp_path, initial=THROWN)
     r = d2c("train", "walled.toml", "--out", "run", cwd=tmp_path)
-    assert_one_line_error(r, "MuJoCo error in an open-loop rollout", STACK_MESSAGE, "narena = 6500",
-                          'raise <size memory="..."/> in the model (now 6500')
+    too_small = memory_sizes()[0]
+    assert_one_line_error(r, "MuJoCo error in an open-loop rollout", STACK_MESSAGE, f"narena = {too_small}",
+                          f'raise <size memory="..."/> in the model (now {too_small}')
     assert_left_as_it_was(tmp_path, ["walled.toml", "walled.xml"])
 
 
@@ -196,11 +256,11 @@ def test_train_stops_with_one_line_when_mujoco_errors_in_the_compiled_closed_loo
     write_task(tmp_path)
     r = d2c("train", "walled.toml", "--out", "run", cwd=tmp_path)
     line = assert_one_line_error(r, "MuJoCo error in a closed-loop rollout at control step ", STACK_MESSAGE,
-                                 'raise <size memory="..."/> in the model (now 6500')
+                                 f'raise <size memory="..."/> in the model (now {memory_sizes()[0]}')
     assert "ERROR" not in r.stderr.replace(line, "") and not r.stdout.strip()
     assert_left_as_it_was(tmp_path, ["walled.toml", "walled.xml"])
     # the same task with enough memory trains
-    write_task(tmp_path, memory="64K")
+    write_task(tmp_path, memory=ENOUGH)
     r = d2c("train", "walled.toml", "--out", "run", "-q", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "run" / "policy.npz").is_file()
@@ -213,7 +273,7 @@ def test_a_resume_that_meets_a_mujoco_error_keeps_the_checkpoint_byte_for_byte(t
     twin.mkdir()
     config = TrainConfig(task="walled.toml", max_iterations=3)
     states = []
-    train(taskfile.load(write_task(twin, memory="64K", initial=THROWN)), config, checkpoint=states.append)
+    train(taskfile.load(write_task(twin, memory=ENOUGH, initial=THROWN)), config, checkpoint=states.append)
     task = taskfile.load(write_task(tmp_path, initial=THROWN))
     ckpt = Checkpointer(tmp_path / "run", checkpoint_meta(task, config), min_seconds=0)
     ckpt(states[0])
@@ -240,7 +300,7 @@ def test_the_guard_is_built_here_and_its_unguarded_fallback_steps_as_mj_step():
     engine.finalize_object()
     step = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_uint64, ctypes.c_uint64, ctypes.c_int64, ctypes.c_uint64)(
         engine.get_function_address(_mjguard.SYMBOL))
-    model = walled_model(memory="64K")
+    model = walled_model(memory=ENOUGH)
     mine, ref = mujoco.MjData(model), mujoco.MjData(model)
     mine.qvel[0] = ref.qvel[0] = 3.0
     assert step(model._address, mine._address, 70, 0) == 0
