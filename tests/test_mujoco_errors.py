@@ -7,9 +7,10 @@ somewhat less memory it would warn that the arena is full instead, with more it
 is fine). Before d2c guarded its rollouts this ended the whole process (exit 1,
 MuJoCo's lines on stderr, a fresh run's lock file and MUJOCO_LOG.TXT left behind).
 
-How much memory is too small depends on the MuJoCo release (6500 bytes on 4.0.1,
-1100 on 4.2.0), so the sizes are found by probing the installed one
-(:func:`memory_sizes`), not written down.
+Which sizes do that depends on the MuJoCo release (the probe finds 1400 bytes on
+4.0.1, 1100 on 4.2.0, which also warns that the arena is full just before the
+error; a fixed 6500 worked on 4.0.1 only), so they are found by probing the
+installed one (:func:`memory_sizes`), not written down.
 """
 
 from __future__ import annotations
