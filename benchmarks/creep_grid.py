@@ -28,39 +28,54 @@ MUS = (0.0, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
 ALPHAS = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 0.003)
 
 
+def grid(name: str, at: list[int], seed: int = 0) -> list[dict]:
+    """One record per probed iteration: cost, mu, the last step, and per mu the gains (actual cost
+    decreases) over ALPHAS and actual / predicted at the smallest alpha (None where the pass failed)."""
+    task = tasks.load(name)
+    # the streams of d2c.train.train: initial controls, open loop, identification
+    rng_init, rng_open, _ = (np.random.default_rng(s) for s in np.random.default_rng(seed).bit_generator.seed_seq.spawn(3))
+    options = ilqr.ILQROptions()
+    alphas = np.array(ALPHAS)
+    records = []
+    with task.system(1) as system:
+        problem = Problem.from_task(task, system)
+        state = ilqr.init(problem, initial_controls(task, rng_init), options, rng_open)
+        for target in sorted(at):
+            while state.iteration < target and not state.done:
+                state = ilqr.step(problem, state, options)
+            derivatives = problem.cost.derivatives(state.x, state.u, state.sensordata)
+            rows = []
+            for mu in MUS:
+                bp = ilqr_backward(state.A, state.B, *derivatives, None, mu, problem.control_low - state.u,
+                                   problem.control_high - state.u, state.k_warm, options.regularization)
+                if bp.failed_at >= 0:
+                    rows.append({"mu": mu, "gains": None, "ratio": None})
+                    continue
+                J = serve(system, forward(problem, state, bp, alphas, Counts()))[0]
+                gains = state.cost - J
+                rows.append({"mu": mu, "gains": gains.tolist(),
+                             "ratio": float(gains[-1] / predicted_decrease(bp, alphas)[-1])})
+            records.append({"iteration": state.iteration, "cost": state.cost, "mu": state.mu,
+                            "last_alpha": state.last_alpha, "last_decrease": state.last_decrease, "rows": rows})
+    return records
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("task")
     parser.add_argument("--at", nargs="+", type=int, default=[30, 60, 100], help="iterations to probe at")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    task = tasks.load(args.task)
-    # the streams of d2c.train.train: initial controls, open loop, identification
-    rng_init, rng_open, _ = (np.random.default_rng(s)
-                             for s in np.random.default_rng(args.seed).bit_generator.seed_seq.spawn(3))
-    options = ilqr.ILQROptions()
-    alphas = np.array(ALPHAS)
-    with task.system(1) as system:
-        problem = Problem.from_task(task, system)
-        state = ilqr.init(problem, initial_controls(task, rng_init), options, rng_open)
-        for at in sorted(args.at):
-            while state.iteration < at and not state.done:
-                state = ilqr.step(problem, state, options)
-            derivatives = problem.cost.derivatives(state.x, state.u, state.sensordata)
-            print(f"\n{args.task} seed {args.seed}, iteration {state.iteration}: cost {state.cost:.6g}, mu {state.mu:.3g}, "
-                  f"last step alpha {state.last_alpha:g} gained {state.last_decrease:.3g}")
-            print("| mu | " + " | ".join(f"alpha {a:g}" for a in ALPHAS) + " | actual / predicted at the smallest alpha |")
-            print("|---" * (len(ALPHAS) + 2) + "|")
-            for mu in MUS:
-                bp = ilqr_backward(state.A, state.B, *derivatives, None, mu, problem.control_low - state.u,
-                                   problem.control_high - state.u, state.k_warm, options.regularization)
-                if bp.failed_at >= 0:
-                    print(f"| {mu:g} | " + " | ".join("-" for _ in ALPHAS) + " | backward pass failed |")
-                    continue
-                J = serve(system, forward(problem, state, bp, alphas, Counts()))[0]
-                gain = state.cost - J
-                ratio = gain[-1] / predicted_decrease(bp, alphas)[-1]
-                print(f"| {mu:g} | " + " | ".join(f"{g:.3g}" for g in gain) + f" | {ratio:.3f} |")
+    for rec in grid(args.task, args.at, args.seed):
+        print(f"\n{args.task} seed {args.seed}, iteration {rec['iteration']}: cost {rec['cost']:.6g}, mu {rec['mu']:.3g}, "
+              f"last step alpha {rec['last_alpha']:g} gained {rec['last_decrease']:.3g}")
+        print("| mu | " + " | ".join(f"alpha {a:g}" for a in ALPHAS) + " | actual / predicted at the smallest alpha |")
+        print("|---" * (len(ALPHAS) + 2) + "|")
+        for row in rec["rows"]:
+            if row["gains"] is None:
+                print(f"| {row['mu']:g} | " + " | ".join("-" for _ in ALPHAS) + " | backward pass failed |")
+            else:
+                print(f"| {row['mu']:g} | " + " | ".join(f"{g:.3g}" for g in row["gains"]) + f" | {row['ratio']:.3f} |")
 
 
 if __name__ == "__main__":

@@ -43,6 +43,20 @@ def test_variants_counts_are_those_of_a_single_start():
     assert (again["cost"], again["physics_steps"]) == (row["cost"], row["physics_steps"])
 
 
+def test_creep_grid_sees_the_pendulum_model_right_locally_and_at_full_steps():
+    # iLQR's own quadratic model predicts small steps: actual / predicted -> 1 at the smallest step size;
+    # unlike the swimmer's, the pendulum's model reaches to the full step at mu = 0 (gains grow with alpha).
+    creep_grid = _load("creep_grid")
+    (rec,) = creep_grid.grid("pendulum", [3])
+    assert rec["iteration"] == 3
+    rows = {row["mu"]: row for row in rec["rows"]}
+    assert set(rows) == set(creep_grid.MUS) and all(row["ratio"] is not None for row in rec["rows"])
+    assert rows[0.0]["ratio"] == pytest.approx(1.0, abs=0.02)
+    assert all(0.75 < row["ratio"] < 1.25 for row in rec["rows"])
+    gains = rows[0.0]["gains"]  # over ALPHAS, largest first
+    assert all(g > 0 for g in gains) and gains == sorted(gains, reverse=True)
+
+
 def test_heldout_writes_loadable_task_files_and_solves_the_small_ones(tmp_path):
     # Every held-out task is a task file d2c loads as a user's would; the two single-start ones are
     # solved on a replay of the saved policy (the cart-pole variants race for 7-14 s: the benchmark's job).
