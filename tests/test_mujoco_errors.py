@@ -122,14 +122,13 @@ def python_error_step(model: mujoco.MjModel, qvel: float, u: float, substeps: in
     """The control step at which plain mj_step (the bindings) raises MuJoCo's error."""
     d = mujoco.MjData(model)
     d.qvel[0], d.ctrl[0] = qvel, u
-    with MujocoWarnings():  # an arena warning may come first (4.2.0): not printed, nor in MUJOCO_LOG.TXT
-        for t in range(1000):
-            for _ in range(substeps):
-                try:
-                    mujoco.mj_step(model, d)
-                except mujoco.FatalError as exc:
-                    assert STACK_MESSAGE in str(exc)
-                    return t
+    for t in range(1000):  # (an arena warning may come first: collected by the module's fixture)
+        for _ in range(substeps):
+            try:
+                mujoco.mj_step(model, d)
+            except mujoco.FatalError as exc:
+                assert STACK_MESSAGE in str(exc)
+                return t
     raise AssertionError("no MuJoCo error")
 
 
