@@ -251,3 +251,40 @@ def test_without_replans_the_episodes_are_the_lqr_closed_loop(trained):
     assert ep.replans.sum() == 0
     np.testing.assert_allclose(ep.x, out.x, rtol=0, atol=1e-9)
     np.testing.assert_allclose(ep.sensordata, out.sensordata[:, -1], rtol=0, atol=1e-9)
+
+
+def _evaluations_one_lane_and_lanes(task, policy, levels, runs, monkeypatch):
+    import d2c.evaluate as ev
+
+    opts = ReplanOptions(mode="threshold", threshold=0.3, iterations=2)
+    with task.system(2) as system:
+        # the LQR loop first: it runs the compiled closed loop, which starts numba's threading layer
+        lanes = evaluate(system, policy, task.cost, task.x0, levels, runs, seed=5, replan=(task, opts))
+        if ev.replanning_lanes(system, len(levels)) < 2:
+            pytest.skip("numba's threading layer here cannot run two lanes")
+        with monkeypatch.context() as m:
+            m.setattr(ev, "replanning_lanes", lambda system, levels: 1)
+            one = evaluate(system, policy, task.cost, task.x0, levels, runs, seed=5, replan=(task, opts))
+    for r in (lanes, one):
+        r.pop("replanning_seconds_per_step")
+    return one, lanes
+
+
+def test_levels_replanned_in_two_lanes_give_the_one_lane_result_bit_for_bit(trained, monkeypatch):
+    task, policy = trained["cartpole"]
+    one, lanes = _evaluations_one_lane_and_lanes(task, policy, np.array([0.2, 0.6, 1.0]), 6, monkeypatch)
+    assert lanes == one
+    assert all(e["replanning"]["replans_per_run"] > 0 for e in one["levels"])
+
+
+def test_lanes_with_a_position_term_in_the_cost_give_the_one_lane_result(pendulum_dir, monkeypatch):
+    # a cost with a position term uses batched Jacobians (MjData inside), which each lane has its own copy of;
+    # this checks the lanes' result with such a cost (the race a shared one risks is too rare to provoke)
+    from d2c import taskfile
+
+    task = taskfile.load(pendulum_dir / "task.toml")
+    assert task.cost.positions
+    policy = train(task, TrainConfig(task="task.toml", threads=2)).policy
+    one, lanes = _evaluations_one_lane_and_lanes(task, policy, np.array([0.3, 0.6, 0.9, 1.2]), 8, monkeypatch)
+    assert lanes == one
+    assert sum(e["replanning"]["replans_per_run"] for e in one["levels"]) > 0

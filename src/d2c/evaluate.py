@@ -9,6 +9,8 @@ one compiled batch (see :meth:`d2c.system.MujocoSystem.closed_loop`).
 from __future__ import annotations
 
 import dataclasses
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -147,20 +149,67 @@ def evaluate(
 
 def _replanning(system: MujocoSystem, policy: Policy, replan: tuple[Any, Any], x0: np.ndarray, levels: np.ndarray,
                 w: np.ndarray, u_max: float):
-    """Terminal errors, diverged, re-solves and kept re-solves, each (L, runs), and seconds per replan."""
+    """Terminal errors, diverged, re-solves and kept re-solves, each (L, runs), and seconds per replan.
+
+    The levels run in :func:`replanning_lanes` lanes side by side, each on its own one-thread
+    simulator and its own copy of the cost, taking the next level when done: a replan is mostly
+    Python between small batched simulator calls, so one lane's Python runs while the other's
+    physics does (cart-pole, two levels of 40 runs: 1.56x faster than one lane on two threads).
+    Each level's result does not depend on the lane or the order (the replanner's streams are keyed
+    on run and step), so it is bit for bit the one-lane result. The seconds per replan are wall
+    times, so with two lanes they include waiting for the other lane's Python.
+    """
     from d2c.replan import Replanner, run_episodes
 
     task, options = replan
-    err, div, replans, kept, seconds = [], [], [], [], []
-    for i, eps in enumerate(levels):
-        opts = dataclasses.replace(options, noise_std=float(eps) * u_max)
-        ep = run_episodes(Replanner(task, policy, opts, system=system), float(eps) * u_max * w[i], x0=x0)
-        err.append(task.cost.terminal_error(ep.x[:, -1], ep.sensordata))
-        div.append(ep.diverged)
-        replans.append(ep.replans)
-        kept.append(ep.kept)
-        seconds += ep.replan_seconds
-    return np.array(err), np.array(div), np.array(replans), np.array(kept), seconds
+
+    def level(i: int, lane_system: MujocoSystem, lane_task: Any):
+        opts = dataclasses.replace(options, noise_std=float(levels[i]) * u_max)
+        return run_episodes(Replanner(lane_task, policy, opts, system=lane_system), float(levels[i]) * u_max * w[i],
+                            x0=x0)
+
+    lanes = replanning_lanes(system, len(levels))
+    if lanes == 1:
+        episodes = [level(i, system, task) for i in range(len(levels))]
+    else:
+        local, made = threading.local(), []
+        lock = threading.Lock()
+
+        def in_lane(i: int):
+            if not hasattr(local, "system"):
+                local.system = MujocoSystem(system.model, system.substeps, nthread=1)
+                # the cost's batched Jacobians hold MjData: one cost per lane
+                local.task = dataclasses.replace(task, cost=dataclasses.replace(task.cost))
+                with lock:
+                    made.append(local.system)
+            return level(i, local.system, local.task)
+
+        try:
+            with ThreadPoolExecutor(max_workers=lanes) as pool:
+                episodes = list(pool.map(in_lane, range(len(levels))))
+        finally:
+            for lane_system in made:
+                lane_system.close()
+    err = [task.cost.terminal_error(ep.x[:, -1], ep.sensordata) for ep in episodes]
+    seconds = [s for ep in episodes for s in ep.replan_seconds]
+    return (np.array(err), np.array([ep.diverged for ep in episodes]), np.array([ep.replans for ep in episodes]),
+            np.array([ep.kept for ep in episodes]), seconds)
+
+
+def replanning_lanes(system: MujocoSystem, levels: int) -> int:
+    """Lanes for the replanning levels: one per rollout thread of ``system`` (at most one per level), where
+    numba's threading layer lets two threads launch the compiled closed loop at once (``omp``, ``tbb``; not
+    ``workqueue``, and not before a compiled kernel has run: then one lane, as before)."""
+    lanes = min(int(system.nthread), int(levels))
+    if lanes < 2:
+        return 1
+    try:
+        import numba
+
+        layer = numba.threading_layer()
+    except (ImportError, ValueError):  # no parallel kernel has run yet (the cache was cold): one lane
+        return 1
+    return lanes if layer in ("omp", "tbb") else 1
 
 
 def table_lines(result: dict) -> list[str]:
