@@ -12,7 +12,7 @@ import pytest
 from conftest import d2c
 
 from d2c import tasks
-from d2c.evaluate import evaluate
+from d2c.evaluate import evaluate, replanning_lanes
 from d2c.replan import Replanner, ReplanOptions, run_episodes
 from d2c.train import TrainConfig, train
 
@@ -288,3 +288,74 @@ def test_lanes_with_a_position_term_in_the_cost_give_the_one_lane_result(pendulu
     one, lanes = _evaluations_one_lane_and_lanes(task, policy, np.array([0.3, 0.6, 0.9, 1.2]), 8, monkeypatch)
     assert lanes == one
     assert sum(e["replanning"]["replans_per_run"] for e in one["levels"]) > 0
+
+
+def test_a_set_stop_event_ends_the_episodes_at_the_next_step(trained):
+    import threading
+
+    from d2c.replan import Stopped
+
+    task, policy = trained["pendulum"]
+    stop = threading.Event()
+    stop.set()
+    with task.system(1) as system, pytest.raises(Stopped, match="control step 0"):
+        run_episodes(Replanner(task, policy, ReplanOptions(), system=system), np.zeros((2, task.horizon, task.nu)),
+                     stop=stop)
+
+
+def test_an_error_in_one_lane_ends_the_evaluation_and_stops_the_other(trained, monkeypatch):
+    import time
+
+    import d2c.replan as rp
+
+    task, policy = trained["cartpole"]
+    u_max = float(np.max(np.abs(policy.u_nominal)))  # evaluate's noise scale
+    ended_after, failed = [], []
+    real = rp.run_episodes
+
+    def flaky(replanner, noise, x0=None, stop=None):
+        if replanner.options.noise_std > 0.8 * u_max:  # the 100 % level fails at once
+            failed.append(time.perf_counter())
+            raise RuntimeError("lane failure")
+        while failed == [] and not stop.is_set():  # the other lane: still running when the error comes
+            time.sleep(0.01)
+        try:
+            return real(replanner, noise, x0, stop)
+        finally:
+            ended_after.append(time.perf_counter() - failed[0])
+
+    monkeypatch.setattr(rp, "run_episodes", flaky)
+    with task.system(2) as system:
+        evaluate(system, policy, task.cost, task.x0, np.array([0.0]), 2, seed=0, loops=("closed_loop",))  # the kernel
+        if replanning_lanes(system, 2) < 2:
+            pytest.skip("numba's threading layer here cannot run two lanes")
+        with pytest.raises(RuntimeError, match="lane failure"):
+            evaluate(system, policy, task.cost, task.x0, np.array([0.5, 1.0]), 200, seed=0,
+                     replan=(task, ReplanOptions(mode="always")), loops=())
+    # the 0.5 level of 200 runs in mode always takes many seconds: it was stopped, not finished
+    assert len(ended_after) == 1 and ended_after[0] < 5.0, ended_after
+
+
+def test_ctrl_c_during_replanning_lanes_exits_at_once_with_one_line_and_no_file(run_dir):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    # as in test_compare: restore Python's SIGINT handler, which a background shell hands down ignored
+    terminal = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+                "sys.argv[0] = 'd2c'; runpy.run_module('d2c.cli', run_name='__main__')")
+    target = run_dir / "evaluation.json"
+    target.unlink(missing_ok=True)
+    proc = subprocess.Popen([sys.executable, "-c", terminal, "evaluate", str(run_dir), "--runs", "300", "--noise",
+                             "0:1:0.05", "--replan", "always"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    time.sleep(10)  # well into the replanning (21 levels x 300 runs: minutes)
+    assert proc.poll() is None
+    sent = time.time()
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and time.time() - sent < 20, err
+    assert err.strip().splitlines()[-1] == "d2c: error: interrupted" and "Traceback" not in err
+    assert not target.exists()

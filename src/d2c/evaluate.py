@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 from typing import Any
 
 import numpy as np
@@ -163,10 +163,12 @@ def _replanning(system: MujocoSystem, policy: Policy, replan: tuple[Any, Any], x
 
     task, options = replan
 
+    stop = threading.Event()
+
     def level(i: int, lane_system: MujocoSystem, lane_task: Any):
         opts = dataclasses.replace(options, noise_std=float(levels[i]) * u_max)
         return run_episodes(Replanner(lane_task, policy, opts, system=lane_system), float(levels[i]) * u_max * w[i],
-                            x0=x0)
+                            x0=x0, stop=stop)
 
     lanes = replanning_lanes(system, len(levels))
     if lanes == 1:
@@ -184,10 +186,21 @@ def _replanning(system: MujocoSystem, policy: Policy, replan: tuple[Any, Any], x
                     made.append(local.system)
             return level(i, local.system, local.task)
 
+        pool = ThreadPoolExecutor(max_workers=lanes)
         try:
-            with ThreadPoolExecutor(max_workers=lanes) as pool:
-                episodes = list(pool.map(in_lane, range(len(levels))))
+            futures = [pool.submit(in_lane, i) for i in range(len(levels))]
+            pending = set(futures)
+            while pending:  # waits that time out, so that Ctrl-C reaches this thread at once
+                done, pending = wait(pending, timeout=0.1, return_when=FIRST_EXCEPTION)
+                failed = [f for f in done if f.exception() is not None]
+                if failed:
+                    raise failed[0].exception()
+            episodes = [f.result() for f in futures]
+        except BaseException:
+            stop.set()  # the running levels stop at their next control step
+            raise
         finally:
+            pool.shutdown(wait=True, cancel_futures=True)
             for lane_system in made:
                 lane_system.close()
     err = [task.cost.terminal_error(ep.x[:, -1], ep.sensordata) for ep in episodes]

@@ -332,8 +332,16 @@ class _Simulations:
         return out
 
 
-def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None = None) -> Episodes:
+class Stopped(Exception):
+    """:func:`run_episodes` was asked to stop (its ``stop`` event was set)."""
+
+
+def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None = None,
+                 stop: Any = None) -> Episodes:
     """Noisy episodes under the replanner, all runs in lockstep.
+
+    ``stop``: a ``threading.Event``; when it is set, the episodes end at the next control
+    step with :class:`Stopped` (another thread's way to interrupt them).
 
     noise: (N, T, nu) already scaled, added to every control before clipping
     (as in :func:`d2c.evaluate.evaluate`, so the same draws give the LQR's and
@@ -352,6 +360,8 @@ def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None 
     seconds: list[float] = []
     us = np.empty((n, horizon, system.nu))
     for t in range(horizon):
+        if stop is not None and stop.is_set():
+            raise Stopped(f"stopped at control step {t}")
         x = xs[:, t]
         due = [i for i in range(n) if not sims.stopped[i] and rp.wants_replan(plans[i], t, x[i])]
         if due:
