@@ -154,10 +154,10 @@ def _replanning(system: MujocoSystem, policy: Policy, replan: tuple[Any, Any], x
     The levels run in :func:`replanning_lanes` lanes side by side, each on its own one-thread
     simulator and its own copy of the cost, taking the next level when done: a replan is mostly
     Python between small batched simulator calls, so one lane's Python runs while the other's
-    physics does (cart-pole, two levels of 40 runs: 1.56x faster than one lane on two threads).
-    Each level's result does not depend on the lane or the order (the replanner's streams are keyed
-    on run and step), so it is bit for bit the one-lane result. The seconds per replan are wall
-    times, so with two lanes they include waiting for the other lane's Python.
+    physics does (measured in docs/replanning.md). Each level's result does not depend on the lane
+    or the order (the replanner's streams are keyed on run and step), so it is bit for bit the
+    one-lane result. Ctrl-C or an error in one lane stops the others at their next control step.
+    The seconds per replan are wall times: with two lanes they include waiting for the other's Python.
     """
     from d2c.replan import Replanner, run_episodes
 
@@ -212,7 +212,7 @@ def _replanning(system: MujocoSystem, policy: Policy, replan: tuple[Any, Any], x
 def replanning_lanes(system: MujocoSystem, levels: int) -> int:
     """Lanes for the replanning levels: one per rollout thread of ``system`` (at most one per level), where
     numba's threading layer lets two threads launch the compiled closed loop at once (``omp``, ``tbb``; not
-    ``workqueue``, and not before a compiled kernel has run: then one lane, as before)."""
+    ``workqueue``, and not before a compiled kernel has run: then one lane)."""
     lanes = min(int(system.nthread), int(levels))
     if lanes < 2:
         return 1
