@@ -22,7 +22,7 @@ from d2c.optimize import Problem, ilqr
 from d2c.optimize.line_search import forward, predicted_decrease
 from d2c.optimize.problem import serve
 from d2c.optimize.state import Counts
-from d2c.train import initial_controls
+from d2c.train import initial_controls, streams
 
 MUS = (0.0, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
 ALPHAS = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 0.003)
@@ -32,8 +32,7 @@ def grid(name: str, at: list[int], seed: int = 0) -> list[dict]:
     """One record per probed iteration: cost, mu, the last step, and per mu the gains (actual cost
     decreases) over ALPHAS and actual / predicted at the smallest alpha (None where the pass failed)."""
     task = tasks.load(name)
-    # the streams of d2c.train.train: initial controls, open loop, identification
-    rng_init, rng_open, _ = (np.random.default_rng(s) for s in np.random.default_rng(seed).bit_generator.seed_seq.spawn(3))
+    rng_init, rng_open, _ = streams(seed)  # those of d2c train --seed SEED
     options = ilqr.ILQROptions()
     alphas = np.array(ALPHAS)
     records = []

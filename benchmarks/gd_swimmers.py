@@ -22,7 +22,7 @@ import numpy as np
 
 from d2c import fileio, tasks
 from d2c.optimize import Problem, gd, solve
-from d2c.train import initial_controls
+from d2c.train import initial_controls, streams
 
 MILESTONES = (0.3, 0.2, 0.15, 0.1)
 
@@ -30,7 +30,7 @@ MILESTONES = (0.3, 0.2, 0.15, 0.1)
 def run(name: str, cap: float, goal: float, threads: int, seed: int) -> dict:
     task = tasks.load(name)
     # The same random streams as `d2c train NAME --method gd --seed SEED` (d2c.train.train).
-    rng_init, rng, _ = (np.random.default_rng(s) for s in np.random.default_rng(seed).bit_generator.seed_seq.spawn(3))
+    rng_init, rng, _ = streams(seed)
     u0 = initial_controls(task, rng_init)
     reached: dict[str, dict] = {}
     t0 = time.perf_counter()

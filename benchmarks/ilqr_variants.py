@@ -16,19 +16,16 @@ import dataclasses
 import json
 import time
 
-import numpy as np
-
 from d2c import optimize, tasks
 from d2c.optimize import Problem, ilqr
-from d2c.train import initial_controls
+from d2c.train import initial_controls, streams
 
 
 def run(name: str, seed: int, changes: dict) -> dict:
     task = tasks.load(name)
     options = dataclasses.replace(ilqr.ILQROptions(), **{k: tuple(v) if isinstance(v, list) else v
                                                         for k, v in changes.items()})
-    # the streams of d2c.train.train: initial controls, open loop, identification
-    rng_init, rng_open, _ = (np.random.default_rng(s) for s in np.random.default_rng(seed).bit_generator.seed_seq.spawn(3))
+    rng_init, rng_open, _ = streams(seed)  # those of d2c train --seed SEED
     with task.system(1) as system:
         start = time.perf_counter()
         result = optimize.solve(ilqr, Problem.from_task(task, system), initial_controls(task, rng_init), options,

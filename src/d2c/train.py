@@ -172,6 +172,12 @@ def check_memory(task: Task, config: TrainConfig) -> None:
     resources.require_training(task, config.method, method_options(config)[1], config.threads)
 
 
+def streams(seed: int) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
+    """The random streams of a training with ``seed``: initial controls, open loop, identification.
+    Separate streams, so changing one stage's sample count leaves the others alone."""
+    return tuple(np.random.default_rng(s) for s in np.random.default_rng(seed).bit_generator.seed_seq.spawn(3))
+
+
 def train(
     task: Task,
     config: TrainConfig,
@@ -197,9 +203,7 @@ def train(
         raise TrainError(f"--warm-start must be one of {', '.join(starts.WARM_STARTS)}, got {config.warm_start!r}")
     n, warm = _starts_and_warm(task, config)
     check_memory(task, config)
-    rng = np.random.default_rng(config.seed)
-    # Separate streams, so changing one stage's sample count leaves the others alone.
-    rng_init, rng_open, rng_id = (np.random.default_rng(s) for s in rng.bit_generator.seed_seq.spawn(3))
+    rng_init, rng_open, rng_id = streams(config.seed)
     # A kernel load or compile is not training time; and before the BLAS limit, which holds only for the
     # libraries loaded when it is set (numba's load brings one more).
     _jit.prepare(_jit.problem_size(task.horizon, task.nx, task.nu))
