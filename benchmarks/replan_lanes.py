@@ -35,16 +35,18 @@ def main() -> None:
     lanes = ev.replanning_lanes
     print(f"{args.task}, {len(levels)} levels x {args.runs} runs, load {os.getloadavg()[0]:.2f} at the start")
     with task.system() as system:
-        for _ in range(args.pairs):
-            for name, rule in (("one lane", lambda s, n: 1), ("lanes", lanes)):
-                ev.replanning_lanes = rule
-                start = time.perf_counter()
-                r = ev.evaluate(system, policy, task.cost, task.x0, levels, args.runs, seed=0,
-                                replan=(task, ReplanOptions()), loops=("closed_loop",))
-                seconds = time.perf_counter() - start
-                means = np.round([e["replanning"]["mean"] for e in r["levels"]], 4).tolist()
-                print(f"{name:8s} ({rule(system, len(levels))}) {seconds:7.1f} s  mean errors {means}", flush=True)
-    ev.replanning_lanes = lanes
+        try:
+            for _ in range(args.pairs):
+                for name, rule in (("one lane", lambda s, n: 1), ("lanes", lanes)):
+                    ev.replanning_lanes = rule
+                    start = time.perf_counter()
+                    r = ev.evaluate(system, policy, task.cost, task.x0, levels, args.runs, seed=0,
+                                    replan=(task, ReplanOptions()), loops=("closed_loop",))
+                    seconds = time.perf_counter() - start
+                    means = np.round([e["replanning"]["mean"] for e in r["levels"]], 4).tolist()
+                    print(f"{name:8s} ({rule(system, len(levels))}) {seconds:7.1f} s  mean errors {means}", flush=True)
+        finally:
+            ev.replanning_lanes = lanes
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ one compiled batch (see :meth:`d2c.system.MujocoSystem.closed_loop`).
 from __future__ import annotations
 
 import dataclasses
+import queue
 import threading
 from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 from typing import Any
@@ -174,17 +175,18 @@ def _replanning(system: MujocoSystem, policy: Policy, replan: tuple[Any, Any], x
     if lanes == 1:
         episodes = [level(i, system, task) for i in range(len(levels))]
     else:
-        local, made = threading.local(), []
-        lock = threading.Lock()
+        # one simulator and one cost (its batched Jacobians hold MjData) per lane, handed to whichever level runs
+        made = [MujocoSystem(system.model, system.substeps, nthread=1) for _ in range(lanes)]
+        free: queue.SimpleQueue = queue.SimpleQueue()
+        for lane_system in made:
+            free.put((lane_system, dataclasses.replace(task, cost=dataclasses.replace(task.cost))))
 
         def in_lane(i: int):
-            if not hasattr(local, "system"):
-                local.system = MujocoSystem(system.model, system.substeps, nthread=1)
-                # the cost's batched Jacobians hold MjData: one cost per lane
-                local.task = dataclasses.replace(task, cost=dataclasses.replace(task.cost))
-                with lock:
-                    made.append(local.system)
-            return level(i, local.system, local.task)
+            lane = free.get()
+            try:
+                return level(i, *lane)
+            finally:
+                free.put(lane)
 
         pool = ThreadPoolExecutor(max_workers=lanes)
         try:
@@ -216,11 +218,11 @@ def replanning_lanes(system: MujocoSystem, levels: int) -> int:
     lanes = min(int(system.nthread), int(levels))
     if lanes < 2:
         return 1
-    try:
-        import numba
+    import numba
 
+    try:
         layer = numba.threading_layer()
-    except (ImportError, ValueError):  # no parallel kernel has run yet (the cache was cold): one lane
+    except ValueError:  # no parallel kernel has run yet (the cache was cold): one lane
         return 1
     return lanes if layer in ("omp", "tbb") else 1
 
