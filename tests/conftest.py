@@ -61,6 +61,22 @@ def d2c_popen(*args: str, cwd: Path | None = None) -> subprocess.Popen:
     )
 
 
+# Ctrl-C in a terminal reaches a foreground job, whose SIGINT is not ignored. A test run started in the
+# background of a non-interactive shell (how CI may start it) hands SIGINT down ignored, and a process
+# that starts with it ignored never sees the signal: the child restores Python's handler first.
+_AS_IN_A_TERMINAL = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+                     "sys.argv[0] = 'd2c'; runpy.run_module('d2c.cli', run_name='__main__')")
+
+
+def d2c_foreground(*args: str, cwd: Path | None = None) -> subprocess.Popen:
+    """``d2c ARGS`` as a terminal's foreground job: SIGINT handled, its own process group (send Ctrl-C to
+    the whole group with ``os.killpg(proc.pid, signal.SIGINT)``, as a terminal does)."""
+    return subprocess.Popen(
+        [sys.executable, "-c", _AS_IN_A_TERMINAL, *map(str, args)], cwd=cwd, env=cli_env(),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )
+
+
 PENDULUM_XML = """<mujoco model="pendulum">
   <option timestep="0.02"/>
   <worldbody>

@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import png_size
+from conftest import d2c_foreground, png_size
 
 pytest.importorskip("torch")
 pytest.importorskip("stable_baselines3")
@@ -170,20 +170,12 @@ def test_ctrl_c_keeps_the_rl_checkpoints_and_a_rerun_goes_on_from_them(tmp_path)
     """SIGINT while two RL runs train in worker processes: exit 130, one line, checkpoints kept; a rerun continues."""
     import os
     import signal
-    import subprocess
-    import sys
     import time
 
     out = tmp_path / "c"
-    # Ctrl-C in a terminal reaches a foreground job, whose SIGINT is not ignored. A test run started in the
-    # background of a non-interactive shell (how CI may start it) hands SIGINT down ignored, and a process
-    # that starts with it ignored never sees the signal: the child restores Python's handler first.
-    terminal = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-                "sys.argv[0] = 'd2c'; runpy.run_module('d2c.cli', run_name='__main__')")
-    args = [sys.executable, "-c", terminal, "compare", "pendulum", "--algos", "td3", "--rl-seeds", "2",
-            "--rl-steps", "100000", "--rl-set", "learning_starts=60", "--rl-set", "chunk_steps=120",
-            "--noise", "0", "--noise-runs", "2", "--max-iterations", "10", "--out", str(out)]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    proc = d2c_foreground("compare", "pendulum", "--algos", "td3", "--rl-seeds", "2", "--rl-steps", "100000",
+                          "--rl-set", "learning_starts=60", "--rl-set", "chunk_steps=120", "--noise", "0",
+                          "--noise-runs", "2", "--max-iterations", "10", "--out", str(out))
     progress = [out / "rl" / f"td3-tuned-s{s}" / "checkpoint" / "progress.json" for s in (0, 1)]
     deadline = time.time() + 240
     while not all(p.is_file() for p in progress) and time.time() < deadline and proc.poll() is None:

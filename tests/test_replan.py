@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import d2c
+from conftest import d2c, d2c_foreground
 
 from d2c import tasks
 from d2c.evaluate import evaluate, replanning_lanes
@@ -339,18 +339,11 @@ def test_an_error_in_one_lane_ends_the_evaluation_and_stops_the_other(trained, m
 def test_ctrl_c_during_replanning_lanes_exits_at_once_with_one_line_and_no_file(run_dir):
     import os
     import signal
-    import subprocess
-    import sys
     import time
 
-    # as in test_compare: restore Python's SIGINT handler, which a background shell hands down ignored
-    terminal = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-                "sys.argv[0] = 'd2c'; runpy.run_module('d2c.cli', run_name='__main__')")
     target = run_dir / "evaluation.json"
     target.unlink(missing_ok=True)
-    proc = subprocess.Popen([sys.executable, "-c", terminal, "evaluate", str(run_dir), "--runs", "300", "--noise",
-                             "0:1:0.05", "--replan", "always"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+    proc = d2c_foreground("evaluate", str(run_dir), "--runs", "300", "--noise", "0:1:0.05", "--replan", "always")
     time.sleep(10)  # well into the replanning (21 levels x 300 runs: minutes)
     assert proc.poll() is None
     sent = time.time()
