@@ -295,7 +295,7 @@ def test_cli_race_survives_sigkill_and_resumes_to_the_uninterrupted_policy(tmp_p
 
 @pytest.mark.parametrize("flag,value,message", [
     ("--starts", "0", "--starts must be a whole number >= 1, got 0"),
-    ("--warm-start", "sample", "--warm-start must be one of auto, none, unwrap, cem, got 'sample'"),
+    ("--warm-start", "sample", "--warm-start must be one of auto, none, unwrap, cem, grow, got 'sample'"),
 ])
 def test_cli_refuses_bad_race_options_in_one_line(tmp_path: Path, flag: str, value: str, message: str):
     from conftest import d2c

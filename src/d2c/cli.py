@@ -159,7 +159,8 @@ def train_cmd(
     ),
     starts: Optional[int] = typer.Option(None, help="Initial control sequences raced side by side (default: a rule by task, docs/multistart.md; 1: one start)."),
     warm_start: str = typer.Option(
-        "auto", help="Stage before the race: auto, none, unwrap (angle goals without the wrap first), cem (sampling). "
+        "auto", help="Stage before the race: auto, none, unwrap (angle goals without the wrap first), cem (sampling), "
+                     "grow (ever longer prefixes of the horizon first: unstable systems). "
                      "auto: unwrap on angle goals, and cem when no start can take a step (a plateau)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     plot: bool = typer.Option(False, "--plot", help="Also draw the cost per iteration to DIR/cost.png."),

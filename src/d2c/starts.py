@@ -24,6 +24,10 @@ Warm starts (``W``):
 - ``cem``: the cross-entropy method over spline knots
   (:mod:`d2c.optimize.sampling`) before the race; its best distinct candidates
   replace the noise draws.
+- ``grow``: horizon continuation (:mod:`d2c.optimize.continuation`) of start 0:
+  its controls solved on ever longer prefixes of the horizon before the race, for
+  unstable systems whose initial controls let them run away (an inverted double
+  pendulum falls over). An option, not part of ``auto``.
 - ``none``: the starts as drawn.
 - ``auto`` (default): ``unwrap`` when the task has wrapped angle goals and more
   than one start, else ``none``; and when no start takes a single step (a
@@ -47,10 +51,10 @@ from typing import Any, Callable
 import numpy as np
 
 from d2c import optimize
-from d2c.optimize import OpenLoopResult, Problem, multistart, sampling
+from d2c.optimize import OpenLoopResult, Problem, continuation, multistart, sampling
 from d2c.task import Task
 
-WARM_STARTS = ("auto", "none", "unwrap", "cem")
+WARM_STARTS = ("auto", "none", "unwrap", "cem", "grow")
 # Noise of the extra draws when the task's own init_noise is 0 (cart-pole,
 # pendulum): the unwrapped stage found cart-pole's best basin from 91 % of
 # draws at 0.05-0.1 and from 36-50 % at 0.3-1.0 (docs/multistart.md).
@@ -107,7 +111,7 @@ def resolve_warm_start(name: str, task: Task, starts: int) -> str:
 
 def _stream(seed: int, *key: int) -> np.random.Generator:
     # Keys (0,), (1,), (2,) are train's own streams (initial controls, open
-    # loop, identification); multi-start draws from (3, start, ...) and (4,).
+    # loop, identification); multi-start draws from (3, start, ...), (4,) (cem) and (5,) (grow).
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=key))
 
 
@@ -122,8 +126,9 @@ class Plan:
 
 
 def plan(task: Task, problem: Problem, n: int, warm_start: str, u0: np.ndarray, rng_open: np.random.Generator,
-         seed: int) -> Plan:
-    """Start 0 (the task's own initial controls u0, optimiser stream rng_open) and n - 1 more."""
+         seed: int, method: ModuleType | None = None, options: Any = None) -> Plan:
+    """Start 0 (the task's own initial controls u0, optimiser stream rng_open) and n - 1 more; ``grow`` solves
+    start 0's prefixes with ``method`` and its ``options``."""
     mid = 0.5 * (task.control_high + task.control_low)
     half = 0.5 * (task.control_high - task.control_low)
     scale = task.init_noise if task.init_noise > 0 else EXTRA_NOISE
@@ -144,6 +149,13 @@ def plan(task: Task, problem: Problem, n: int, warm_start: str, u0: np.ndarray, 
             labels[first + j], u0s[first + j] = f"cem {j}", u
         warm.update(best_cost=found.costs[0] if found.costs else None, history=found.history,
                     rollouts=found.rollouts, physics_steps=found.physics_steps, diverged=found.diverged)
+    elif warm_start == "grow":
+        if method is None:
+            raise ValueError("the grow warm start needs the optimiser (method and options)")
+        grown = continuation.grow(method, problem, u0s[0], options, _stream(seed, 5))
+        labels[0], u0s[0] = "grow", grown.u
+        warm.update(horizons=grown.horizons, prefix_costs=grown.costs, iterations=grown.iterations,
+                    rollouts=grown.rollouts, physics_steps=grown.physics_steps, diverged=grown.diverged)
     return Plan(labels=labels, u0s=u0s, rngs=rngs, warm=warm)
 
 
@@ -219,7 +231,7 @@ def solve(method: ModuleType, problem: Problem, task: Task, options: Any, n: int
     the plan's labels and warm-stage record, so ``resume`` needs nothing else).
     """
     if resume is None:
-        p = plan(task, problem, n, warm_start, u0, rng_open, seed)
+        p = plan(task, problem, n, warm_start, u0, rng_open, seed, method, options)
         labels, u0s, rngs, warm = p.labels, p.u0s, p.rngs, p.warm
     else:
         labels, warm = list(resume["ms_labels"]), dict(resume["ms_warm"])

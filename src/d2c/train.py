@@ -82,7 +82,7 @@ class TrainConfig:
         differences at 1e-6).
     starts: initial control sequences raced side by side (default: the rule
         of :func:`d2c.starts.default_starts`); 1 is the plain single start.
-    warm_start: ``auto``, ``none``, ``unwrap`` or ``cem`` (see :mod:`d2c.starts`).
+    warm_start: ``auto``, ``none``, ``unwrap``, ``cem`` or ``grow`` (see :mod:`d2c.starts`).
     """
 
     task: str

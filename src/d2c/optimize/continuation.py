@@ -1,0 +1,94 @@
+"""Horizon continuation: solve a few steps first, then ever longer prefixes, each from the last.
+
+Notation of :mod:`d2c.optimize.problem`: a problem of horizon T from x0, controls u (T, nu).
+The prefix problem of h < T steps has the same start state, the same running cost on
+steps 0..h-1 and the task's terminal cost at x_h. :func:`grow` solves the prefixes of
+lengths :func:`horizons` (``first``, then ``ceil(factor h)``, while below T) one after
+another with the given optimiser; each starts from the previous solution, extended beyond
+its end by the initial controls u0. The result is the controls for the full problem (the
+last prefix's solution, then u0), which the caller solves as usual.
+
+Why: on an unstable system the initial controls let the state run far from anything the
+first linearisation describes (an inverted double pendulum tilted by 0.1 rad has fallen
+over within 0.3 s), and a local method then descends along that trajectory into what it
+suggests, e.g. a pole left spinning. On a short prefix the nominal cannot run away, and each
+longer prefix starts from a nominal that is right on all but its last third. Measurements
+are in docs/multistart.md ("Horizon continuation").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+
+from d2c.optimize.problem import Problem
+
+
+@dataclass
+class GrowOptions:
+    """first: steps of the first prefix (>= 1); factor: growth of the prefix length (> 1)."""
+
+    first: int = 5
+    factor: float = 1.5
+
+    def check(self) -> None:
+        if isinstance(self.first, bool) or not isinstance(self.first, int) or self.first < 1:
+            raise ValueError(f"the first prefix must be a whole number of steps >= 1, got {self.first!r}")
+        if not math.isfinite(self.factor) or self.factor <= 1:
+            raise ValueError(f"the prefix growth factor must be > 1, got {self.factor!r}")
+
+
+@dataclass
+class GrowResult:
+    """u (T, nu): initial controls for the full problem; per prefix its length and final cost; work spent."""
+
+    u: np.ndarray
+    horizons: list[int]
+    costs: list[float]
+    iterations: int
+    rollouts: int
+    physics_steps: int
+    diverged: int
+
+
+def horizons(T: int, options: GrowOptions) -> list[int]:
+    """The prefix lengths solved before the full horizon T: first, ceil(factor h), ... while below T."""
+    options.check()
+    out, h = [], options.first
+    while h < T:
+        out.append(h)
+        h = max(h + 1, math.ceil(options.factor * h))
+    return out
+
+
+def grow(method: ModuleType, problem: Problem, u0: np.ndarray, method_options: Any, rng: np.random.Generator,
+         options: GrowOptions | None = None) -> GrowResult:
+    """Solve the prefixes of :func:`horizons` with ``method`` (the module ``ilqr`` or ``gd``), each to its own
+    convergence or iteration cap, the next from the last one's controls; see the module docstring."""
+    options = options or GrowOptions()
+    u = np.array(u0, dtype=float, copy=True)
+    lengths, costs = horizons(problem.horizon, options), []
+    iterations = rollouts = physics_steps = diverged = 0
+    for h in lengths:
+        prefix = dataclasses.replace(problem, horizon=h)
+        state = method.init(prefix, u[:h], method_options, rng)
+        while not state.done:
+            new = method.step(prefix, state, method_options)
+            if new.iteration == state.iteration:
+                state = new
+                break
+            state = new
+        best = getattr(state, "best_u", state.u)
+        u[:h] = best
+        costs.append(float(state.cost))
+        iterations += int(state.iteration)
+        rollouts += int(state.rollouts)
+        physics_steps += int(state.physics_steps)
+        diverged += int(state.diverged)
+    return GrowResult(u=u, horizons=lengths, costs=costs, iterations=iterations, rollouts=rollouts,
+                      physics_steps=physics_steps, diverged=diverged)

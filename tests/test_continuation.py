@@ -1,0 +1,157 @@
+"""Horizon continuation (``--warm-start grow``): the prefix schedule, and on the real simulator a balance task
+that one plain start fails and the continuation solves; deterministic, its work counted in the totals."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from d2c import taskfile, tasks
+from d2c.optimize import Problem, continuation, ilqr
+from d2c.optimize.continuation import GrowOptions, horizons
+from d2c.train import TrainConfig, initial_controls, streams, train
+
+from conftest import d2c
+
+# Two poles on a cart, balanced from a tilt. The upper pole falls within a few tenths of a second, so the zero
+# initial controls end with both poles swinging far from upright.
+DOUBLE_POLE = """
+<mujoco model="double pole on a cart">
+  <option timestep="0.01" integrator="RK4"/>
+  <default><joint damping="0.05"/></default>
+  <worldbody>
+    <geom name="rail" type="capsule" fromto="-1.2 0 0 1.2 0 0" size="0.02" contype="0" conaffinity="0"/>
+    <body name="cart">
+      <joint name="slider" type="slide" axis="1 0 0" range="-1 1"/>
+      <geom name="cart" type="box" size="0.15 0.1 0.05" mass="10" contype="0" conaffinity="0"/>
+      <body name="lower">
+        <joint name="lower" type="hinge" axis="0 1 0"/>
+        <geom type="capsule" fromto="0 0 0 0 0 0.6" size="0.045" mass="4" contype="0" conaffinity="0"/>
+        <body name="upper" pos="0 0 0.6">
+          <joint name="upper" type="hinge" axis="0 1 0"/>
+          <geom type="capsule" fromto="0 0 0 0 0 0.6" size="0.045" mass="4" contype="0" conaffinity="0"/>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <actuator><motor joint="slider" gear="500" ctrlrange="-1 1"/></actuator>
+</mujoco>
+"""
+
+TASK = """
+model = "double_pole.xml"
+horizon = 40
+control_dt = 0.05
+[initial]
+qpos = [0.0, 0.2, -0.2]
+[cost]
+control = 0.1
+[[cost.term]]
+kind = "joint"
+name = "slider"
+running = 1.0
+terminal = 100.0
+velocity_terminal = 10.0
+[[cost.term]]
+kind = "joint"
+name = "lower"
+running = 10.0
+terminal = 1000.0
+velocity_terminal = 100.0
+[[cost.term]]
+kind = "joint"
+name = "upper"
+running = 10.0
+terminal = 1000.0
+velocity_terminal = 100.0
+"""
+
+
+@pytest.fixture(scope="module")
+def double_pole(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("double_pole")
+    (d / "double_pole.xml").write_text(DOUBLE_POLE)
+    (d / "double_pole.toml").write_text(TASK)
+    return d / "double_pole.toml"
+
+
+def test_prefix_lengths_grow_by_the_factor_and_stay_below_the_horizon():
+    assert horizons(40, GrowOptions()) == [5, 8, 12, 18, 27]
+    assert horizons(6, GrowOptions()) == [5]
+    assert horizons(5, GrowOptions()) == [] and horizons(3, GrowOptions()) == []
+    assert horizons(10, GrowOptions(first=1, factor=1.01)) == list(range(1, 10))  # at least one step longer
+    assert horizons(100, GrowOptions(first=10, factor=2.0)) == [10, 20, 40, 80]
+
+
+@pytest.mark.parametrize("options, message", [
+    (GrowOptions(first=0), "first prefix must be a whole number of steps >= 1"),
+    (GrowOptions(factor=1.0), "growth factor must be > 1"),
+    (GrowOptions(factor=float("nan")), "growth factor must be > 1"),
+])
+def test_impossible_settings_are_refused(options, message):
+    with pytest.raises(ValueError, match=message):
+        horizons(40, options)
+
+
+def test_grow_balances_what_one_plain_start_lets_fall(double_pole):
+    task = taskfile.load(double_pole)
+    opts = ilqr.ILQROptions()
+    rng_init, rng_open, _ = streams(0)
+    u0 = initial_controls(task, rng_init)
+    with task.system(1) as system:
+        problem = Problem.from_task(task, system)
+        plain = ilqr.init(problem, u0, opts, np.random.default_rng(1))
+        while not plain.done:
+            plain = ilqr.step(problem, plain, opts)
+        grown = continuation.grow(ilqr, problem, u0, opts, np.random.default_rng(1))
+        final = ilqr.init(problem, grown.u, opts, np.random.default_rng(2))
+        while not final.done:
+            final = ilqr.step(problem, final, opts)
+    err = lambda s: float(task.cost.terminal_error(s.x[-1], s.sensordata[-1]))  # noqa: E731
+    assert grown.horizons == [5, 8, 12, 18, 27] and len(grown.costs) == 5
+    assert err(plain) > 1.0  # the poles are not up at the end
+    assert err(final) < 0.05 and final.cost < 0.01 * plain.cost
+    # the prefixes were solved: the controls beyond the last prefix are still the initial ones
+    np.testing.assert_array_equal(grown.u[27:], u0[27:])
+    assert grown.physics_steps > 0 and grown.iterations >= len(grown.horizons) - 1
+
+
+def test_train_with_grow_is_deterministic_and_counts_the_prefix_work(double_pole):
+    task = taskfile.load(double_pole)
+    config = TrainConfig(task=str(double_pole), starts=1, warm_start="grow", seed=3)
+    a, b = train(task, config), train(task, config)
+    np.testing.assert_array_equal(a.policy.u_nominal, b.policy.u_nominal)
+    np.testing.assert_array_equal(a.policy.K, b.policy.K)
+    s = a.summary
+    race = s["race"]
+    assert s["warm_start"] == "grow" and race["warm_start"]["kind"] == "grow"
+    assert race["warm_start"]["horizons"] == [5, 8, 12, 18, 27]
+    assert [r["draw"] for r in race["per_start"]] == ["grow"]
+    assert race["physics_steps"] == race["warm_start"]["physics_steps"] + race["per_start"][0]["physics_steps"]
+    assert s["terminal_error"] < 0.05
+
+
+def test_cli_trains_with_grow_and_names_the_option_in_its_help(tmp_path):
+    r = d2c("train", "--help")
+    assert "grow" in r.stdout
+    out = tmp_path / "run"
+    r = d2c("train", "pendulum", "--warm-start", "grow", "--starts", "1", "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["warm_start"] == "grow" and s["race"]["warm_start"]["horizons"] == [5, 8, 12, 18, 27]
+    assert s["terminal_error"] < 0.1
+
+
+def test_builtin_task_problems_accept_every_prefix():
+    # a prefix problem is the task's problem with a shorter horizon: cost and rollouts follow the horizon
+    task = tasks.load("pendulum")
+    with task.system(1) as system:
+        problem = Problem.from_task(task, system)
+        for h in horizons(task.horizon, GrowOptions()):
+            p = dataclasses.replace(problem, horizon=h)
+            st = ilqr.init(p, np.zeros((h, task.nu)), ilqr.ILQROptions(), np.random.default_rng(0))
+            assert st.u.shape == (h, task.nu) and st.x.shape[0] == h + 1 and np.isfinite(st.cost)
