@@ -155,3 +155,33 @@ def test_builtin_task_problems_accept_every_prefix():
             p = dataclasses.replace(problem, horizon=h)
             st = ilqr.init(p, np.zeros((h, task.nu)), ilqr.ILQROptions(), np.random.default_rng(0))
             assert st.u.shape == (h, task.nu) and st.x.shape[0] == h + 1 and np.isfinite(st.cost)
+
+
+def test_prefix_tolerance_is_refused_when_not_positive():
+    with pytest.raises(ValueError, match="prefix tolerance must be > 0"):
+        horizons(40, GrowOptions(tol=0.0))
+
+
+def test_resume_after_grow_from_any_checkpoint_is_bit_for_bit(tmp_path):
+    """The prefixes run before the first checkpoint; a resumed run does not redo them and ends with the
+    uninterrupted policy and race record (the record carries the prefix work)."""
+    from d2c.checkpoint import decode, encode
+    from d2c.fileio import write_npz
+
+    task = tasks.load("cartpole")  # its final solve after the prefixes takes several iterations (6 on seed 0)
+    config = TrainConfig(task="cartpole", starts=1, warm_start="grow", seed=0, threads=1)
+    states = []
+
+    def keep(state: dict) -> None:
+        path = tmp_path / f"c{len(states)}.npz"
+        write_npz(path, encode({"format": 1}, state))
+        states.append(decode(path)[1])
+
+    ref = train(task, config, checkpoint=keep)
+    assert len(states) >= 2  # a race checkpoints once per round of iterations
+    for k in range(len(states)):
+        got = train(task, config, resume=states[k])
+        np.testing.assert_array_equal(got.policy.u_nominal, ref.policy.u_nominal)
+        np.testing.assert_array_equal(got.policy.K, ref.policy.K)
+        assert got.summary["cost_history"] == ref.summary["cost_history"]
+        assert json.dumps(got.summary["race"], sort_keys=True) == json.dumps(ref.summary["race"], sort_keys=True)

@@ -31,16 +31,22 @@ from d2c.optimize.problem import Problem
 
 @dataclass
 class GrowOptions:
-    """first: steps of the first prefix (>= 1); factor: growth of the prefix length (> 1)."""
+    """first: steps of the first prefix (>= 1); factor: growth of the prefix length (> 1); tol: the
+    optimiser's convergence tolerance on the prefixes (None: its own). A prefix only has to bring its
+    successor into the right basin: at 3e-3 instead of iLQR's 3e-4 the acrobot, swimmer3 and the balance
+    task end as well for 30-70 % fewer prefix iterations (docs/multistart.md)."""
 
     first: int = 5
     factor: float = 1.5
+    tol: float | None = 3e-3
 
     def check(self) -> None:
         if isinstance(self.first, bool) or not isinstance(self.first, int) or self.first < 1:
             raise ValueError(f"the first prefix must be a whole number of steps >= 1, got {self.first!r}")
         if not math.isfinite(self.factor) or self.factor <= 1:
             raise ValueError(f"the prefix growth factor must be > 1, got {self.factor!r}")
+        if self.tol is not None and not (math.isfinite(self.tol) and self.tol > 0):
+            raise ValueError(f"the prefix tolerance must be > 0, got {self.tol!r}")
 
 
 @dataclass
@@ -68,10 +74,13 @@ def horizons(T: int, options: GrowOptions) -> list[int]:
 
 def grow(method: ModuleType, problem: Problem, u0: np.ndarray, method_options: Any, rng: np.random.Generator,
          options: GrowOptions | None = None) -> GrowResult:
-    """Solve the prefixes of :func:`horizons` with ``method`` (the module ``ilqr`` or ``gd``), each to its own
-    convergence or iteration cap, the next from the last one's controls; see the module docstring."""
+    """Solve the prefixes of :func:`horizons` with ``method`` (the module ``ilqr`` or ``gd``) and its options
+    (the tolerance ``options.tol``), each to its own convergence or iteration cap, the next from the last
+    one's controls; see the module docstring."""
     options = options or GrowOptions()
     u = np.array(u0, dtype=float, copy=True)
+    if options.tol is not None and hasattr(method_options, "tol"):
+        method_options = dataclasses.replace(method_options, tol=options.tol)
     lengths, costs = horizons(problem.horizon, options), []
     iterations = rollouts = physics_steps = diverged = 0
     for h in lengths:
