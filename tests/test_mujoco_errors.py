@@ -254,14 +254,16 @@ def test_train_stops_with_one_line_when_mujoco_errors_in_an_open_loop_rollout(tm
 
 def test_train_stops_with_one_line_when_mujoco_errors_in_the_compiled_closed_loop(tmp_path: Path) -> None:
     write_task(tmp_path)
-    r = d2c("train", "walled.toml", "--out", "run", cwd=tmp_path)
+    # One plain start: its line search drives the cart into the wall (grown by default, the short prefixes
+    # never get there and the run trains).
+    r = d2c("train", "walled.toml", "--out", "run", "--warm-start", "none", cwd=tmp_path)
     line = assert_one_line_error(r, "MuJoCo error in a closed-loop rollout at control step ", STACK_MESSAGE,
                                  f'raise <size memory="..."/> in the model (now {memory_sizes()[0]}')
     assert "ERROR" not in r.stderr.replace(line, "") and not r.stdout.strip()
     assert_left_as_it_was(tmp_path, ["walled.toml", "walled.xml"])
     # the same task with enough memory trains
     write_task(tmp_path, memory=ENOUGH)
-    r = d2c("train", "walled.toml", "--out", "run", "-q", cwd=tmp_path)
+    r = d2c("train", "walled.toml", "--out", "run", "-q", "--warm-start", "none", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "run" / "policy.npz").is_file()
 
@@ -271,14 +273,15 @@ def test_a_resume_that_meets_a_mujoco_error_keeps_the_checkpoint_byte_for_byte(t
     # memory (same sizes, same arrays), written with this task's own record.
     twin = tmp_path / "twin"
     twin.mkdir()
-    config = TrainConfig(task="walled.toml", max_iterations=3)
+    config = TrainConfig(task="walled.toml", max_iterations=3, warm_start="none")  # one plain start, as above
     states = []
     train(taskfile.load(write_task(twin, memory=ENOUGH, initial=THROWN)), config, checkpoint=states.append)
     task = taskfile.load(write_task(tmp_path, initial=THROWN))
     ckpt = Checkpointer(tmp_path / "run", checkpoint_meta(task, config), min_seconds=0)
     ckpt(states[0])
     before = (tmp_path / "run" / CHECKPOINT_FILE).read_bytes()
-    r = d2c("train", "walled.toml", "--out", "run", "--resume", "--max-iterations", "3", cwd=tmp_path)
+    r = d2c("train", "walled.toml", "--out", "run", "--resume", "--max-iterations", "3", "--warm-start", "none",
+            cwd=tmp_path)
     assert_one_line_error(r, "MuJoCo error in a ", STACK_MESSAGE)
     assert (tmp_path / "run" / CHECKPOINT_FILE).read_bytes() == before
     assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [CHECKPOINT_FILE]

@@ -104,7 +104,8 @@ def test_kill_9_then_resume_with_a_raised_cap_equals_a_straight_run(tmp_path: Pa
     assert stale is not None and stale["pid"] == proc.pid
     # Lowering the cap below the checkpoint is refused; the rest must match as before.
     r = d2c("train", "swimmer3", "--out", run, "-q", "--resume", "--max-iterations", "2")
-    assert_one_line_error(r, f"is at iteration {killed_at}, past --max-iterations 2",
+    # swimmer3 grows its start by default (a race of one): the cap counts the iterations of the current stage
+    assert_one_line_error(r, f"is at iteration {killed_at} of its current stage, past --max-iterations 2",
                           f"--max-iterations {killed_at} or more")
     r = d2c("train", "swimmer3", "--out", run, "-q", "--resume", "--max-iterations", "20", "--seed", "1")
     assert_one_line_error(r, "--seed 0, not 1", "--max-iterations 20")

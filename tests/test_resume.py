@@ -18,6 +18,9 @@ from d2c.rundir import CHECKPOINT_FILE
 from d2c.train import TrainConfig, checkpoint_meta, train
 
 ITERATIONS = "40"
+# These tests resume the single-start solver mid-descent; the example is grown by default, and then its final
+# solve takes a single iteration (resuming a grown start, a race of one, is tested in tests/test_continuation.py).
+PLAIN = ("--warm-start", "none")
 
 
 def policy_arrays(run: Path) -> dict[str, np.ndarray]:
@@ -49,7 +52,7 @@ def work(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("resume")
     for f in ("free_body.toml", "free_body.xml"):
         (d / f).write_text((EXAMPLES / f).read_text())
-    r = d2c("train", "free_body.toml", "--out", "ref", "--max-iterations", ITERATIONS, "--seed", "3", "-q", cwd=d)
+    r = d2c("train", "free_body.toml", "--out", "ref", "--max-iterations", ITERATIONS, *PLAIN, "--seed", "3", "-q", cwd=d)
     assert r.returncode == 0, r.stderr
     assert not (d / "ref" / CHECKPOINT_FILE).exists()  # removed once the run is published
     return d
@@ -61,7 +64,7 @@ def _killed_mid_run(work: Path, name: str, attempts: int = 3) -> tuple[Path, int
     for attempt in range(attempts):
         run = work / f"{name}{attempt}"
         # checkpoints after every iteration, so the kill lands mid-run at a known one
-        proc = d2c_popen("train", "free_body.toml", "--out", run.name, "--max-iterations", ITERATIONS, "--seed", "3",
+        proc = d2c_popen("train", "free_body.toml", "--out", run.name, "--max-iterations", ITERATIONS, *PLAIN, "--seed", "3",
                          "-q", "--checkpoint-seconds", "0", cwd=work)
         try:
             killed_at = wait_for_checkpoint(proc, run, 3)
@@ -84,9 +87,9 @@ def test_sigkill_then_resume_gives_the_uninterrupted_policy(work: Path) -> None:
     assert {p.name for p in run.iterdir() if not p.name.endswith(".tmp")} == {CHECKPOINT_FILE}
     assert checkpoint_iteration(run) >= killed_at
     # Without --resume the unfinished run is protected.
-    r = d2c("train", "free_body.toml", "--out", run.name, "--max-iterations", ITERATIONS, "--seed", "3", cwd=work)
+    r = d2c("train", "free_body.toml", "--out", run.name, "--max-iterations", ITERATIONS, *PLAIN, "--seed", "3", cwd=work)
     assert r.returncode == 2 and "unfinished run" in r.stderr and "--resume" in r.stderr
-    r = d2c("train", "free_body.toml", "--out", run.name, "--max-iterations", ITERATIONS, "--seed", "3", "--resume",
+    r = d2c("train", "free_body.toml", "--out", run.name, "--max-iterations", ITERATIONS, *PLAIN, "--seed", "3", "--resume",
             "-q", cwd=work)
     assert r.returncode == 0, r.stderr
     ref, got = policy_arrays(work / "ref"), policy_arrays(run)
@@ -101,7 +104,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_policy(work: Path) -> None:
 
 def test_ctrl_c_checkpoints_says_how_to_resume_and_resumes_exactly(work: Path) -> None:
     run = work / "stopped"
-    proc = d2c_popen("train", "free_body.toml", "--out", "stopped", "--max-iterations", ITERATIONS, "--seed", "3",
+    proc = d2c_popen("train", "free_body.toml", "--out", "stopped", "--max-iterations", ITERATIONS, *PLAIN, "--seed", "3",
                      cwd=work)
     # Default --checkpoint-seconds 1: after the first write the next is due in a
     # second, longer than the whole run, so only Ctrl-C's own flush can put a
@@ -121,16 +124,16 @@ def test_ctrl_c_checkpoints_says_how_to_resume_and_resumes_exactly(work: Path) -
     assert "resume with: d2c train free_body.toml --out stopped --resume --seed 3 --max-iterations 40" in last
     assert not (run / "policy.npz").exists() and (run / CHECKPOINT_FILE).is_file()
     # Different options or a changed task are refused, naming what differs.
-    r = d2c("train", "free_body.toml", "--out", "stopped", "--max-iterations", ITERATIONS, "--seed", "4", "--resume",
+    r = d2c("train", "free_body.toml", "--out", "stopped", "--max-iterations", ITERATIONS, *PLAIN, "--seed", "4", "--resume",
             cwd=work)
     assert r.returncode == 2 and "--seed 3, not 4" in r.stderr and "Traceback" not in r.stderr
     changed = (work / "free_body.toml").read_text().replace("target = [0.5, 0.3, 0.2]", "target = [0.5, 0.3, 0.3]")
     (work / "changed.toml").write_text(changed)
-    r = d2c("train", "changed.toml", "--out", "stopped", "--max-iterations", ITERATIONS, "--seed", "3", "--resume",
+    r = d2c("train", "changed.toml", "--out", "stopped", "--max-iterations", ITERATIONS, *PLAIN, "--seed", "3", "--resume",
             cwd=work)
     assert r.returncode == 2 and "different task" in r.stderr
     # Threads do not change a number, so they may differ.
-    r = d2c("train", "free_body.toml", "--out", "stopped", "--max-iterations", ITERATIONS, "--seed", "3", "--resume",
+    r = d2c("train", "free_body.toml", "--out", "stopped", "--max-iterations", ITERATIONS, *PLAIN, "--seed", "3", "--resume",
             "--threads", "1", "-q", cwd=work)
     assert r.returncode == 0, r.stderr
     ref, got = policy_arrays(work / "ref"), policy_arrays(run)
@@ -142,7 +145,7 @@ def test_resume_from_any_iteration_is_bit_for_bit(tmp_path: Path) -> None:
     for f in ("free_body.toml", "free_body.xml"):
         (tmp_path / f).write_text((EXAMPLES / f).read_text())
     task = taskfile.load(tmp_path / "free_body.toml")
-    config = TrainConfig(task="fb", max_iterations=12, seed=5)
+    config = TrainConfig(task="fb", max_iterations=12, seed=5, warm_start="none")
     states = []
 
     def keep(state: dict) -> None:

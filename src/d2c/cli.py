@@ -210,6 +210,9 @@ def train_cmd(
                               title=f"{t.name}: D2C open-loop cost ({method})")
             typer.echo(f"-> {rundir.cost_plot_path(out)}")
         race = f", best of {s['starts']} starts" if s.get("starts", 1) > 1 else ""
+        warm = (s.get("race") or {}).get("warm_start") or {}
+        if warm.get("kind") == "grow":  # the prefixes did most of the work; say so next to the final count
+            race += f", after {warm['iterations']} on {len(warm['horizons'])} shorter horizons"
         typer.echo(
             f"{t.name}: cost {s['initial_cost']:.6g} -> {s['final_cost']:.6g}, terminal error {s['terminal_error']:.4g}, "
             f"open loop {s['open_loop_seconds']:.2f} s ({s['iterations']} it{race}), closed loop {s['closed_loop_seconds']:.2f} s, "

@@ -27,10 +27,11 @@ Warm starts (``W``):
 - ``grow``: horizon continuation (:mod:`d2c.optimize.continuation`) of start 0:
   its controls solved on ever longer prefixes of the horizon before the race, for
   unstable systems whose initial controls let them run away (an inverted double
-  pendulum falls over). An option, not part of ``auto``.
+  pendulum falls over, the acrobot's swing-up ends in a worse basin).
 - ``none``: the starts as drawn.
 - ``auto`` (default): ``unwrap`` when the task has wrapped angle goals and more
-  than one start, else ``none``; and when no start takes a single step (a
+  than one start; ``grow`` when d2c chose one start (not ``--starts 1``) and an
+  iteration is cheap enough (:data:`GROW_ITERATION`); else ``none``; and when no start takes a single step (a
   plateau, :func:`on_plateau`: e.g. a finger that does not yet touch what it
   must turn), the solve is redone with ``cem`` and at least
   :data:`PLATEAU_STARTS` starts (unless ``--starts`` was given). The race keeps
@@ -76,6 +77,12 @@ MERGE = 0.01
 # a lower cost but no smaller terminal error), the swimmers and fish (>= 10400)
 # keep one start (docs/multistart.md).
 CHEAP_ITERATION = 5_000
+# A task that keeps one start grows it (horizon continuation) under ``auto`` when its iteration costs at most
+# this many physics steps. Measured with one start on seeds 0-4 (docs/multistart.md, "Horizon continuation"):
+# acrobot (6000) 879-880 on every seed against 1080-1256, the swimmers (10400-33000) lower costs on every seed
+# in about the same time; the fish (96000) 0.4-1.5 % worse in 2.2x the time. A line drawn between the
+# built-ins after seeing them, like CHEAP_ITERATION: a time budget, not a quality rule.
+GROW_ITERATION = 50_000
 # The unwrapped stage must run to convergence (cut short, its starts fall back into the
 # basin of the extra turn): a long descent, 140-170 iterations on cart-pole and 240 on the
 # held-out heavy cart-pole, where the optimiser's cap of 200 cut it off (docs/multistart.md).
@@ -101,12 +108,22 @@ def default_starts(task: Task, method: str) -> int:
     return 1
 
 
-def resolve_warm_start(name: str, task: Task, starts: int) -> str:
+def grows_by_default(task: Task, method: str) -> bool:
+    """Whether ``auto`` grows a single start (the rule of :data:`GROW_ITERATION`)."""
+    return (method != "gd" and identification_steps(task) <= GROW_ITERATION
+            and bool(continuation.horizons(task.horizon, continuation.GrowOptions())))
+
+
+def resolve_warm_start(name: str, task: Task, starts: int, method: str = "ilqr", starts_given: bool = True) -> str:
+    """The warm start ``name`` means for a run of ``starts`` starts (``starts_given``: the user chose the
+    number; then ``auto`` never grows, so ``--starts 1`` stays the plain single start)."""
     if name not in WARM_STARTS:
         raise ValueError(f"unknown warm start {name!r}; choose one of {', '.join(WARM_STARTS)}")
     if name != "auto":
         return name
-    return "unwrap" if starts > 1 and task.cost.goal_copies(task.x0) != [{}] else "none"
+    if starts > 1:
+        return "unwrap" if task.cost.goal_copies(task.x0) != [{}] else "none"
+    return "grow" if not starts_given and grows_by_default(task, method) else "none"
 
 
 def _stream(seed: int, *key: int) -> np.random.Generator:
@@ -154,7 +171,7 @@ def plan(task: Task, problem: Problem, n: int, warm_start: str, u0: np.ndarray, 
             raise ValueError("the grow warm start needs the optimiser (method and options)")
         grown = continuation.grow(method, problem, u0s[0], options, _stream(seed, 5))
         labels[0], u0s[0] = "grow", grown.u
-        warm.update(horizons=grown.horizons, prefix_costs=grown.costs, iterations=grown.iterations,
+        warm.update(initial_cost=grown.initial_cost, horizons=grown.horizons, prefix_costs=grown.costs, iterations=grown.iterations,
                     rollouts=grown.rollouts, physics_steps=grown.physics_steps, diverged=grown.diverged)
     return Plan(labels=labels, u0s=u0s, rngs=rngs, warm=warm)
 
@@ -165,6 +182,8 @@ def on_plateau(result: OpenLoopResult, race: dict | None, method: str) -> bool:
     cost along the initial trajectory. Local steps cannot leave such a plateau; samples can."""
     if method == "gd" or not result.converged:
         return False
+    if race is not None and race["warm_start"].get("kind") == "grow" and race["warm_start"].get("iterations", 0) > 0:
+        return False  # the prefixes moved; a final solve with nothing left to do is no plateau
     if race is None:
         return result.iterations == 0
     return all(s["iterations"] == 0 for s in race["per_start"] if not s["failed"])

@@ -236,7 +236,7 @@ def train(
         "identification_rollouts": id_rollouts,
         "physics_steps": result.physics_steps + id_rollouts * task.substeps,
         "identification_reused": id_rollouts == 0,
-        "initial_cost": result.history[0] if race is None else race["per_start"][race["winner"]]["initial_cost"],
+        "initial_cost": _initial_cost(result, race),
         "final_cost": result.cost,
         "terminal_error": float(task.cost.terminal_error(result.x[-1], result.sensordata[-1])),
         "cost_history": result.history,
@@ -250,6 +250,17 @@ def train(
         "race": race,
     }
     return TrainResult(policy=policy, open_loop=result, summary=summary)
+
+
+def _initial_cost(result: OpenLoopResult, race: dict | None) -> float:
+    """The cost of the winner's initial controls: the task's own or drawn ones, before any warm stage that
+    changed them (grow's prefixes start from start 0's; cem's samples are their own starts)."""
+    if race is None:
+        return result.history[0]
+    warm = race["warm_start"]
+    if warm.get("kind") == "grow" and race["winner"] == 0:
+        return warm["initial_cost"]
+    return race["per_start"][race["winner"]]["initial_cost"]
 
 
 def _open_loop(method: ModuleType, problem: Problem, task: Task, opts: Any, config: TrainConfig, n: int, warm: str,
@@ -353,7 +364,7 @@ def _resume_state(path: Path, task: Task, config: TrainConfig, out: Path) -> dic
 def _starts_and_warm(task: Task, config: TrainConfig) -> tuple[int, str]:
     """The number of starts and the resolved warm start of a run (before any plateau)."""
     n = config.starts if config.starts is not None else starts.default_starts(task, config.method)
-    return n, starts.resolve_warm_start(config.warm_start, task, n)
+    return n, starts.resolve_warm_start(config.warm_start, task, n, config.method, config.starts is not None)
 
 
 def _stage_iterations(state: dict) -> int:

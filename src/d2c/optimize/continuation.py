@@ -26,12 +26,13 @@ from typing import Any
 
 import numpy as np
 
-from d2c.optimize.problem import Problem
+from d2c.optimize.problem import OpenLoop, Problem
 
 
 @dataclass
 class GrowOptions:
-    """first: steps of the first prefix (>= 1); factor: growth of the prefix length (> 1); tol: the
+    """first: steps of the first prefix (>= 1); factor: growth of the prefix length (> 1); max_iterations:
+    the iteration cap of each prefix (its own, whatever the solve's cap); tol: the
     optimiser's convergence tolerance on the prefixes (None: its own). A prefix only has to bring its
     successor into the right basin: at 3e-3 instead of iLQR's 3e-4 the acrobot, swimmer3 and the balance
     task end as well for 30-70 % fewer prefix iterations (docs/multistart.md)."""
@@ -39,6 +40,7 @@ class GrowOptions:
     first: int = 5
     factor: float = 1.5
     tol: float | None = 3e-3
+    max_iterations: int = 200
 
     def check(self) -> None:
         if isinstance(self.first, bool) or not isinstance(self.first, int) or self.first < 1:
@@ -51,9 +53,11 @@ class GrowOptions:
 
 @dataclass
 class GrowResult:
-    """u (T, nu): initial controls for the full problem; per prefix its length and final cost; work spent."""
+    """u (T, nu): initial controls for the full problem; initial_cost: the cost of u0 on the full problem
+    (what the prefixes started from); per prefix its length and final cost; work spent."""
 
     u: np.ndarray
+    initial_cost: float
     horizons: list[int]
     costs: list[float]
     iterations: int
@@ -81,8 +85,14 @@ def grow(method: ModuleType, problem: Problem, u0: np.ndarray, method_options: A
     u = np.array(u0, dtype=float, copy=True)
     if options.tol is not None and hasattr(method_options, "tol"):
         method_options = dataclasses.replace(method_options, tol=options.tol)
+    # The optimiser's default cap, not the user's: a prefix is a warm start whose result must not depend on
+    # a cap meant for the solve (a run resumed with a raised --max-iterations equals a straight run).
+    method_options = dataclasses.replace(method_options, max_iterations=options.max_iterations)
     lengths, costs = horizons(problem.horizon, options), []
-    iterations = rollouts = physics_steps = diverged = 0
+    out = OpenLoop(problem.x0, u[None]).run(problem.system)
+    initial_cost = float(problem.cost.total(out.x, u[None], out.sensordata)[0]) if not out.diverged[0] else float("inf")
+    iterations, rollouts = 0, 1
+    physics_steps, diverged = problem.horizon * problem.system.substeps, int(out.diverged[0])
     for h in lengths:
         prefix = dataclasses.replace(problem, horizon=h)
         state = method.init(prefix, u[:h], method_options, rng)
@@ -99,5 +109,5 @@ def grow(method: ModuleType, problem: Problem, u0: np.ndarray, method_options: A
         rollouts += int(state.rollouts)
         physics_steps += int(state.physics_steps)
         diverged += int(state.diverged)
-    return GrowResult(u=u, horizons=lengths, costs=costs, iterations=iterations, rollouts=rollouts,
+    return GrowResult(u=u, initial_cost=initial_cost, horizons=lengths, costs=costs, iterations=iterations, rollouts=rollouts,
                       physics_steps=physics_steps, diverged=diverged)
