@@ -185,3 +185,46 @@ def test_resume_after_grow_from_any_checkpoint_is_bit_for_bit(tmp_path):
         np.testing.assert_array_equal(got.policy.K, ref.policy.K)
         assert got.summary["cost_history"] == ref.summary["cost_history"]
         assert json.dumps(got.summary["race"], sort_keys=True) == json.dumps(ref.summary["race"], sort_keys=True)
+
+
+def test_the_callback_sees_every_prefix_iteration_and_can_end_the_growing(double_pole):
+    task = taskfile.load(double_pole)
+    opts = ilqr.ILQROptions()
+    u0 = initial_controls(task, streams(0)[0])
+    with task.system(1) as system:
+        problem = Problem.from_task(task, system)
+        seen = []
+        full = continuation.grow(ilqr, problem, u0, opts, np.random.default_rng(1),
+                                 callback=lambda it, cost, info: seen.append((it, info["prefix"])))
+        assert [it for it, _ in seen] == list(range(1, full.iterations + 1))  # a running count over the prefixes
+        assert {h for _, h in seen} <= set(full.horizons)
+        stop_at = seen[2][0]
+        cut = continuation.grow(ilqr, problem, u0, opts, np.random.default_rng(1),
+                                callback=lambda it, cost, info: it >= stop_at)
+    assert cut.iterations == stop_at and cut.horizons == full.horizons[:len(cut.costs)]
+    assert len(cut.horizons) < len(full.horizons)
+
+
+def test_ctrl_c_while_the_prefixes_run_stops_at_once_and_leaves_nothing(tmp_path):
+    """Ctrl-C is seen after every prefix iteration (swimmer6's prefixes take seconds): exit 130 with the
+    one line that says there is nothing to resume, and no run directory."""
+    import os
+    import signal
+    import time
+
+    from conftest import d2c_foreground
+
+    out = tmp_path / "run"
+    proc = d2c_foreground("train", "swimmer6", "--out", str(out))
+    seen = b""
+    while b"it [" not in seen:  # the progress bar appears at the first prefix iteration
+        chunk = os.read(proc.stderr.fileno(), 4096)
+        assert chunk, "d2c ended before its first iteration"
+        seen += chunk
+    sent = time.time()
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and time.time() - sent < 10, err
+    assert err.strip().splitlines()[-1] == ("d2c: error: interrupted before the first checkpoint; nothing to "
+                                            "resume, start again")
+    assert "Traceback" not in err and not out.exists()

@@ -148,7 +148,7 @@ def train_cmd(
     seed: int = typer.Option(0, help="Seed of every random number the run draws."),
     threads: Optional[int] = typer.Option(None, help="Rollout threads (default: all cores)."),
     max_iterations: Optional[int] = typer.Option(
-        None, help="Open-loop iteration cap (default: the method's own); in a race, per stage (the unwrapped stage 5x)."),
+        None, help="Open-loop iteration cap (default: the method's own); in a race, per stage (the unwrapped stage 5x; grow's shorter horizons keep 200)."),
     learning_rate: Optional[float] = typer.Option(None, help="gd only: Adam step, fraction of the control half-range (default 0.03)."),
     id_samples: Optional[int] = typer.Option(None, help="Perturbations per step for identification (default nx + nu)."),
     id_sigma: Optional[float] = typer.Option(
@@ -161,7 +161,8 @@ def train_cmd(
     warm_start: str = typer.Option(
         "auto", help="Stage before the race: auto, none, unwrap (angle goals without the wrap first), cem (sampling), "
                      "grow (ever longer prefixes of the horizon first: unstable systems). "
-                     "auto: unwrap on angle goals, and cem when no start can take a step (a plateau)."),
+                     "auto: unwrap on angle goals when racing, grow a single start whose iterations are cheap "
+                     "(not with --starts 1), and cem when no start can take a step (a plateau)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     plot: bool = typer.Option(False, "--plot", help="Also draw the cost per iteration to DIR/cost.png."),
 ) -> None:

@@ -143,9 +143,9 @@ class Plan:
 
 
 def plan(task: Task, problem: Problem, n: int, warm_start: str, u0: np.ndarray, rng_open: np.random.Generator,
-         seed: int, method: ModuleType | None = None, options: Any = None) -> Plan:
+         seed: int, method: ModuleType | None = None, options: Any = None, callback: Callable | None = None) -> Plan:
     """Start 0 (the task's own initial controls u0, optimiser stream rng_open) and n - 1 more; ``grow`` solves
-    start 0's prefixes with ``method`` and its ``options``."""
+    start 0's prefixes with ``method`` and its ``options`` (``callback`` after each of their iterations)."""
     mid = 0.5 * (task.control_high + task.control_low)
     half = 0.5 * (task.control_high - task.control_low)
     scale = task.init_noise if task.init_noise > 0 else EXTRA_NOISE
@@ -169,7 +169,7 @@ def plan(task: Task, problem: Problem, n: int, warm_start: str, u0: np.ndarray, 
     elif warm_start == "grow":
         if method is None:
             raise ValueError("the grow warm start needs the optimiser (method and options)")
-        grown = continuation.grow(method, problem, u0s[0], options, _stream(seed, 5))
+        grown = continuation.grow(method, problem, u0s[0], options, _stream(seed, 5), callback=callback)
         labels[0], u0s[0] = "grow", grown.u
         warm.update(initial_cost=grown.initial_cost, horizons=grown.horizons, prefix_costs=grown.costs, iterations=grown.iterations,
                     rollouts=grown.rollouts, physics_steps=grown.physics_steps, diverged=grown.diverged)
@@ -250,7 +250,7 @@ def solve(method: ModuleType, problem: Problem, task: Task, options: Any, n: int
     the plan's labels and warm-stage record, so ``resume`` needs nothing else).
     """
     if resume is None:
-        p = plan(task, problem, n, warm_start, u0, rng_open, seed, method, options)
+        p = plan(task, problem, n, warm_start, u0, rng_open, seed, method, options, callback)
         labels, u0s, rngs, warm = p.labels, p.u0s, p.rngs, p.warm
     else:
         labels, warm = list(resume["ms_labels"]), dict(resume["ms_warm"])

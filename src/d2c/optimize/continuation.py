@@ -22,7 +22,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from types import ModuleType
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -77,10 +77,13 @@ def horizons(T: int, options: GrowOptions) -> list[int]:
 
 
 def grow(method: ModuleType, problem: Problem, u0: np.ndarray, method_options: Any, rng: np.random.Generator,
-         options: GrowOptions | None = None) -> GrowResult:
+         options: GrowOptions | None = None,
+         callback: Callable[[int, float, dict], Any] | None = None) -> GrowResult:
     """Solve the prefixes of :func:`horizons` with ``method`` (the module ``ilqr`` or ``gd``) and its options
     (the tolerance ``options.tol``), each to its own convergence or iteration cap, the next from the last
-    one's controls; see the module docstring."""
+    one's controls; see the module docstring. ``callback(prefix iterations so far, cost, {"prefix": h})``
+    after every prefix iteration (progress, and a Ctrl-C is seen there); a True return ends the growing
+    with the controls so far."""
     options = options or GrowOptions()
     u = np.array(u0, dtype=float, copy=True)
     if options.tol is not None and hasattr(method_options, "tol"):
@@ -93,6 +96,7 @@ def grow(method: ModuleType, problem: Problem, u0: np.ndarray, method_options: A
     initial_cost = float(problem.cost.total(out.x, u[None], out.sensordata)[0]) if not out.diverged[0] else float("inf")
     iterations, rollouts = 0, 1
     physics_steps, diverged = problem.horizon * problem.system.substeps, int(out.diverged[0])
+    stopped = False
     for h in lengths:
         prefix = dataclasses.replace(problem, horizon=h)
         state = method.init(prefix, u[:h], method_options, rng)
@@ -102,6 +106,9 @@ def grow(method: ModuleType, problem: Problem, u0: np.ndarray, method_options: A
                 state = new
                 break
             state = new
+            if callback is not None and callback(iterations + int(state.iteration), float(state.cost), {"prefix": h}):
+                stopped = True
+                break
         best = getattr(state, "best_u", state.u)
         u[:h] = best
         costs.append(float(state.cost))
@@ -109,5 +116,8 @@ def grow(method: ModuleType, problem: Problem, u0: np.ndarray, method_options: A
         rollouts += int(state.rollouts)
         physics_steps += int(state.physics_steps)
         diverged += int(state.diverged)
+        if stopped:
+            lengths = lengths[:len(costs)]
+            break
     return GrowResult(u=u, initial_cost=initial_cost, horizons=lengths, costs=costs, iterations=iterations, rollouts=rollouts,
                       physics_steps=physics_steps, diverged=diverged)
