@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Callable
 
 import pytest
 
@@ -59,6 +60,22 @@ def d2c_popen(*args: str, cwd: Path | None = None) -> subprocess.Popen:
         [sys.executable, "-m", "d2c.cli", *map(str, args)],
         cwd=cwd, env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
+
+
+def file_checkpoints(folder: Path) -> tuple[list[dict], Callable[[dict], None]]:
+    """A checkpoint hook for :func:`d2c.train.train` that writes every state through the checkpoint file
+    format into ``folder`` and keeps what reads back: (the states so far, the hook)."""
+    from d2c.checkpoint import decode, encode
+    from d2c.fileio import write_npz
+
+    states: list[dict] = []
+
+    def keep(state: dict) -> None:
+        path = Path(folder) / f"c{len(states)}.npz"
+        write_npz(path, encode({"format": 1}, state))
+        states.append(decode(path)[1])
+
+    return states, keep
 
 
 # Ctrl-C in a terminal reaches a foreground job, whose SIGINT is not ignored. A test run started in the

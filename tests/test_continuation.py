@@ -15,7 +15,7 @@ from d2c.optimize import Problem, continuation, ilqr
 from d2c.optimize.continuation import GrowOptions, horizons
 from d2c.train import TrainConfig, initial_controls, streams, train
 
-from conftest import d2c
+from conftest import d2c, file_checkpoints
 
 # Two poles on a cart, balanced from a tilt. The upper pole falls within a few tenths of a second, so the zero
 # initial controls end with both poles swinging far from upright.
@@ -91,6 +91,7 @@ def test_prefix_lengths_grow_by_the_factor_and_stay_below_the_horizon():
     (GrowOptions(first=0), "first prefix must be a whole number of steps >= 1"),
     (GrowOptions(factor=1.0), "growth factor must be > 1"),
     (GrowOptions(factor=float("nan")), "growth factor must be > 1"),
+    (GrowOptions(max_iterations=0), "prefix iteration cap must be a whole number >= 1"),
 ])
 def test_impossible_settings_are_refused(options, message):
     with pytest.raises(ValueError, match=message):
@@ -165,17 +166,9 @@ def test_prefix_tolerance_is_refused_when_not_positive():
 def test_resume_after_grow_from_any_checkpoint_is_bit_for_bit(tmp_path):
     """The prefixes run before the first checkpoint; a resumed run does not redo them and ends with the
     uninterrupted policy and race record (the record carries the prefix work)."""
-    from d2c.checkpoint import decode, encode
-    from d2c.fileio import write_npz
-
     task = tasks.load("cartpole")  # its final solve after the prefixes takes several iterations (6 on seed 0)
     config = TrainConfig(task="cartpole", starts=1, warm_start="grow", seed=0, threads=1)
-    states = []
-
-    def keep(state: dict) -> None:
-        path = tmp_path / f"c{len(states)}.npz"
-        write_npz(path, encode({"format": 1}, state))
-        states.append(decode(path)[1])
+    states, keep = file_checkpoints(tmp_path)
 
     ref = train(task, config, checkpoint=keep)
     assert len(states) >= 2  # a race checkpoints once per round of iterations

@@ -14,9 +14,10 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
+from conftest import file_checkpoints
 
 from d2c import optimize, tasks
-from d2c.checkpoint import FORMAT, decode, encode
+from d2c.checkpoint import FORMAT, encode
 from d2c.fileio import write_npz
 from d2c.optimize import Problem, ilqr
 from d2c.optimize import multistart as ms
@@ -165,12 +166,7 @@ def test_resume_a_race_from_any_round_is_bit_for_bit(tmp_path: Path, warm: str, 
     in the unwrapped stage and at its end (unwrap), before and after eliminations (none)."""
     task = tasks.load("pendulum")
     config = TrainConfig(task="pendulum", starts=starts, warm_start=warm, seed=2, threads=1)
-    states = []
-
-    def keep(state: dict) -> None:
-        path = tmp_path / f"c{len(states)}.npz"
-        write_npz(path, encode({"format": 1}, state))
-        states.append(decode(path)[1])
+    states, keep = file_checkpoints(tmp_path)
 
     ref = train(task, config, checkpoint=keep)
     assert ref.summary["warm_start"] == warm

@@ -9,11 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import EXAMPLES, d2c, d2c_popen
+from conftest import EXAMPLES, d2c, d2c_popen, file_checkpoints
 
 from d2c import taskfile
-from d2c.checkpoint import decode, encode
-from d2c.fileio import write_npz
+from d2c.checkpoint import decode
 from d2c.rundir import CHECKPOINT_FILE
 from d2c.train import TrainConfig, checkpoint_meta, train
 
@@ -146,12 +145,7 @@ def test_resume_from_any_iteration_is_bit_for_bit(tmp_path: Path) -> None:
         (tmp_path / f).write_text((EXAMPLES / f).read_text())
     task = taskfile.load(tmp_path / "free_body.toml")
     config = TrainConfig(task="fb", max_iterations=12, seed=5, warm_start="none")
-    states = []
-
-    def keep(state: dict) -> None:
-        path = tmp_path / f"c{len(states)}.npz"
-        write_npz(path, encode({"format": 1}, state))
-        states.append(decode(path)[1])
+    states, keep = file_checkpoints(tmp_path)
 
     ref = train(task, config, checkpoint=keep)
     assert len(states) == ref.open_loop.iterations == 12

@@ -31,11 +31,14 @@ from d2c.optimize.problem import OpenLoop, Problem
 
 @dataclass
 class GrowOptions:
-    """first: steps of the first prefix (>= 1); factor: growth of the prefix length (> 1); max_iterations:
-    the iteration cap of each prefix (its own, whatever the solve's cap); tol: the
-    optimiser's convergence tolerance on the prefixes (None: its own). A prefix only has to bring its
-    successor into the right basin: at 3e-3 instead of iLQR's 3e-4 the acrobot, swimmer3 and the balance
-    task end as well for 30-70 % fewer prefix iterations (docs/multistart.md)."""
+    """Settings of the prefixes.
+
+    first: steps of the first prefix (>= 1).
+    factor: growth of the prefix length (> 1).
+    tol: the optimiser's convergence tolerance on the prefixes (None: its own); looser than the solve's,
+        since a prefix only has to bring its successor into the right basin (docs/multistart.md).
+    max_iterations: the iteration cap of each prefix, whatever the solve's cap (>= 1).
+    """
 
     first: int = 5
     factor: float = 1.5
@@ -49,6 +52,8 @@ class GrowOptions:
             raise ValueError(f"the prefix growth factor must be > 1, got {self.factor!r}")
         if self.tol is not None and not (math.isfinite(self.tol) and self.tol > 0):
             raise ValueError(f"the prefix tolerance must be > 0, got {self.tol!r}")
+        if isinstance(self.max_iterations, bool) or not isinstance(self.max_iterations, int) or self.max_iterations < 1:
+            raise ValueError(f"the prefix iteration cap must be a whole number >= 1, got {self.max_iterations!r}")
 
 
 @dataclass
@@ -93,7 +98,7 @@ def grow(method: ModuleType, problem: Problem, u0: np.ndarray, method_options: A
     method_options = dataclasses.replace(method_options, max_iterations=options.max_iterations)
     lengths, costs = horizons(problem.horizon, options), []
     out = OpenLoop(problem.x0, u[None]).run(problem.system)
-    initial_cost = float(problem.cost.total(out.x, u[None], out.sensordata)[0]) if not out.diverged[0] else float("inf")
+    initial_cost = float("inf") if out.diverged[0] else float(problem.cost.total(out.x, u[None], out.sensordata)[0])
     iterations, rollouts = 0, 1
     physics_steps, diverged = problem.horizon * problem.system.substeps, int(out.diverged[0])
     stopped = False
@@ -119,5 +124,5 @@ def grow(method: ModuleType, problem: Problem, u0: np.ndarray, method_options: A
         if stopped:
             lengths = lengths[:len(costs)]
             break
-    return GrowResult(u=u, initial_cost=initial_cost, horizons=lengths, costs=costs, iterations=iterations, rollouts=rollouts,
-                      physics_steps=physics_steps, diverged=diverged)
+    return GrowResult(u=u, initial_cost=initial_cost, horizons=lengths, costs=costs, iterations=iterations,
+                      rollouts=rollouts, physics_steps=physics_steps, diverged=diverged)
