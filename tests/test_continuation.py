@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from d2c import taskfile, tasks
+from d2c import optimize, taskfile, tasks
 from d2c.optimize import Problem, continuation, ilqr
 from d2c.optimize.continuation import GrowOptions, horizons
 from d2c.train import TrainConfig, initial_controls, streams, train
@@ -105,13 +105,9 @@ def test_grow_balances_what_one_plain_start_lets_fall(double_pole):
     u0 = initial_controls(task, rng_init)
     with task.system(1) as system:
         problem = Problem.from_task(task, system)
-        plain = ilqr.init(problem, u0, opts, np.random.default_rng(1))
-        while not plain.done:
-            plain = ilqr.step(problem, plain, opts)
+        plain = optimize.solve(ilqr, problem, u0, opts, np.random.default_rng(1))
         grown = continuation.grow(ilqr, problem, u0, opts, np.random.default_rng(1))
-        final = ilqr.init(problem, grown.u, opts, np.random.default_rng(2))
-        while not final.done:
-            final = ilqr.step(problem, final, opts)
+        final = optimize.solve(ilqr, problem, grown.u, opts, np.random.default_rng(2))
     err = lambda s: float(task.cost.terminal_error(s.x[-1], s.sensordata[-1]))  # noqa: E731
     assert grown.horizons == [5, 8, 12, 18, 27] and len(grown.costs) == 5
     assert err(plain) > 1.0  # the poles are not up at the end

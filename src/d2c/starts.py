@@ -171,8 +171,9 @@ def plan(task: Task, problem: Problem, n: int, warm_start: str, u0: np.ndarray, 
             raise ValueError("the grow warm start needs the optimiser (method and options)")
         grown = continuation.grow(method, problem, u0s[0], options, _stream(seed, 5), callback=callback)
         labels[0], u0s[0] = "grow", grown.u
-        warm.update(initial_cost=grown.initial_cost, horizons=grown.horizons, prefix_costs=grown.costs, iterations=grown.iterations,
-                    rollouts=grown.rollouts, physics_steps=grown.physics_steps, diverged=grown.diverged)
+        warm.update(initial_cost=grown.initial_cost, horizons=grown.horizons, prefix_costs=grown.costs,
+                    iterations=grown.iterations, rollouts=grown.rollouts, physics_steps=grown.physics_steps,
+                    diverged=grown.diverged)
     return Plan(labels=labels, u0s=u0s, rngs=rngs, warm=warm)
 
 

@@ -26,6 +26,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from d2c.optimize import solve
 from d2c.optimize.problem import OpenLoop, Problem
 
 
@@ -103,24 +104,20 @@ def grow(method: ModuleType, problem: Problem, u0: np.ndarray, method_options: A
     physics_steps, diverged = problem.horizon * problem.system.substeps, int(out.diverged[0])
     stopped = False
     for h in lengths:
-        prefix = dataclasses.replace(problem, horizon=h)
-        state = method.init(prefix, u[:h], method_options, rng)
-        while not state.done:
-            new = method.step(prefix, state, method_options)
-            if new.iteration == state.iteration:
-                state = new
-                break
-            state = new
-            if callback is not None and callback(iterations + int(state.iteration), float(state.cost), {"prefix": h}):
-                stopped = True
-                break
-        best = getattr(state, "best_u", state.u)
-        u[:h] = best
-        costs.append(float(state.cost))
-        iterations += int(state.iteration)
-        rollouts += int(state.rollouts)
-        physics_steps += int(state.physics_steps)
-        diverged += int(state.diverged)
+
+        def report(it: int, cost: float, info: dict) -> bool:
+            nonlocal stopped
+            stopped = bool(callback(iterations + it, cost, {"prefix": h}))
+            return stopped
+
+        done = solve(method, dataclasses.replace(problem, horizon=h), u[:h], method_options, rng,
+                     callback=report if callback is not None else None)
+        u[:h] = done.u
+        costs.append(float(done.cost))
+        iterations += done.iterations
+        rollouts += done.rollouts
+        physics_steps += done.physics_steps
+        diverged += done.diverged_rollouts
         if stopped:
             lengths = lengths[:len(costs)]
             break
