@@ -5,6 +5,10 @@ defaults); each run is one start from the task's own initial controls (as a sing
 ``d2c train --starts 1 --seed S``), on one thread. Iterations, costs and physics steps are
 deterministic, so they can be compared across loaded machines; the seconds cannot.
 
+``--train`` runs the default command instead (``d2c train TASK --seed S``: the default starts, warm
+start and threads, the variant's options in every iLQR of it), the variants interleaved per task and
+seed so that their seconds are comparable within one run.
+
     PYTHONPATH=src python benchmarks/ilqr_variants.py '{}' '{"alpha_trusted": 0.1, "alpha_distrusted": 0.05}' \
         '{"mu_factor": 4}' --tasks swimmer3 swimmer6 --seeds 0 1 2    # variants first
 """
@@ -38,20 +42,41 @@ def run(name: str, seed: int, changes: dict) -> dict:
             "stop": result.message}
 
 
+def run_train(name: str, seed: int, changes: dict) -> dict:
+    from d2c import train as train_module
+    method_options = train_module.method_options
+
+    def with_changes(config):
+        method, options = method_options(config)
+        return method, dataclasses.replace(options, **{k: tuple(v) if isinstance(v, list) else v
+                                                       for k, v in changes.items()})
+
+    train_module.method_options = with_changes
+    try:
+        result = train_module.train(tasks.load(name), train_module.TrainConfig(task=name, seed=seed))
+    finally:
+        train_module.method_options = method_options
+    s = result.summary
+    return {"task": name, "seed": seed, "variant": changes, "iterations": s["iterations"], "cost": s["final_cost"],
+            "physics_steps": s["physics_steps"], "within_1pc_iteration": "-", "seconds": s["open_loop_seconds"],
+            "stop": s["stop_reason"]}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("variants", nargs="*", default=["{}"])
     parser.add_argument("--tasks", nargs="+", default=["swimmer3", "swimmer6"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--train", action="store_true", help="the default command, variants interleaved")
     args = parser.parse_intermixed_args()
     print("| variant | task | seed | iterations | physics steps | final cost | iteration within 1 % | s |")
     print("|---|---|---|---|---|---|---|---|")
-    for variant in args.variants:
-        for name in args.tasks:
-            for seed in args.seeds:
-                r = run(name, seed, json.loads(variant))
-                print(f"| `{variant}` | {name} | {seed} | {r['iterations']} | {r['physics_steps'] / 1e6:.2f} M | "
-                      f"{r['cost']:.6g} | {r['within_1pc_iteration']} | {r['seconds']:.1f} |", flush=True)
+    order = ([(v, n, s) for n in args.tasks for s in args.seeds for v in args.variants] if args.train else
+             [(v, n, s) for v in args.variants for n in args.tasks for s in args.seeds])
+    for variant, name, seed in order:
+        r = (run_train if args.train else run)(name, seed, json.loads(variant))
+        print(f"| `{variant}` | {name} | {seed} | {r['iterations']} | {r['physics_steps'] / 1e6:.2f} M | "
+              f"{r['cost']:.6g} | {r['within_1pc_iteration']} | {r['seconds']:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from d2c import tasks
+
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
@@ -41,6 +43,19 @@ def test_variants_counts_are_those_of_a_single_start():
     assert row["within_1pc_iteration"] <= row["iterations"]
     again = ilqr_variants.run("pendulum", 0, {})
     assert (again["cost"], again["physics_steps"]) == (row["cost"], row["physics_steps"])
+
+
+def test_variants_train_mode_runs_the_default_command_with_the_variant():
+    from d2c import train
+    ilqr_variants = _load("ilqr_variants")
+    method_options = train.method_options
+    plain = ilqr_variants.run_train("pendulum", 0, {"expand_alphas": []})
+    default = ilqr_variants.run_train("pendulum", 0, {})
+    assert train.method_options is method_options
+    # the default command's race (5 starts), with the variant's options in it: expansion off takes longer
+    assert plain["iterations"] > default["iterations"] and plain["cost"] > default["cost"]
+    assert default["cost"] == train.train(tasks.load("pendulum"), train.TrainConfig(task="pendulum")).summary[
+        "final_cost"]
 
 
 def test_creep_grid_sees_the_pendulum_model_right_locally_and_at_full_steps():

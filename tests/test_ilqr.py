@@ -223,6 +223,34 @@ def test_bracketing_line_search_finds_the_better_cartpole_basin():
     assert bracketed.converged
 
 
+def test_expansion_goes_past_the_full_step_in_a_flat_valley():
+    # The pendulum's last 35 iterations are full steps at mu = 0 that gain twice
+    # their predicted decrease: longer steps get there in fewer iterations, lower.
+    task = tasks.load("pendulum")
+    alphas = []
+    plain = run(task, ilqr.ILQROptions(expand_alphas=()))
+    expanded = run(task, ilqr.ILQROptions(), callback=lambda it, c, info: alphas.append(info["alpha"]))
+    assert max(alphas) > 1.0 and set(alphas) - {1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 0.003, 0.001} <= {3.0, 10.0}
+    assert expanded.converged and plain.converged
+    assert expanded.cost < plain.cost
+    assert expanded.iterations <= 0.8 * plain.iterations, (expanded.iterations, plain.iterations)
+    assert np.all(np.diff(expanded.history) < 0)
+
+
+def test_expansion_needs_a_full_step_that_beat_its_prediction():
+    from d2c.lqr import BackwardPass
+    from d2c.optimize.line_search import expansion_steps
+    options = ilqr.ILQROptions()
+    # predicted decrease of the full step: -(e0 + e1) = 1
+    bp = BackwardPass(k=np.zeros((1, 1)), K=np.zeros((1, 1, 1)), expected=np.array([-2.0, 1.0]), failed_at=-1,
+                      clamped=0)
+    alphas, ok = np.array([1.0, 0.5]), np.array([True, True])
+    np.testing.assert_array_equal(expansion_steps(10.0, bp, alphas, np.array([8.0, 9.0]), ok, options), [3.0, 10.0])
+    assert expansion_steps(10.0, bp, alphas, np.array([8.6, 9.0]), ok, options) is None  # gained 1.4 < 1.5 x 1
+    assert expansion_steps(10.0, bp, alphas, np.array([9.0, 8.0]), ok, options) is None  # alpha 0.5 won
+    assert expansion_steps(10.0, bp, alphas, np.array([8.0, 9.0]), ok, ilqr.ILQROptions(expand_alphas=())) is None
+
+
 def test_stall_window_stops_a_slow_creep_and_is_a_convergence():
     task = tasks.load("cartpole")
     # tol 0.1 with a window of one step: the swing-up stalls (a step gaining

@@ -65,8 +65,9 @@ def test_race_keeps_the_eventual_winner_when_costs_are_well_separated(pendulum):
     winner = race.starts[2]
     assert np.array_equal(winner.u, alone.u) and winner.history == alone.history
     assert winner.cost <= best.cost * (1 + 1e-3)
-    # a dropped start left with a cost above the winner's at that round
-    assert all(race.starts[i].cost > winner.history[r] for i, r in race.eliminated_at.items())
+    # a dropped start left with a cost above the winner's at that round (its last, if it had converged)
+    assert all(race.starts[i].cost > winner.history[min(r, len(winner.history) - 1)]
+               for i, r in race.eliminated_at.items())
 
 
 def test_starts_that_meet_merge_into_the_better_one(pendulum):

@@ -16,7 +16,8 @@ One iteration around the nominal (xbar, ubar), cost J:
    Levenberg-Marquardt regularisation mu on Vxx).
 4. line search (:mod:`d2c.optimize.line_search`): closed-loop rollouts
    u_t = clip(ubar_t + alpha k_t + K_t (x_t (-) xbar_t)) over a schedule of step
-   sizes. If none is accepted, mu grows and 3-4 repeat on the same linearisation.
+   sizes (and longer ones when the full step beat its prediction). If none is
+   accepted, mu grows and 3-4 repeat on the same linearisation.
    After an accepted step mu shrinks if the step was long (alpha >= alpha_trusted)
    and grows if it was short (alpha < alpha_distrusted): the step the line search
    had to take says how far the quadratic model can be trusted (growth and shrink
@@ -79,6 +80,9 @@ class ILQROptions:
     line_search_bracket: roll out the next batch when the best accepted step is
         the batch's shortest (see :mod:`d2c.optimize.line_search`).
     accept_ratio: minimum ratio of actual to predicted decrease.
+    expand_alphas, expand_ratio: step sizes beyond the full step, rolled out together when
+        the full step won the line search and gained at least ``expand_ratio`` times its
+        predicted decrease (() turns it off; see :mod:`d2c.optimize.line_search`).
     tol: relative decrease below which the optimiser has converged.
     stall_window: iterations over which an average relative decrease below
         ``tol`` also counts as converged (0: off).
@@ -100,6 +104,8 @@ class ILQROptions:
     line_search_batch: int = 2
     line_search_bracket: bool = True
     accept_ratio: float = 0.1
+    expand_alphas: tuple[float, ...] = (3.0, 10.0)
+    expand_ratio: float = 1.5
     tol: float = 3e-4
     stall_window: int = 10
 
@@ -224,7 +230,7 @@ def _stopped(state: ILQRState, options: ILQROptions) -> tuple[bool, str] | None:
     # A full, unregularised step that gained less than tol: converged. With
     # mu > 0 a small gain only says the regularisation shortened the step;
     # the predicted-decrease test of the step then lowers mu first.
-    if state.last_decrease < options.tol * abs(cost) and state.last_alpha == 1.0 and state.last_mu == 0.0:
+    if state.last_decrease < options.tol * abs(cost) and state.last_alpha >= 1.0 and state.last_mu == 0.0:
         return True, f"relative cost decrease below {options.tol:g}"
     w, history = options.stall_window, state.history
     if w and len(history) > w and history[-1 - w] - cost < w * options.tol * abs(cost):

@@ -15,6 +15,15 @@ shorter steps; taking the first acceptable long step instead can carry the
 nominal into a worse basin). A winner is taken only once it can be linearised
 (near a stability edge its perturbed rollouts may diverge); then the next best
 is tried. The search ends after the last step size of the schedule.
+
+Expansion: when the winner is the full step (alpha = 1) and it gained at least
+``expand_ratio`` times the decrease predicted for it, the quadratic model is
+more curved than the cost along k (in a flat valley the Gauss-Newton curvature
+exceeds the true one, and every full step falls short by the same factor), so
+the longer steps ``expand_alphas`` are rolled out as one more batch; any of
+them that lowers the cost competes with the full step. The predicted decrease
+of a step beyond the Newton step is not a useful test for it (at alpha = 2 it
+is zero), so only the cost decides.
 """
 
 from __future__ import annotations
@@ -67,6 +76,24 @@ def forward(problem: Problem, state: Any, bp: BackwardPass, alphas: np.ndarray,
     return J, out.x, out.full, U, out.sensordata
 
 
+def expansion_steps(cost: float, bp: BackwardPass, alphas: np.ndarray, J: np.ndarray, ok: np.ndarray,
+                    options: Any) -> np.ndarray | None:
+    """The step sizes beyond the full step to roll out next (module docstring, "Expansion"), or None.
+
+    cost: the nominal's; alphas, J, ok: the candidates rolled out so far, their costs and acceptance.
+    """
+    factors = tuple(getattr(options, "expand_alphas", ()))
+    if not factors or not ok.any():
+        return None
+    j = int(np.argmin(np.where(ok, J, np.inf)))
+    if alphas[j] != 1.0:
+        return None
+    predicted = float(predicted_decrease(bp, np.array([1.0]))[0])
+    if predicted <= 0 or cost - J[j] < options.expand_ratio * predicted:
+        return None
+    return np.asarray(factors, dtype=float)
+
+
 def search(problem: Problem, state: Any, bp: BackwardPass, options: Any, counts: Counts,
            linearise: Callable[[np.ndarray, np.ndarray], Generator]) -> Generator[Any, Any, Candidate | None]:
     """The accepted candidate of the module docstring, or None. A generator (see :mod:`d2c.optimize.problem`).
@@ -87,6 +114,12 @@ def search(problem: Problem, state: Any, bp: BackwardPass, options: Any, counts:
             continue
         if len(seen) > 1:
             alphas, J, X, F, U, S, ok = (np.concatenate(z) for z in zip(*seen))
+        expand = expansion_steps(state.cost, bp, alphas, J, ok, options)
+        if expand is not None:
+            J2, X2, F2, U2, S2 = yield from forward(problem, state, bp, expand, counts)
+            ok2 = np.isfinite(J2) & (J2 < state.cost)
+            alphas, J, X, F, U, S, ok = (np.concatenate(z) for z in zip(
+                (alphas, J, X, F, U, S, ok), (expand, J2, X2, F2, U2, S2, ok2)))
         for j in np.argsort(np.where(ok, J, np.inf))[: int(ok.sum())]:
             F_j, U_j = np.ascontiguousarray(F[j]), np.ascontiguousarray(U[j])
             AB = yield from linearise(F_j, U_j)
