@@ -115,7 +115,8 @@ def run_one(name: str, method: str, seed: int, threads: int, gd_cap: float, work
     stamps: list[tuple[float, float]] = []
 
     def cap(it, cost, info):  # every iteration: (seconds, cost); gd only: stop at the time cap
-        stamps.append((time.perf_counter() - start, float(cost)))
+        if "prefix" not in info:  # a grown start's shorter horizons have costs of their own, not comparable
+            stamps.append((time.perf_counter() - start, float(cost)))
         return method == "gd" and time.perf_counter() - start > gd_cap
 
     load_before = os.getloadavg()
