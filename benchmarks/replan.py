@@ -39,6 +39,8 @@ RESULTS = Path(__file__).parent / "results"
 LEVELS = {"pendulum": "0:1:0.05", "cartpole": "0:1:0.05", "swimmer3": "0.5"}
 # a swimmer replan re-solves up to 800 steps: replan at most every 25 steps (0.25 s), the LQR in between
 MIN_INTERVAL = {"swimmer3": 25}
+# Relative difference below which two mean terminal errors are the same number (see not_worse).
+ROUNDING = 1e-12
 
 
 def rl_curves(name: str) -> dict | None:
@@ -84,7 +86,6 @@ def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, ite
         row["best_rl"] = min(known) if known else None
         rows.append(row)
     per_replan = sp["replanning_seconds_per_step"]
-    ok = lambda r, ref: ref is None or (r["replanning"] is not None and r["replanning"] <= ref)  # noqa: E731
     return {
         "task": name, "horizon": task.horizon, "control_dt": task.control_dt, "u_max": ev["u_max"],
         "rl_u_max": rl["u_max"] if rl else None, "rl_env_steps": rl["steps"] if rl else None,
@@ -93,16 +94,33 @@ def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, ite
         "replan_seconds_threshold_mode": ev["replanning_seconds_per_step"],
         "replan_seconds_always": per_replan,
         "replan_fraction_of_control_step": per_replan["median"] / task.control_dt if per_replan else None,
-        "wins_vs_lqr": all(ok(r, r["lqr"]) for r in rows),
-        "wins_vs_rl": {a: all(ok(r, r["rl"][a]) for r in rows) for a in algos},
-        "wins_vs_best_rl": all(ok(r, r["best_rl"]) for r in rows),
+        **wins(rows, algos),
     }
+
+
+def not_worse(value: float | None, reference: float | None) -> bool:
+    """Replanning's mean ``value`` is at or below ``reference``'s.
+
+    Equal to within ROUNDING (relative) counts: at a level where no run replans, the replanner runs the
+    LQR's feedback law itself, computed with numpy rather than in the compiled kernel of the LQR's
+    evaluation, and the two means can differ in their last bits (pendulum at 5 %, 2026-12-20:
+    0.04614823138453446 against 0.04614823138453444, no replans).
+    """
+    return reference is None or (value is not None and value <= reference * (1 + ROUNDING))
+
+
+def wins(rows: list[dict], algos: list[str]) -> dict:
+    """The wins_vs_* fields of a task's record from its level rows."""
+    return {"wins_vs_lqr": all(not_worse(r["replanning"], r["lqr"]) for r in rows),
+            "wins_vs_rl": {a: all(not_worse(r["replanning"], r["rl"][a]) for r in rows) for a in algos},
+            "wins_vs_best_rl": all(not_worse(r["replanning"], r["best_rl"]) for r in rows)}
 
 
 def markdown(records: list[dict], meta: dict) -> str:
     out = [f"# Replanning vs LQR vs RL ({meta['mode']} mode, {meta['iterations']} iLQR iterations per replan)", "",
            "RL: the committed comparison's runs (benchmarks/results/compare-TASK, tuned preset), per level the mean over "
-           "seeds of each seed's mean terminal error; the same noise definition and u_max.", ""]
+           "seeds of each seed's mean terminal error; the same noise definition and u_max. \"<=\" counts means equal "
+           f"to within {ROUNDING:g} relative (rounding) as not worse.", ""]
     fmt = lambda v: "–" if v is None else f"{v:.3g}"  # noqa: E731
     for r in records:
         algos = sorted(r["wins_vs_rl"])
@@ -137,7 +155,17 @@ def main() -> None:
     parser.add_argument("--speed-runs", type=int, default=20)
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--render", action="store_true",
+                        help="rewrite OUT/replan.md (and the wins in replan.json) from OUT/replan.json, no runs")
     args = parser.parse_args()
+    if args.render:
+        stored = json.loads((args.out / "replan.json").read_text())
+        for rec in stored["tasks"]:
+            rec.update(wins(rec["levels"], sorted(rec["wins_vs_rl"])))
+        fileio.write_json(args.out / "replan.json", stored)
+        fileio.write_text(args.out / "replan.md", markdown(stored["tasks"], stored["meta"]))
+        print(f"-> {args.out / 'replan.md'}")
+        return
     load_start = os.getloadavg()[0]
     records = []
     for name in args.tasks:
@@ -151,7 +179,7 @@ def main() -> None:
             "load_start": load_start, "load_end": os.getloadavg()[0],
             "command": "PYTHONPATH=src python benchmarks/replan.py " + " ".join(
                 f"--{k.replace('_', '-')} {' '.join(v) if isinstance(v, list) else v}" for k, v in vars(args).items()
-                if k != "out")}
+                if k not in ("out", "render"))}
     args.out.mkdir(parents=True, exist_ok=True)
     fileio.write_json(args.out / "replan.json", {"meta": meta, "tasks": records})
     fileio.write_text(args.out / "replan.md", markdown(records, meta))

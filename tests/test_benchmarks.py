@@ -58,6 +58,24 @@ def test_variants_train_mode_runs_the_default_command_with_the_variant():
         "final_cost"]
 
 
+def test_table1_time_to_within_one_percent_counts_a_grown_start_from_the_beginning(tmp_path):
+    # The acrobot is grown: its prefixes report their own (shorter-horizon, lower) costs to the progress
+    # callback, and its whole horizon takes one iteration after them; the first whole-horizon cost within
+    # 1 % comes after all the prefixes, not at the first report.
+    table1 = _load("table1")
+    row = table1.run_one("acrobot", "ilqr", 0, 2, 30.0, tmp_path)
+    assert row["solved"]
+    assert 0.5 * row["open_loop_seconds"] <= row["seconds_to_within_1pct"] <= row["open_loop_seconds"]
+
+
+def test_replan_not_worse_is_at_or_below_up_to_rounding_only():
+    replan = _load("replan")
+    assert replan.not_worse(0.04614823138453446, 0.04614823138453444)  # the last bits, no replans
+    assert not replan.not_worse(0.04614823138453446 * (1 + 1e-9), 0.04614823138453444)
+    assert replan.not_worse(0.4, 0.5) and not replan.not_worse(0.5, 0.4)
+    assert replan.not_worse(0.5, None) and not replan.not_worse(None, 0.4)
+
+
 def test_creep_grid_sees_the_pendulum_model_right_locally_and_at_full_steps():
     # iLQR's own quadratic model predicts small steps: actual / predicted -> 1 at the smallest step size;
     # unlike the swimmer's, the pendulum's model reaches to the full step at mu = 0 (gains grow with alpha).
