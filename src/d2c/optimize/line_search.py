@@ -98,8 +98,8 @@ def search(problem: Problem, state: Any, bp: BackwardPass, options: Any, counts:
            linearise: Callable[[np.ndarray, np.ndarray], Generator]) -> Generator[Any, Any, Candidate | None]:
     """The accepted candidate of the module docstring, or None. A generator (see :mod:`d2c.optimize.problem`).
 
-    ``options`` has alphas, line_search_batch, line_search_bracket and
-    accept_ratio; ``linearise(full, u)`` is a generator returning (A, B) or None.
+    ``options`` has alphas, line_search_batch, line_search_bracket, accept_ratio,
+    expand_alphas and expand_ratio; ``linearise(full, u)`` is a generator returning (A, B) or None.
     """
     alphas_all = np.asarray(options.alphas, dtype=float)
     batch = max(1, int(options.line_search_batch))
