@@ -21,6 +21,7 @@ import json
 import time
 
 from d2c import optimize, tasks
+from d2c import train as train_module
 from d2c.optimize import Problem, ilqr
 from d2c.train import initial_controls, streams
 
@@ -43,7 +44,6 @@ def run(name: str, seed: int, changes: dict) -> dict:
 
 
 def run_train(name: str, seed: int, changes: dict) -> dict:
-    from d2c import train as train_module
     method_options = train_module.method_options
 
     def with_changes(config):

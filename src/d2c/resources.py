@@ -120,7 +120,10 @@ def training(task: Task, method: str, id_samples: int | None = None, directions:
         e.parts["A, B, K"] = _linear_model(z, 1)
         e.parts["trajectories and checkpoint"] = 4 * state
     else:
-        line_search = 8  # every step size of ILQROptions.alphas, when bracketing rolls them all out
+        # Every step size of ILQROptions.alphas, when bracketing rolls them all out. The expansion's two
+        # longer steps follow only when the full step won, which with the default batches of two ends the
+        # search at the first batch: 2 + 2 held then.
+        line_search = 8
         e.parts["line-search rollouts"] = (_trajectories(z, line_search) + _F8 * line_search * z.T * z.nu
                                            + line_search * _MJDATA)
         if method == "ilqr":

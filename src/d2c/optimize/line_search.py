@@ -82,7 +82,7 @@ def expansion_steps(cost: float, bp: BackwardPass, alphas: np.ndarray, J: np.nda
 
     cost: the nominal's; alphas, J, ok: the candidates rolled out so far, their costs and acceptance.
     """
-    factors = tuple(getattr(options, "expand_alphas", ()))
+    factors = tuple(options.expand_alphas)
     if not factors or not ok.any():
         return None
     j = int(np.argmin(np.where(ok, J, np.inf)))
@@ -117,7 +117,7 @@ def search(problem: Problem, state: Any, bp: BackwardPass, options: Any, counts:
         expand = expansion_steps(state.cost, bp, alphas, J, ok, options)
         if expand is not None:
             J2, X2, F2, U2, S2 = yield from forward(problem, state, bp, expand, counts)
-            ok2 = np.isfinite(J2) & (J2 < state.cost)
+            ok2 = acceptable(J2, state.cost, np.zeros_like(J2), options.accept_ratio)  # no prediction: the cost decides
             alphas, J, X, F, U, S, ok = (np.concatenate(z) for z in zip(
                 (alphas, J, X, F, U, S, ok), (expand, J2, X2, F2, U2, S2, ok2)))
         for j in np.argsort(np.where(ok, J, np.inf))[: int(ok.sum())]:
