@@ -105,3 +105,21 @@ def test_heldout_writes_loadable_task_files_and_solves_the_small_ones(tmp_path):
     assert [s["task"] for s in summary] == ["reacher", "point_mass"]
     assert all(s["solved"] == s["seeds"] == 1 for s in summary)
     assert "| reacher | 1 of 1" in (tmp_path / "h.md").read_text()
+
+
+def test_cem_variants_trains_with_the_variant_and_restores_the_defaults(tmp_path):
+    # The finger starts on a plateau, so the default command runs the sampled warm start: a variant of
+    # its settings must change the answer, '{}' must be the default command's, and nothing may leak.
+    from d2c import starts, taskfile, train
+    from d2c.optimize import sampling
+
+    heldout, cem_variants = _load("heldout"), _load("cem_variants")
+    path, solved_below = heldout.write_task("finger", tmp_path)
+    plain = cem_variants.run(str(path), {}, [0], solved_below)
+    other = cem_variants.run(str(path), {"knots": 10, "plateau_starts": 6}, [0], solved_below)
+    assert sampling.CEMOptions().knots == 6 and starts.PLATEAU_STARTS == 5
+    assert plain["seeds"][0]["final_cost"] == train.train(taskfile.load(path), train.TrainConfig(
+        task=str(path))).summary["final_cost"]
+    assert other["seeds"][0]["final_cost"] != plain["seeds"][0]["final_cost"]
+    with pytest.raises(SystemExit, match="unknown setting"):
+        cem_variants.run(str(path), {"knot": 10}, [0], solved_below)
