@@ -8,6 +8,13 @@ cost decrease of every (mu, alpha) and the ratio actual / predicted at the small
 are deterministic, so the table does not depend on the machine's load.
 
     PYTHONPATH=src python benchmarks/creep_grid.py swimmer3 --at 30 60 100
+
+``--race-start K`` probes start K of the default race's plan instead (its initial controls and stream,
+on its own problem of the first stage: the unwrapped goal copy where the race unwraps, as
+``d2c train TASK`` races it), e.g. the cart-pole's crawl through its unwrapped stage:
+
+    PYTHONPATH=src python benchmarks/creep_grid.py cartpole --race-start 4 --at 30 60 100 \
+        --mus 0 0.1 1 10 100 1000 10000
 """
 
 from __future__ import annotations
@@ -16,7 +23,7 @@ import argparse
 
 import numpy as np
 
-from d2c import tasks
+from d2c import starts, tasks
 from d2c.lqr import ilqr_backward
 from d2c.optimize import Problem, ilqr
 from d2c.optimize.line_search import forward, predicted_decrease
@@ -28,9 +35,11 @@ MUS = (0.0, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
 ALPHAS = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 0.003)
 
 
-def grid(name: str, at: list[int], seed: int = 0) -> list[dict]:
+def grid(name: str, at: list[int], seed: int = 0, race_start: int | None = None,
+         mus: tuple[float, ...] = MUS) -> list[dict]:
     """One record per probed iteration: cost, mu, the last step, and per mu the gains (actual cost
-    decreases) over ALPHAS and actual / predicted at the smallest alpha (None where the pass failed)."""
+    decreases) over ALPHAS and actual / predicted at the smallest alpha (None where the pass failed).
+    ``race_start``: probe that start of the default race (see the module docstring) instead of the single start."""
     task = tasks.load(name)
     rng_init, rng_open, _ = streams(seed)  # those of d2c train --seed SEED
     options = ilqr.ILQROptions()
@@ -38,13 +47,23 @@ def grid(name: str, at: list[int], seed: int = 0) -> list[dict]:
     records = []
     with task.system(1) as system:
         problem = Problem.from_task(task, system)
-        state = ilqr.init(problem, initial_controls(task, rng_init), options, rng_open)
+        u0, rng = initial_controls(task, rng_init), rng_open
+        if race_start is not None:
+            n = starts.default_starts(task, "ilqr")
+            if not 0 <= race_start < n:
+                raise SystemExit(f"creep_grid: --race-start must be below the race's {n} starts on {name}")
+            warm = starts.resolve_warm_start("auto", task, n, starts_given=False)
+            plan = starts.plan(task, problem, n, warm, u0, rng_open, seed)
+            stages, _ = starts.stages(task, problem, n, warm, options.max_iterations)
+            problem, u0, rng = stages[0].problems[race_start], plan.u0s[race_start], plan.rngs[race_start]
+            options = ilqr.ILQROptions(max_iterations=stages[0].max_iterations or options.max_iterations)
+        state = ilqr.init(problem, u0, options, rng)
         for target in sorted(at):
             while state.iteration < target and not state.done:
                 state = ilqr.step(problem, state, options)
             derivatives = problem.cost.derivatives(state.x, state.u, state.sensordata)
             rows = []
-            for mu in MUS:
+            for mu in mus:
                 bp = ilqr_backward(state.A, state.B, *derivatives, None, mu, problem.control_low - state.u,
                                    problem.control_high - state.u, state.k_warm, options.regularization)
                 if bp.failed_at >= 0:
@@ -64,8 +83,10 @@ def main() -> None:
     parser.add_argument("task")
     parser.add_argument("--at", nargs="+", type=int, default=[30, 60, 100], help="iterations to probe at")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--race-start", type=int, default=None, help="probe this start of the default race")
+    parser.add_argument("--mus", nargs="+", type=float, default=list(MUS), help="regularisations of the grid")
     args = parser.parse_args()
-    for rec in grid(args.task, args.at, args.seed):
+    for rec in grid(args.task, args.at, args.seed, args.race_start, tuple(args.mus)):
         print(f"\n{args.task} seed {args.seed}, iteration {rec['iteration']}: cost {rec['cost']:.6g}, mu {rec['mu']:.3g}, "
               f"last step alpha {rec['last_alpha']:g} gained {rec['last_decrease']:.3g}")
         print("| mu | " + " | ".join(f"alpha {a:g}" for a in ALPHAS) + " | actual / predicted at the smallest alpha |")

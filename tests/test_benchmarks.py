@@ -123,3 +123,14 @@ def test_cem_variants_trains_with_the_variant_and_restores_the_defaults(tmp_path
     assert other["seeds"][0]["final_cost"] != plain["seeds"][0]["final_cost"]
     with pytest.raises(SystemExit, match="unknown setting"):
         cem_variants.run(str(path), {"knot": 10}, [0], solved_below)
+
+
+def test_creep_grid_probes_a_race_start_on_its_unwrapped_goal():
+    # --race-start K: start K of the default race, on the first stage's problem (cart-pole: its unwrapped
+    # goal copy), so its iterations are those of the race's stage, not the single start's 12-step solve.
+    creep_grid = _load("creep_grid")
+    (rec,) = creep_grid.grid("cartpole", [20], race_start=4, mus=(0.0, 1000.0))
+    assert rec["iteration"] == 20 and [row["mu"] for row in rec["rows"]] == [0.0, 1000.0]
+    assert all(row["ratio"] is not None and 0.5 < row["ratio"] < 2.0 for row in rec["rows"])
+    with pytest.raises(SystemExit, match="race-start"):
+        creep_grid.grid("cartpole", [1], race_start=5)
