@@ -7,8 +7,9 @@ The cost of a trajectory is
 with running weights ``w_k`` and terminal weights ``W_k`` per term (the terminal
 cost is *added* after the last running step, never overwriting it). A residual
 ``r_k`` is either a joint's wrapped position error / velocity, or the world
-position error of a site, body or geom (read from a ``framepos`` sensor the task
-adds to the model, so it comes out of batched rollouts for free).
+position error of a site, body or geom, or its position relative to another one
+(read from ``framepos`` sensors the task adds to the model, so it comes out of
+batched rollouts for free).
 
 The cost is known to the user, so its derivatives may be analytic: positions use
 MuJoCo's kinematic Jacobians. The *dynamics* are never differentiated here.
@@ -53,7 +54,8 @@ class JointTerm:
 
 @dataclass(frozen=True)
 class PositionTerm:
-    """Squared error of the world position (x, y[, z]) of a site, body or geom."""
+    """Squared error of the world position (x, y[, z]) of a site, body or geom, or of its position
+    relative to another one (``ref_*``: world position minus the reference's, e.g. a ball in a cup)."""
 
     name: str
     kind: str  # "site" | "body" | "geom"
@@ -62,13 +64,24 @@ class PositionTerm:
     target: tuple[float, ...]
     running: float = 0.0
     terminal: float = 0.0
+    ref_kind: str | None = None  # None: the world origin
+    ref_name: str | None = None
+    ref_id: int = -1
+    ref_sensor_adr: int = -1
 
     @property
     def dims(self) -> int:
         return len(self.target)
 
+    @property
+    def relative(self) -> bool:
+        return self.ref_kind is not None
+
     def error(self, sensordata: np.ndarray) -> np.ndarray:
-        return sensordata[..., self.sensor_adr : self.sensor_adr + self.dims] - np.asarray(self.target)
+        e = sensordata[..., self.sensor_adr : self.sensor_adr + self.dims] - np.asarray(self.target)
+        if self.relative:
+            e = e - sensordata[..., self.ref_sensor_adr : self.ref_sensor_adr + self.dims]
+        return e
 
 
 @dataclass
@@ -96,12 +109,12 @@ class Cost:
             self._batches[n] = mujoco.batch.Batch(self.model, n)
         return self._batches[n]
 
-    def _body_of(self, p: PositionTerm) -> int:
-        if p.kind == "site":
-            return int(self.model.site_bodyid[p.obj_id])
-        if p.kind == "geom":
-            return int(self.model.geom_bodyid[p.obj_id])
-        return p.obj_id
+    def _body_of(self, kind: str, obj_id: int) -> int:
+        if kind == "site":
+            return int(self.model.site_bodyid[obj_id])
+        if kind == "geom":
+            return int(self.model.geom_bodyid[obj_id])
+        return obj_id
 
     # --------------------------------------------------------------- values
     def stage_costs(self, x: np.ndarray, u: np.ndarray, sensordata: np.ndarray) -> np.ndarray:
@@ -219,8 +232,12 @@ class Cost:
             batch.bind("qpos")[:] = x[times, :nq]
             for k, p in enumerate(self.positions):
                 # the point: the framepos sensor's reading, the object's world position
-                jacp, _ = batch.jac(self._body_of(p), sensordata[times, p.sensor_adr : p.sensor_adr + 3])
+                jacp, _ = batch.jac(self._body_of(p.kind, p.obj_id), sensordata[times, p.sensor_adr : p.sensor_adr + 3])
                 J = jacp[:, : p.dims]  # (n, dims, nv)
+                if p.relative:
+                    ref, _ = batch.jac(self._body_of(p.ref_kind, p.ref_id),
+                                       sensordata[times, p.ref_sensor_adr : p.ref_sensor_adr + 3])
+                    J = J - ref[:, : p.dims]
                 e = p.error(sensordata[times])  # (n, dims)
                 w = weights[k, times][:, None]
                 lx[times, :nv] += 2.0 * w * np.einsum("tdv,td->tv", J, e)

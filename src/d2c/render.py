@@ -63,6 +63,8 @@ def _free_camera(task: Task, states: np.ndarray) -> mujoco.MjvCamera:
             lo = np.minimum(lo, d.geom_xpos[g] - r)
             hi = np.maximum(hi, d.geom_xpos[g] + r)
     for p in task.cost.positions:
+        if p.relative:  # a target that moves with its reference: the moving geoms frame it already
+            continue
         tgt = np.array(list(p.target) + [0.0] * (3 - p.dims))
         lo, hi = np.minimum(lo, tgt - 0.05), np.maximum(hi, tgt + 0.05)
     if not np.all(np.isfinite(lo)):

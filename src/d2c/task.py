@@ -192,21 +192,34 @@ def _compile(spec: mujoco.MjSpec, where: str) -> mujoco.MjModel:
         raise TaskError(f"{where}: the model does not compile: {exc}".replace("\n", " ")) from None
 
 
-def add_cost_sensors(spec: mujoco.MjSpec, positions: list[PositionSpec]) -> list[str]:
-    """Add a ``framepos`` sensor per position term (batched rollouts record sensors); their names."""
+def add_cost_sensors(spec: mujoco.MjSpec, positions: list[PositionSpec]) -> list[tuple[str, str | None]]:
+    """Add a ``framepos`` sensor per position term (batched rollouts record sensors), and one for the
+    object a relative term is measured from; their names (the reference's: None for a world position)."""
     names = []
     for k, term in enumerate(positions):
         sname = f"{COST_SENSOR_PREFIX}{k}_{term.kind}_{term.name}"
         spec.add_sensor(name=sname, type=mujoco.mjtSensor.mjSENS_FRAMEPOS, objtype=_SENSOR_OBJ[term.kind], objname=term.name)
-        names.append(sname)
+        rname = None
+        if term.relative_to is not None:
+            rname = f"{COST_SENSOR_PREFIX}{k}_ref_{term.relative_kind}_{term.relative_to}"
+            spec.add_sensor(name=rname, type=mujoco.mjtSensor.mjSENS_FRAMEPOS,
+                            objtype=_SENSOR_OBJ[term.relative_kind], objname=term.relative_to)
+        names.append((sname, rname))
     return names
 
 
-def build_cost(model: mujoco.MjModel, settings: TaskSettings, sensor_names: list[str]) -> Cost:
-    """The open-loop cost on ``model``, whose sensors ``sensor_names`` serve the position terms."""
+def build_cost(model: mujoco.MjModel, settings: TaskSettings, sensor_names: list[tuple[str, str | None]]) -> Cost:
+    """The open-loop cost on ``model``, whose sensors ``sensor_names`` (of :func:`add_cost_sensors`) serve
+    the position terms."""
     positions = []
-    for term, sname in zip(settings.positions, sensor_names):
+    for term, (sname, rname) in zip(settings.positions, sensor_names):
         sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, sname)
+        relative = {}
+        if rname is not None:
+            rid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, rname)
+            relative = {"ref_kind": term.relative_kind, "ref_name": term.relative_to,
+                        "ref_id": mujoco.mj_name2id(model, OBJECT_TYPES[term.relative_kind], term.relative_to),
+                        "ref_sensor_adr": int(model.sensor_adr[rid])}
         positions.append(
             PositionTerm(
                 name=term.name,
@@ -216,6 +229,7 @@ def build_cost(model: mujoco.MjModel, settings: TaskSettings, sensor_names: list
                 target=term.target,
                 running=term.running,
                 terminal=term.terminal,
+                **relative,
             )
         )
     return Cost(model=model, R=settings.control_weight, joints=settings.joints, positions=positions)

@@ -61,6 +61,9 @@ class PositionSpec:
     target: tuple[float, ...]
     running: float
     terminal: float
+    # the object the position is measured from (None: the world origin), and its kind
+    relative_to: str | None = None
+    relative_kind: str | None = None
 
 
 @dataclass(eq=False)
@@ -92,7 +95,7 @@ TABLE_KEYS = {
 }
 TERM_KEYS = {
     "joint": {"kind", "name", "target", "running", "terminal", "velocity_running", "velocity_terminal"},
-    "site": {"kind", "name", "target", "running", "terminal"},
+    "site": {"kind", "name", "target", "running", "terminal", "relative_to", "relative_kind"},
 }
 TERM_KEYS["body"] = TERM_KEYS["geom"] = TERM_KEYS["site"]
 
@@ -363,12 +366,28 @@ def _joint_term(term: dict, probe: mujoco.MjModel, at: str) -> JointTerm:
     )
 
 
-def _position_spec(term: dict, probe: mujoco.MjModel, at: str) -> PositionSpec:
-    kind, tname = term["kind"], term["name"]
-    if mujoco.mj_name2id(probe, OBJECT_TYPES[kind], tname) < 0:
+def _check_object(probe: mujoco.MjModel, kind: str, name: str, at: str) -> None:
+    if mujoco.mj_name2id(probe, OBJECT_TYPES[kind], name) < 0:
         count = {"site": probe.nsite, "geom": probe.ngeom, "body": probe.nbody}[kind]
         names = [mujoco.mj_id2name(probe, OBJECT_TYPES[kind], i) or "" for i in range(count)]
-        raise TaskError(f"{at}: no {kind} named {tname!r}; {close_matches(tname, [n for n in names if n])}")
+        raise TaskError(f"{at}: no {kind} named {name!r}; {close_matches(name, [n for n in names if n])}")
+
+
+def _position_spec(term: dict, probe: mujoco.MjModel, at: str) -> PositionSpec:
+    kind, tname = term["kind"], term["name"]
+    _check_object(probe, kind, tname, at)
+    ref, ref_kind = term.get("relative_to"), term.get("relative_kind")
+    if ref_kind is not None and ref is None:
+        raise TaskError(f"{at}: relative_kind without relative_to; add relative_to = \"<name>\" (or drop relative_kind)")
+    if ref is not None:
+        if not isinstance(ref, str) or not ref:
+            raise TaskError(f"{at}: relative_to must be the name of a site, body or geom, got {ref!r}")
+        ref_kind = kind if ref_kind is None else ref_kind
+        if ref_kind not in OBJECT_TYPES:
+            raise TaskError(f"{at}: relative_kind must be one of site, body, geom, got {ref_kind!r}")
+        _check_object(probe, ref_kind, ref, at)
+        if (ref_kind, ref) == (kind, tname):
+            raise TaskError(f"{at}: the {kind} {tname!r} is relative_to itself; name another object")
     target = term.get("target")
     if not isinstance(target, (list, tuple)) or len(target) not in (2, 3):
         raise TaskError(f"{at}: target must be 2 (x, y) or 3 (x, y, z) coordinates, got {target!r}")
@@ -379,4 +398,6 @@ def _position_spec(term: dict, probe: mujoco.MjModel, at: str) -> PositionSpec:
         target=tuple(float(v) for v in target),
         running=_number(term, "running", at),
         terminal=_number(term, "terminal", at),
+        relative_to=ref,
+        relative_kind=ref_kind,
     )

@@ -1,0 +1,142 @@
+"""Position terms relative to another object (``relative_to``): values, derivatives, errors, a solved task.
+
+The model is the Control Suite's ball in cup (a ball on a string under an actuated cup), used as the
+installed suite ships it; the goal is a position *relative to the moving cup*, which a world-frame target
+cannot express.
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from d2c import rundir, taskfile
+from d2c.task import TaskError, build_task
+from d2c.tasks._suite import load_spec, suite_dir
+from d2c.train import TrainConfig, train
+
+from test_acrobot_fish import replay_error
+from test_cost import EPS, _perturbed
+
+CONFIG = {
+    "name": "ball_in_cup",
+    "horizon": 100,
+    "control_dt": 0.02,
+    "cost": {
+        "control": 0.01,
+        "term": [{"kind": "site", "name": "ball", "relative_to": "target", "target": [0.0, 0.0, 0.0],
+                  "running": 1.0, "terminal": 1000.0}],
+    },
+}
+
+
+def _task(config: dict = CONFIG):
+    return build_task(load_spec("ball_in_cup.xml"), config)
+
+
+def test_relative_error_is_the_difference_of_the_world_positions():
+    task = _task()
+    (term,) = task.cost.positions
+    assert term.relative and (term.ref_kind, term.ref_name) == ("site", "target")
+    rng = np.random.default_rng(0)
+    with task.system(nthread=1) as system:
+        u = task.clip(rng.uniform(-1, 1, (20, task.nu)))
+        out = system.rollout_full(system.full_state(task.x0), u[None])
+        x, sens = out.x[0], out.sensordata[0]
+        d = mujoco.MjData(task.model)
+        for t in (0, 7, 20):
+            d.qpos[:], d.qvel[:] = x[t, :task.model.nq], x[t, task.model.nq:]
+            mujoco.mj_forward(task.model, d)
+            np.testing.assert_allclose(term.error(sens[t]), d.site("ball").xpos - d.site("target").xpos, atol=1e-12)
+    # an offset target is measured from the reference too
+    shifted = copy.deepcopy(CONFIG)
+    shifted["cost"]["term"][0]["target"] = [0.0, 0.0, 0.1]
+    (moved,) = _task(shifted).cost.positions
+    np.testing.assert_allclose(moved.error(sens[3]), term.error(sens[3]) - [0.0, 0.0, 0.1])
+
+
+def test_relative_gradient_and_hessian_match_finite_differences():
+    # The ball and the cup move with different joints: the Jacobian is the difference of both.
+    task = _task()
+    cost = task.cost
+    (term,) = cost.positions
+    rng = np.random.default_rng(1)
+    horizon = 6
+    with task.system(nthread=1) as system:
+        u = task.clip(rng.uniform(-1, 1, (horizon, task.nu)))
+        out = system.rollout_full(system.full_state(task.x0), u[None])
+        x, sens = out.x[0], out.sensordata[0]
+        lx, lxx, _, _ = cost.derivatives(x, u, sens)
+        assert np.any(lx[:, : system.nv // 2] != 0) and np.any(lx[:, system.nv // 2: system.nv] != 0)
+        for t, w in ((2, term.running), (horizon, term.terminal)):
+            J = np.empty((term.dims, system.nx))
+            g = np.empty(system.nx)
+            for i in range(system.nx):
+                xp, xn = _perturbed(system, x, t, i, EPS), _perturbed(system, x, t, i, -EPS)
+                sp, sn = system.sensors(xp[t]), system.sensors(xn[t])
+                J[:, i] = (term.error(sp) - term.error(sn)) / (2 * EPS)
+                g[i] = (cost.stage_costs(xp, u, system.sensors(xp))[t]
+                        - cost.stage_costs(xn, u, system.sensors(xn))[t]) / (2 * EPS)
+            np.testing.assert_allclose(lx[t], g, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(lxx[t], 2 * w * J.T @ J, rtol=1e-5, atol=1e-6 * w)
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"relative_to": "targte"}, "no site named 'targte'; did you mean"),
+    ({"relative_to": "cup", "relative_kind": "joint"}, "relative_kind must be one of site, body, geom"),
+    ({"relative_to": None, "relative_kind": "body"}, "relative_kind without relative_to"),
+    ({"relative_to": "ball"}, "relative_to itself"),
+    ({"relative_to": 3}, "relative_to must be the name of a site, body or geom"),
+    ({"relative_to": "ball", "relative_kind": "geom"}, None),  # the ball geom, not the ball site: fine
+])
+def test_bad_references_are_one_line_errors(change, message):
+    config = copy.deepcopy(CONFIG)
+    term = config["cost"]["term"][0]
+    term.update(change)
+    for key in [k for k, v in term.items() if v is None]:  # None: the key left out (TOML has no null)
+        del term[key]
+    if message is None:
+        (term,) = _task(config).cost.positions
+        assert (term.ref_kind, term.ref_name) == ("geom", "ball")
+        return
+    with pytest.raises(TaskError, match=message) as info:
+        _task(config)
+    assert "\n" not in str(info.value)
+
+
+def test_a_task_file_with_a_relative_term_round_trips(tmp_path: Path):
+    # The suite's XML by absolute path (its includes resolve next to it), the key in the TOML;
+    # d2c tasks --export writes the same key back.
+    text = taskfile.to_toml(CONFIG, model=str(suite_dir() / "ball_in_cup.xml"))
+    assert 'relative_to = "target"' in text
+    (tmp_path / "bic.toml").write_text(text)
+    loaded = taskfile.load(tmp_path / "bic.toml")
+    toml, xml = taskfile.export_task(loaded, "bic_model.xml")
+    (tmp_path / "bic_export.toml").write_text(toml)
+    (tmp_path / "bic_model.xml").write_text(xml)
+    again = taskfile.load(tmp_path / "bic_export.toml")
+    rng = np.random.default_rng(2)
+    u = loaded.clip(rng.uniform(-1, 1, (1, loaded.horizon, loaded.nu)))
+    costs = []
+    for task in (loaded, again):
+        with task.system(nthread=1) as system:
+            out = system.rollout_full(system.full_state(task.x0), u)
+            costs.append(float(task.cost.total(out.x, u, out.sensordata)[0]))
+    assert costs[0] == costs[1]
+
+
+def test_ball_lands_in_the_cup_on_a_replay_of_the_saved_policy(tmp_path: Path):
+    # Seed 0 of the default command (grown: one start): the ball ends 3 mm from the cup's centre,
+    # well inside its 5 cm radius; it starts 29 cm below.
+    task = _task()
+    with task.system(1) as system:
+        start = float(task.cost.terminal_error(task.x0, system.sensors(task.x0)))
+    result = train(task, TrainConfig(task="ball_in_cup", seed=0))
+    run = rundir.write(tmp_path / "bic", task, result.policy, result.summary, 0)
+    error = replay_error(run, task)
+    assert start > 0.25
+    assert error < 0.02 and error == pytest.approx(result.summary["terminal_error"], abs=1e-6)
