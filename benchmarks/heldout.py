@@ -25,6 +25,9 @@ built-in uses, or uses differently, and were not used to choose any default:
 - ``point_mass``: the suite's point mass driven through its two tendons, from
   near one corner of its box to the middle in 150 x 0.02 s (joint limits at
   the walls; its +-0.1 N against a damping of 1 N s/m make it slow).
+- ``ball_in_cup``: the suite's ball in cup, the ball from hanging on its string
+  into the cup (a target relative to the moving cup, ``relative_to``) in
+  100 x 0.02 s; solved when it ends within the cup's 5 cm radius of its centre.
 
 For every (task, seed): ``d2c train FILE --seed S`` through :func:`d2c.train.train`
 and the run directory it writes, then the saved policy replayed closed loop
@@ -181,7 +184,22 @@ def _point_mass() -> tuple[mujoco.MjSpec, dict, float]:
     return spec, config, 0.01
 
 
-TASKS = {"pendulum_pump": _pendulum_pump, "cartpole_heavy": _cartpole_heavy, "cartpole2": _cartpole2, "cheetah": _cheetah, "finger": _finger, "reacher": _reacher, "point_mass": _point_mass}
+def _ball_in_cup() -> tuple[mujoco.MjSpec, dict, float]:
+    spec = load_spec("ball_in_cup.xml")
+    config = {
+        "name": "ball_in_cup", "description": "swing the ball up into the cup",
+        "horizon": 100, "control_dt": 0.02,
+        "cost": {
+            "control": 0.01,
+            "term": [{"kind": "site", "name": "ball", "relative_to": "target", "target": [0.0, 0.0, 0.0],
+                      "running": 1.0, "terminal": 1000.0}],
+        },
+    }
+    return spec, config, 0.05  # inside the cup: its radius
+
+
+TASKS = {"pendulum_pump": _pendulum_pump, "cartpole_heavy": _cartpole_heavy, "cartpole2": _cartpole2, "cheetah": _cheetah, "finger": _finger, "reacher": _reacher, "point_mass": _point_mass,
+         "ball_in_cup": _ball_in_cup}
 
 
 def write_task(name: str, where: Path) -> tuple[Path, float]:

@@ -87,7 +87,9 @@ def test_relative_gradient_and_hessian_match_finite_differences():
 
 @pytest.mark.parametrize(("change", "message"), [
     ({"relative_to": "targte"}, "no site named 'targte'; did you mean"),
+    ({"relative_to": "world"}, "no site named 'world', but a body is; add relative_kind = \"body\""),
     ({"relative_to": "cup", "relative_kind": "joint"}, "relative_kind must be one of site, body, geom"),
+    ({"relative_to": "cup", "relative_kind": ["body"]}, "relative_kind must be one of site, body, geom"),
     ({"relative_to": None, "relative_kind": "body"}, "relative_kind without relative_to"),
     ({"relative_to": "ball"}, "relative_to itself"),
     ({"relative_to": 3}, "relative_to must be the name of a site, body or geom"),

@@ -383,8 +383,13 @@ def _position_spec(term: dict, probe: mujoco.MjModel, at: str) -> PositionSpec:
         if not isinstance(ref, str) or not ref:
             raise TaskError(f"{at}: relative_to must be the name of a site, body or geom, got {ref!r}")
         ref_kind = kind if ref_kind is None else ref_kind
-        if ref_kind not in OBJECT_TYPES:
+        if not isinstance(ref_kind, str) or ref_kind not in OBJECT_TYPES:
             raise TaskError(f"{at}: relative_kind must be one of site, body, geom, got {ref_kind!r}")
+        if mujoco.mj_name2id(probe, OBJECT_TYPES[ref_kind], ref) < 0:
+            other = [k for k in OBJECT_TYPES if mujoco.mj_name2id(probe, OBJECT_TYPES[k], ref) >= 0]
+            if other:
+                raise TaskError(f"{at}: no {ref_kind} named {ref!r}, but a {other[0]} is; "
+                                f"add relative_kind = \"{other[0]}\"")
         _check_object(probe, ref_kind, ref, at)
         if (ref_kind, ref) == (kind, tname):
             raise TaskError(f"{at}: the {kind} {tname!r} is relative_to itself; name another object")
