@@ -142,3 +142,13 @@ def test_ball_lands_in_the_cup_on_a_replay_of_the_saved_policy(tmp_path: Path):
     error = replay_error(run, task)
     assert start > 0.25
     assert error < 0.02 and error == pytest.approx(result.summary["terminal_error"], abs=1e-6)
+
+
+def test_a_relative_target_is_rendered_from_the_side():
+    # Fixed position targets mean planar navigation (seen from above, e.g. the swimmer); a target that
+    # moves with the cup says nothing about the plane, and the ball in cup moves in x-z.
+    from d2c import render, tasks
+
+    ball, swimmer = _task(), tasks.load("swimmer3")
+    assert render._free_camera(ball, ball.x0[None]).elevation == pytest.approx(-10.0)
+    assert render._free_camera(swimmer, swimmer.x0[None]).elevation == pytest.approx(-89.0)

@@ -72,7 +72,9 @@ def _free_camera(task: Task, states: np.ndarray) -> mujoco.MjvCamera:
     cam = mujoco.MjvCamera()
     cam.type = mujoco.mjtCamera.mjCAMERA_FREE
     cam.lookat[:] = 0.5 * (lo + hi)
-    top_down = bool(task.cost.positions)  # position targets: planar navigation, seen from above
+    # fixed position targets: planar navigation, seen from above (a target relative to a moving object,
+    # e.g. a ball in a cup, says nothing about the plane: seen from the side, as a task without one)
+    top_down = any(not p.relative for p in task.cost.positions)
     half = 0.5 * (hi - lo)
     # Half-extent to fit: the larger of the two visible axes (x-y from above, x-z from the side).
     fit = max(half[0], half[1] if top_down else half[2], 0.1)
