@@ -7,9 +7,10 @@ The cost of a trajectory is
 with running weights ``w_k`` and terminal weights ``W_k`` per term (the terminal
 cost is *added* after the last running step, never overwriting it). A residual
 ``r_k`` is either a joint's wrapped position error / velocity, or the world
-position error of a site, body or geom, or its position relative to another one
-(read from ``framepos`` sensors the task adds to the model, so it comes out of
-batched rollouts for free).
+position error of a site, body or geom, its position relative to another one, or
+the error of one of its axes against a world direction (read from ``framepos`` /
+``framequat`` sensors the task adds to the model, so it comes out of batched
+rollouts for free).
 
 The cost is known to the user, so its derivatives may be analytic: positions use
 MuJoCo's kinematic Jacobians. The *dynamics* are never differentiated here.
@@ -68,6 +69,9 @@ class PositionTerm:
     ref_name: str | None = None
     ref_id: int = -1
     ref_sensor_adr: int = -1
+    # An orientation term instead: the object's own unit axis, rotated into the world, minus the unit
+    # world direction ``target``; ``sensor_adr`` is then a framequat sensor's (w, x, y, z).
+    axis: tuple[float, float, float] | None = None
 
     @property
     def dims(self) -> int:
@@ -77,7 +81,24 @@ class PositionTerm:
     def relative(self) -> bool:
         return self.ref_kind is not None
 
+    @property
+    def fixed_point(self) -> np.ndarray | None:
+        """The world point (3,) the term drives its object to, if it is one (not relative, not an axis)."""
+        if self.relative or self.axis is not None:
+            return None
+        return np.array(list(self.target) + [0.0] * (3 - self.dims))
+
+    def world_axis(self, sensordata: np.ndarray) -> np.ndarray:
+        """(..., 3) the object's axis in the world frame (axis terms): its quaternion applied to ``axis``."""
+        q = sensordata[..., self.sensor_adr : self.sensor_adr + 4]
+        w, u = q[..., :1], q[..., 1:]
+        a = np.broadcast_to(np.asarray(self.axis, dtype=float), u.shape)
+        t = 2.0 * np.cross(u, a)
+        return a + w * t + np.cross(u, t)
+
     def error(self, sensordata: np.ndarray) -> np.ndarray:
+        if self.axis is not None:
+            return self.world_axis(sensordata) - np.asarray(self.target)
         e = sensordata[..., self.sensor_adr : self.sensor_adr + self.dims] - np.asarray(self.target)
         if self.relative:
             e = e - sensordata[..., self.ref_sensor_adr : self.ref_sensor_adr + self.dims]
@@ -231,13 +252,23 @@ class Cost:
             batch = self._batch(times.size)
             batch.bind("qpos")[:] = x[times, :nq]
             for k, p in enumerate(self.positions):
-                # the point: the framepos sensor's reading, the object's world position
-                jacp, _ = batch.jac(self._body_of(p.kind, p.obj_id), sensordata[times, p.sensor_adr : p.sensor_adr + 3])
-                J = jacp[:, : p.dims]  # (n, dims, nv)
-                if p.relative:
-                    ref, _ = batch.jac(self._body_of(p.ref_kind, p.ref_id),
-                                       sensordata[times, p.ref_sensor_adr : p.ref_sensor_adr + 3])
-                    J = J - ref[:, : p.dims]
+                if p.axis is not None:
+                    # d(R a) = omega x (R a) = -[R a]_x omega, omega = jacr dq (world frame)
+                    _, jacr = batch.jac(self._body_of(p.kind, p.obj_id), np.zeros((times.size, 3)))
+                    v = p.world_axis(sensordata[times])  # (n, 3)
+                    skew = np.zeros((times.size, 3, 3))
+                    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+                    skew -= skew.transpose(0, 2, 1)
+                    J = -skew @ jacr  # (n, 3, nv)
+                else:
+                    # the point: the framepos sensor's reading, the object's world position
+                    jacp, _ = batch.jac(self._body_of(p.kind, p.obj_id),
+                                        sensordata[times, p.sensor_adr : p.sensor_adr + 3])
+                    J = jacp[:, : p.dims]  # (n, dims, nv)
+                    if p.relative:
+                        ref, _ = batch.jac(self._body_of(p.ref_kind, p.ref_id),
+                                           sensordata[times, p.ref_sensor_adr : p.ref_sensor_adr + 3])
+                        J = J - ref[:, : p.dims]
                 e = p.error(sensordata[times])  # (n, dims)
                 w = weights[k, times][:, None]
                 lx[times, :nv] += 2.0 * w * np.einsum("tdv,td->tv", J, e)

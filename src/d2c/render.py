@@ -63,18 +63,17 @@ def _free_camera(task: Task, states: np.ndarray) -> mujoco.MjvCamera:
             lo = np.minimum(lo, d.geom_xpos[g] - r)
             hi = np.maximum(hi, d.geom_xpos[g] + r)
     for p in task.cost.positions:
-        if p.relative:  # a target that moves with its reference: the moving geoms frame it already
-            continue
-        tgt = np.array(list(p.target) + [0.0] * (3 - p.dims))
-        lo, hi = np.minimum(lo, tgt - 0.05), np.maximum(hi, tgt + 0.05)
+        tgt = p.fixed_point  # None: a target that moves with its reference, or a direction
+        if tgt is not None:
+            lo, hi = np.minimum(lo, tgt - 0.05), np.maximum(hi, tgt + 0.05)
     if not np.all(np.isfinite(lo)):
         lo, hi = m.stat.center - m.stat.extent, m.stat.center + m.stat.extent
     cam = mujoco.MjvCamera()
     cam.type = mujoco.mjtCamera.mjCAMERA_FREE
     cam.lookat[:] = 0.5 * (lo + hi)
     # fixed position targets: planar navigation, seen from above (a target relative to a moving object,
-    # e.g. a ball in a cup, says nothing about the plane: seen from the side, as a task without one)
-    top_down = any(not p.relative for p in task.cost.positions)
+    # e.g. a ball in a cup, or a direction says nothing about the plane: seen from the side)
+    top_down = any(p.fixed_point is not None for p in task.cost.positions)
     half = 0.5 * (hi - lo)
     # Half-extent to fit: the larger of the two visible axes (x-y from above, x-z from the side).
     fit = max(half[0], half[1] if top_down else half[2], 0.1)

@@ -193,12 +193,19 @@ def _compile(spec: mujoco.MjSpec, where: str) -> mujoco.MjModel:
 
 
 def add_cost_sensors(spec: mujoco.MjSpec, positions: list[PositionSpec]) -> list[tuple[str, str | None]]:
-    """Add a ``framepos`` sensor per position term (batched rollouts record sensors), and one for the
-    object a relative term is measured from; their names (the reference's: None for a world position)."""
+    """Add a ``framepos`` sensor per position term (batched rollouts record sensors; an axis term: a
+    ``framequat``), and one for the object a relative term is measured from; their names (the reference's:
+    None for a world position)."""
     names = []
     for k, term in enumerate(positions):
-        sname = f"{COST_SENSOR_PREFIX}{k}_{term.kind}_{term.name}"
-        spec.add_sensor(name=sname, type=mujoco.mjtSensor.mjSENS_FRAMEPOS, objtype=_SENSOR_OBJ[term.kind], objname=term.name)
+        if term.axis is not None:  # an orientation term reads the object's frame quaternion
+            sname = f"{COST_SENSOR_PREFIX}{k}_quat_{term.kind}_{term.name}"
+            spec.add_sensor(name=sname, type=mujoco.mjtSensor.mjSENS_FRAMEQUAT, objtype=_SENSOR_OBJ[term.kind],
+                            objname=term.name)
+        else:
+            sname = f"{COST_SENSOR_PREFIX}{k}_{term.kind}_{term.name}"
+            spec.add_sensor(name=sname, type=mujoco.mjtSensor.mjSENS_FRAMEPOS, objtype=_SENSOR_OBJ[term.kind],
+                            objname=term.name)
         rname = None
         if term.relative_to is not None:
             rname = f"{COST_SENSOR_PREFIX}{k}_ref_{term.relative_kind}_{term.relative_to}"
@@ -229,6 +236,7 @@ def build_cost(model: mujoco.MjModel, settings: TaskSettings, sensor_names: list
                 target=term.target,
                 running=term.running,
                 terminal=term.terminal,
+                axis=term.axis,
                 **relative,
             )
         )

@@ -64,6 +64,8 @@ class PositionSpec:
     # the object the position is measured from (None: the world origin), and its kind
     relative_to: str | None = None
     relative_kind: str | None = None
+    # an orientation term: the object's own axis (unit), to point along the (unit) world direction target
+    axis: tuple[float, float, float] | None = None
 
 
 @dataclass(eq=False)
@@ -95,7 +97,7 @@ TABLE_KEYS = {
 }
 TERM_KEYS = {
     "joint": {"kind", "name", "target", "running", "terminal", "velocity_running", "velocity_terminal"},
-    "site": {"kind", "name", "target", "running", "terminal", "relative_to", "relative_kind"},
+    "site": {"kind", "name", "target", "running", "terminal", "relative_to", "relative_kind", "axis"},
 }
 TERM_KEYS["body"] = TERM_KEYS["geom"] = TERM_KEYS["site"]
 
@@ -366,6 +368,15 @@ def _joint_term(term: dict, probe: mujoco.MjModel, at: str) -> JointTerm:
     )
 
 
+def _unit(v: list, at: str) -> tuple[float, float, float]:
+    """A direction of 3 finite numbers, scaled to unit length."""
+    arr = _vector(v, 3, at)
+    norm = float(np.linalg.norm(arr))
+    if not norm > 0:
+        raise TaskError(f"{at} is the zero vector; give a direction, e.g. [0, 0, 1]")
+    return tuple(float(c) / norm for c in arr)
+
+
 def _check_object(probe: mujoco.MjModel, kind: str, name: str, at: str) -> None:
     if mujoco.mj_name2id(probe, OBJECT_TYPES[kind], name) < 0:
         count = {"site": probe.nsite, "geom": probe.ngeom, "body": probe.nbody}[kind]
@@ -394,6 +405,16 @@ def _position_spec(term: dict, probe: mujoco.MjModel, at: str) -> PositionSpec:
         if (ref_kind, ref) == (kind, tname):
             raise TaskError(f"{at}: the {kind} {tname!r} is relative_to itself; name another object")
     target = term.get("target")
+    axis = term.get("axis")
+    if axis is not None:
+        if ref is not None:
+            raise TaskError(f"{at}: axis and relative_to cannot be combined; an axis term points the object's "
+                            "axis along a world direction (drop one)")
+        if not isinstance(axis, (list, tuple)) or len(axis) != 3:
+            raise TaskError(f"{at}: axis must be 3 numbers (a direction in the {kind}'s own frame), got {axis!r}")
+        if not isinstance(target, (list, tuple)) or len(target) != 3:
+            raise TaskError(f"{at}: with axis, target must be 3 numbers (the world direction), got {target!r}")
+        axis, target = (_unit(v, f"{at}.{key}") for v, key in ((axis, "axis"), (target, "target")))
     if not isinstance(target, (list, tuple)) or len(target) not in (2, 3):
         raise TaskError(f"{at}: target must be 2 (x, y) or 3 (x, y, z) coordinates, got {target!r}")
     _vector(target, len(target), f"{at}.target")
@@ -405,4 +426,5 @@ def _position_spec(term: dict, probe: mujoco.MjModel, at: str) -> PositionSpec:
         terminal=_number(term, "terminal", at),
         relative_to=ref,
         relative_kind=ref_kind,
+        axis=axis,
     )
