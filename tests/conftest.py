@@ -62,6 +62,26 @@ def d2c_popen(*args: str, cwd: Path | None = None) -> subprocess.Popen:
     )
 
 
+def random_rollout(task, steps: int, seed: int):
+    """States (steps+1, nq+nv) and sensors of one rollout of the task from x0 under uniform random controls
+    over [-1, 1] (clipped to the limits), and an MjData to look at any of its states with mj_forward."""
+    import mujoco
+    import numpy as np
+
+    u = task.clip(np.random.default_rng(seed).uniform(-1, 1, (steps, task.nu)))
+    with task.system(nthread=1) as system:
+        out = system.rollout_full(system.full_state(task.x0), u[None])
+    return out.x[0], out.sensordata[0], mujoco.MjData(task.model)
+
+
+def data_at(task, d, x) -> None:
+    """Put state x (nq+nv,) into MjData d and run mj_forward (world positions and frames of x)."""
+    import mujoco
+
+    d.qpos[:], d.qvel[:] = x[:task.model.nq], x[task.model.nq:]
+    mujoco.mj_forward(task.model, d)
+
+
 def file_checkpoints(folder: Path) -> tuple[list[dict], Callable[[dict], None]]:
     """A checkpoint hook for :func:`d2c.train.train` that writes every state through the checkpoint file
     format into ``folder`` and keeps what reads back: (the states so far, the hook)."""

@@ -28,6 +28,16 @@ def replay_error(run: Path, task) -> float:
     return float(task.cost.terminal_error(xs[0, -1], sens[0]))
 
 
+def train_and_replay(task, folder: Path, seed: int = 0) -> tuple[float, float, dict]:
+    """The task's terminal error at x0, the saved policy's on a replay (default command, ``seed``), and
+    the training summary."""
+    with task.system(1) as system:
+        start = float(task.cost.terminal_error(task.x0, system.sensors(task.x0)))
+    result = train(task, TrainConfig(task=task.name, seed=seed))
+    run = rundir.write(folder, task, result.policy, result.summary, 0)
+    return start, replay_error(run, task), result.summary
+
+
 def test_acrobot_is_the_suites_model_as_shipped():
     task = tasks.load("acrobot")
     m = task.model

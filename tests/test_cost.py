@@ -59,3 +59,30 @@ def test_position_hessian_is_gauss_newton_of_the_residual_jacobian():
                 xp, xn = _perturbed(system, x, t, i, EPS), _perturbed(system, x, t, i, -EPS)
                 J[:, i] = (term.error(system.sensors(xp[t])) - term.error(system.sensors(xn[t]))) / (2 * EPS)
             np.testing.assert_allclose(lxx[t], 2 * w * J.T @ J, rtol=1e-5, atol=1e-6 * w)
+
+
+def assert_derivatives_match_finite_differences(task, horizon: int, times: tuple[int, ...], seed: int = 1) -> np.ndarray:
+    """Along a rollout under uniform random controls: the cost's gradient at ``times`` against central
+    differences of the stage cost, and its Hessian against the Gauss-Newton 2 w J'J of every position
+    term's residual Jacobian (finite differences too; the task's joint terms are not included). Returns lx."""
+    cost = task.cost
+    u = task.clip(np.random.default_rng(seed).uniform(-1, 1, (horizon, task.nu)))
+    with task.system(nthread=1) as system:
+        out = system.rollout_full(system.full_state(task.x0), u[None])
+        x, sens = out.x[0], out.sensordata[0]
+        lx, lxx, _, _ = cost.derivatives(x, u, sens)
+        for t in times:
+            g, gn = np.empty(system.nx), np.zeros((system.nx, system.nx))
+            Js = [np.empty((p.dims, system.nx)) for p in cost.positions]
+            for i in range(system.nx):
+                xp, xn = _perturbed(system, x, t, i, EPS), _perturbed(system, x, t, i, -EPS)
+                sp, sn = system.sensors(xp), system.sensors(xn)
+                g[i] = (cost.stage_costs(xp, u, sp)[t] - cost.stage_costs(xn, u, sn)[t]) / (2 * EPS)
+                for J, p in zip(Js, cost.positions):
+                    J[:, i] = (p.error(sp[t]) - p.error(sn[t])) / (2 * EPS)
+            weights = [p.terminal if t == horizon else p.running for p in cost.positions]
+            for J, w in zip(Js, weights):
+                gn += 2 * w * J.T @ J
+            np.testing.assert_allclose(lx[t], g, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(lxx[t], gn, rtol=1e-5, atol=1e-6 * max([1.0, *weights]))
+    return lx

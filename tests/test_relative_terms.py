@@ -10,17 +10,16 @@ from __future__ import annotations
 import copy
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import pytest
 
-from d2c import rundir, taskfile
+from d2c import taskfile
 from d2c.task import TaskError, build_task
 from d2c.tasks._suite import load_spec, suite_dir
-from d2c.train import TrainConfig, train
 
-from test_acrobot_fish import replay_error
-from test_cost import EPS, _perturbed
+from conftest import data_at, random_rollout
+from test_acrobot_fish import train_and_replay
+from test_cost import assert_derivatives_match_finite_differences
 
 CONFIG = {
     "name": "ball_in_cup",
@@ -42,16 +41,10 @@ def test_relative_error_is_the_difference_of_the_world_positions():
     task = _task()
     (term,) = task.cost.positions
     assert term.relative and (term.ref_kind, term.ref_name) == ("site", "target")
-    rng = np.random.default_rng(0)
-    with task.system(nthread=1) as system:
-        u = task.clip(rng.uniform(-1, 1, (20, task.nu)))
-        out = system.rollout_full(system.full_state(task.x0), u[None])
-        x, sens = out.x[0], out.sensordata[0]
-        d = mujoco.MjData(task.model)
-        for t in (0, 7, 20):
-            d.qpos[:], d.qvel[:] = x[t, :task.model.nq], x[t, task.model.nq:]
-            mujoco.mj_forward(task.model, d)
-            np.testing.assert_allclose(term.error(sens[t]), d.site("ball").xpos - d.site("target").xpos, atol=1e-12)
+    x, sens, d = random_rollout(task, 20, seed=0)
+    for t in (0, 7, 20):
+        data_at(task, d, x[t])
+        np.testing.assert_allclose(term.error(sens[t]), d.site("ball").xpos - d.site("target").xpos, atol=1e-12)
     # an offset target is measured from the reference too
     shifted = copy.deepcopy(CONFIG)
     shifted["cost"]["term"][0]["target"] = [0.0, 0.0, 0.1]
@@ -61,28 +54,8 @@ def test_relative_error_is_the_difference_of_the_world_positions():
 
 def test_relative_gradient_and_hessian_match_finite_differences():
     # The ball and the cup move with different joints: the Jacobian is the difference of both.
-    task = _task()
-    cost = task.cost
-    (term,) = cost.positions
-    rng = np.random.default_rng(1)
-    horizon = 6
-    with task.system(nthread=1) as system:
-        u = task.clip(rng.uniform(-1, 1, (horizon, task.nu)))
-        out = system.rollout_full(system.full_state(task.x0), u[None])
-        x, sens = out.x[0], out.sensordata[0]
-        lx, lxx, _, _ = cost.derivatives(x, u, sens)
-        assert np.any(lx[:, : system.nv // 2] != 0) and np.any(lx[:, system.nv // 2: system.nv] != 0)
-        for t, w in ((2, term.running), (horizon, term.terminal)):
-            J = np.empty((term.dims, system.nx))
-            g = np.empty(system.nx)
-            for i in range(system.nx):
-                xp, xn = _perturbed(system, x, t, i, EPS), _perturbed(system, x, t, i, -EPS)
-                sp, sn = system.sensors(xp[t]), system.sensors(xn[t])
-                J[:, i] = (term.error(sp) - term.error(sn)) / (2 * EPS)
-                g[i] = (cost.stage_costs(xp, u, system.sensors(xp))[t]
-                        - cost.stage_costs(xn, u, system.sensors(xn))[t]) / (2 * EPS)
-            np.testing.assert_allclose(lx[t], g, rtol=1e-5, atol=1e-6)
-            np.testing.assert_allclose(lxx[t], 2 * w * J.T @ J, rtol=1e-5, atol=1e-6 * w)
+    lx = assert_derivatives_match_finite_differences(_task(), horizon=6, times=(2, 6))
+    assert np.any(lx[:, :2] != 0) and np.any(lx[:, 2:4] != 0)  # the cup's dofs and the ball's
 
 
 @pytest.mark.parametrize(("change", "message"), [
@@ -134,14 +107,9 @@ def test_a_task_file_with_a_relative_term_round_trips(tmp_path: Path):
 def test_ball_lands_in_the_cup_on_a_replay_of_the_saved_policy(tmp_path: Path):
     # Seed 0 of the default command (grown: one start): the ball ends 3 mm from the cup's centre,
     # well inside its 5 cm radius; it starts 29 cm below.
-    task = _task()
-    with task.system(1) as system:
-        start = float(task.cost.terminal_error(task.x0, system.sensors(task.x0)))
-    result = train(task, TrainConfig(task="ball_in_cup", seed=0))
-    run = rundir.write(tmp_path / "bic", task, result.policy, result.summary, 0)
-    error = replay_error(run, task)
+    start, error, summary = train_and_replay(_task(), tmp_path / "bic")
     assert start > 0.25
-    assert error < 0.02 and error == pytest.approx(result.summary["terminal_error"], abs=1e-6)
+    assert error < 0.02 and error == pytest.approx(summary["terminal_error"], abs=1e-6)
 
 
 def test_a_relative_target_is_rendered_from_the_side():
