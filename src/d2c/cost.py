@@ -253,13 +253,10 @@ class Cost:
             batch.bind("qpos")[:] = x[times, :nq]
             for k, p in enumerate(self.positions):
                 if p.axis is not None:
-                    # d(R a) = omega x (R a) = -[R a]_x omega, omega = jacr dq (world frame)
+                    # d(R a) = omega x (R a), omega = jacr dq (world frame): column by column of jacr
                     _, jacr = batch.jac(self._body_of(p.kind, p.obj_id), np.zeros((times.size, 3)))
                     v = p.world_axis(sensordata[times])  # (n, 3)
-                    skew = np.zeros((times.size, 3, 3))
-                    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
-                    skew -= skew.transpose(0, 2, 1)
-                    J = -skew @ jacr  # (n, 3, nv)
+                    J = np.cross(jacr, v[:, :, None], axis=1)  # (n, 3, nv)
                 else:
                     # the point: the framepos sensor's reading, the object's world position
                     jacp, _ = batch.jac(self._body_of(p.kind, p.obj_id),

@@ -196,21 +196,20 @@ def add_cost_sensors(spec: mujoco.MjSpec, positions: list[PositionSpec]) -> list
     """Add a ``framepos`` sensor per position term (batched rollouts record sensors; an axis term: a
     ``framequat``), and one for the object a relative term is measured from; their names (the reference's:
     None for a world position)."""
+
+    def add(name: str, stype: mujoco.mjtSensor, kind: str, objname: str) -> str:
+        spec.add_sensor(name=name, type=stype, objtype=_SENSOR_OBJ[kind], objname=objname)
+        return name
+
     names = []
     for k, term in enumerate(positions):
-        if term.axis is not None:  # an orientation term reads the object's frame quaternion
-            sname = f"{COST_SENSOR_PREFIX}{k}_quat_{term.kind}_{term.name}"
-            spec.add_sensor(name=sname, type=mujoco.mjtSensor.mjSENS_FRAMEQUAT, objtype=_SENSOR_OBJ[term.kind],
-                            objname=term.name)
-        else:
-            sname = f"{COST_SENSOR_PREFIX}{k}_{term.kind}_{term.name}"
-            spec.add_sensor(name=sname, type=mujoco.mjtSensor.mjSENS_FRAMEPOS, objtype=_SENSOR_OBJ[term.kind],
-                            objname=term.name)
-        rname = None
-        if term.relative_to is not None:
-            rname = f"{COST_SENSOR_PREFIX}{k}_ref_{term.relative_kind}_{term.relative_to}"
-            spec.add_sensor(name=rname, type=mujoco.mjtSensor.mjSENS_FRAMEPOS,
-                            objtype=_SENSOR_OBJ[term.relative_kind], objname=term.relative_to)
+        # an orientation term reads the object's frame quaternion
+        stype, tag = ((mujoco.mjtSensor.mjSENS_FRAMEQUAT, "quat_") if term.axis is not None
+                      else (mujoco.mjtSensor.mjSENS_FRAMEPOS, ""))
+        sname = add(f"{COST_SENSOR_PREFIX}{k}_{tag}{term.kind}_{term.name}", stype, term.kind, term.name)
+        rname = None if term.relative_to is None else add(
+            f"{COST_SENSOR_PREFIX}{k}_ref_{term.relative_kind}_{term.relative_to}", mujoco.mjtSensor.mjSENS_FRAMEPOS,
+            term.relative_kind, term.relative_to)
         names.append((sname, rname))
     return names
 

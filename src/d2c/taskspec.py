@@ -377,8 +377,13 @@ def _unit(v: list, at: str) -> tuple[float, float, float]:
     return tuple(float(c) / norm for c in arr)
 
 
-def _check_object(probe: mujoco.MjModel, kind: str, name: str, at: str) -> None:
+def _check_object(probe: mujoco.MjModel, kind: str, name: str, at: str, kind_key: str | None = None) -> None:
+    """That the model has a ``kind`` named ``name``; else a one-line error with close names, or, given the
+    key that sets the kind (``kind_key``), the key to change when an object of another kind has the name."""
     if mujoco.mj_name2id(probe, OBJECT_TYPES[kind], name) < 0:
+        other = [k for k in OBJECT_TYPES if mujoco.mj_name2id(probe, OBJECT_TYPES[k], name) >= 0] if kind_key else []
+        if other:
+            raise TaskError(f"{at}: no {kind} named {name!r}, but a {other[0]} is; add {kind_key} = \"{other[0]}\"")
         count = {"site": probe.nsite, "geom": probe.ngeom, "body": probe.nbody}[kind]
         names = [mujoco.mj_id2name(probe, OBJECT_TYPES[kind], i) or "" for i in range(count)]
         raise TaskError(f"{at}: no {kind} named {name!r}; {close_matches(name, [n for n in names if n])}")
@@ -396,12 +401,7 @@ def _position_spec(term: dict, probe: mujoco.MjModel, at: str) -> PositionSpec:
         ref_kind = kind if ref_kind is None else ref_kind
         if not isinstance(ref_kind, str) or ref_kind not in OBJECT_TYPES:
             raise TaskError(f"{at}: relative_kind must be one of site, body, geom, got {ref_kind!r}")
-        if mujoco.mj_name2id(probe, OBJECT_TYPES[ref_kind], ref) < 0:
-            other = [k for k in OBJECT_TYPES if mujoco.mj_name2id(probe, OBJECT_TYPES[k], ref) >= 0]
-            if other:
-                raise TaskError(f"{at}: no {ref_kind} named {ref!r}, but a {other[0]} is; "
-                                f"add relative_kind = \"{other[0]}\"")
-        _check_object(probe, ref_kind, ref, at)
+        _check_object(probe, ref_kind, ref, at, kind_key="relative_kind")
         if (ref_kind, ref) == (kind, tname):
             raise TaskError(f"{at}: the {kind} {tname!r} is relative_to itself; name another object")
     target = term.get("target")
