@@ -53,7 +53,7 @@ def grid(name: str, at: list[int], seed: int = 0, race_start: int | None = None,
             if not 0 <= race_start < n:
                 raise SystemExit(f"creep_grid: --race-start must be below the race's {n} starts on {name}")
             warm = starts.resolve_warm_start("auto", task, n, starts_given=False)
-            plan = starts.plan(task, problem, n, warm, u0, rng_open, seed)
+            plan = starts.plan(task, problem, n, warm, u0, rng_open, seed, ilqr, options)
             stages, _ = starts.stages(task, problem, n, warm, options.max_iterations)
             problem, u0, rng = stages[0].problems[race_start], plan.u0s[race_start], plan.rngs[race_start]
             options = ilqr.ILQROptions(max_iterations=stages[0].max_iterations or options.max_iterations)

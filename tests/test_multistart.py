@@ -104,7 +104,8 @@ def test_a_race_of_one_is_the_single_solve_bit_for_bit(pendulum):
 # ------------------------------------------------------------------ basins
 def test_multistart_finds_the_better_basin_where_one_start_does_not():
     """Cart-pole from zero controls ends a turn too far (5462); the default race (five starts,
-    the unwrapped first stage) finds the 3093 basin, and its policy replays to the goal."""
+    the unwrapped first stage, start 0 grown on its unwrapped goal) finds the 3093 basin, and its
+    policy replays to the goal."""
     task = tasks.load("cartpole")
     single = train(task, TrainConfig(task="cartpole", starts=1))
     assert single.summary["race"] is None and single.summary["starts"] == 1
@@ -116,13 +117,23 @@ def test_multistart_finds_the_better_basin_where_one_start_does_not():
     assert s["final_cost"] < 3500 and s["terminal_error"] < 0.01
     race = s["race"]
     rows = race["per_start"]
-    assert [r["draw"] for r in rows] == ["task", "noise 0.1", "noise 0.1", "noise 0.1", "noise 0.1"]
+    assert [r["draw"] for r in rows] == ["task, grown", "noise 0.1", "noise 0.1", "noise 0.1", "noise 0.1"]
     assert {tuple(r["goal"].values()) for r in rows} == {(0.0,), (2 * np.pi,)}
     assert sum(r["winner"] for r in rows) == 1 and rows[race["winner"]]["final_cost"] == s["final_cost"]
     assert all(r["final_cost"] >= s["final_cost"] for r in rows)
-    # totals over every start, not the winner's alone
-    assert s["rollouts"] == race["rollouts"] == sum(r["rollouts"] for r in rows)
-    assert s["physics_steps"] == sum(r["physics_steps"] for r in rows) > 4 * single.summary["physics_steps"]
+    # the grown start wins; the others' unwrapped stage is cut at its cap instead of descending ~150 iterations
+    warm = race["warm_start"]
+    assert race["winner"] == 0 and warm["kind"] == "unwrap" and warm["iterations"] > 0 and len(warm["horizons"]) >= 3
+    unwrapped_stage, = race["winner_stage_history"]
+    assert len(unwrapped_stage) - 1 <= 10
+    # the initial cost is the task's own controls' (zeros) on the task's cost, before the prefixes changed them
+    assert s["initial_cost"] == pytest.approx(single.summary["initial_cost"])
+    # totals over every start and the prefixes, not the winner's alone
+    assert s["rollouts"] == race["rollouts"] == sum(r["rollouts"] for r in rows) + warm["rollouts"]
+    assert race["physics_steps"] == sum(r["physics_steps"] for r in rows) + warm["physics_steps"]
+    assert s["physics_steps"] >= race["physics_steps"] > 4 * single.summary["physics_steps"]
+    # the others' unwrapped descents (~150 iterations each, 370-480k physics steps in all) are cut at the cap
+    assert race["physics_steps"] < 300_000
     x, u = multi.policy.x_nominal, multi.policy.u_nominal
     assert task.cost.total(x, u, multi.open_loop.sensordata) == pytest.approx(s["final_cost"])
 
@@ -186,8 +197,8 @@ def test_resume_a_race_from_any_round_is_bit_for_bit(tmp_path: Path, warm: str, 
 
 
 def test_each_stage_has_its_own_iteration_cap(tmp_path: Path):
-    """The unwrapped stage must converge: it gets warm_stage_cap(cap) iterations, the task's own stage the
-    cap; a checkpoint in the unwrapped stage past the cap resumes (the CLI's check counts per stage)."""
+    """The unwrapped stage has its own cap: warm_stage_cap(cap) iterations (5x, at most 40), the task's own
+    stage the cap; a checkpoint in the unwrapped stage past the cap resumes (the CLI's check counts per stage)."""
     from d2c.starts import warm_stage_cap
     from d2c.train import TrainError, _resume_state, checkpoint_meta
 
@@ -198,13 +209,16 @@ def test_each_stage_has_its_own_iteration_cap(tmp_path: Path):
     warm_history, = result.summary["race"]["winner_stage_history"]
     assert 4 < len(warm_history) - 1 <= warm_stage_cap(4) == 20  # past the cap, within its own
     assert len(result.summary["cost_history"]) - 1 == 4 and result.summary["stop_reason"] == "iteration cap reached"
-    late = next(s for s in states if s["race_stage"] == 0 and len(s[f"s{s['race_alive'][0]}/history"]) - 1 > 4)
+    def stage_iterations(s: dict) -> int:  # of the furthest start in the unwrapped stage (start 0, grown, stops early)
+        return max(len(s[f"s{i}/history"]) - 1 for i in s["race_alive"])
+
+    late = next(s for s in states if s["race_stage"] == 0 and stage_iterations(s) > 4)
     path = tmp_path / "checkpoint.npz"
     write_npz(path, encode({"format": FORMAT, **checkpoint_meta(task, config)}, late))
     assert _resume_state(path, task, config, tmp_path)["race_round"] == late["race_round"]
     # below it the refusal names the cap the user must give (the unwrapped stage's is 5x it): 12 iterations
     # in it need --max-iterations 3 (a cap of 15 there), 2 (10) is refused
-    twelve = next(s for s in states if s["race_stage"] == 0 and len(s[f"s{s['race_alive'][0]}/history"]) - 1 == 12)
+    twelve = next(s for s in states if s["race_stage"] == 0 and stage_iterations(s) == 12)
     write_npz(path, encode({"format": FORMAT, **checkpoint_meta(task, config)}, twelve))
     assert _resume_state(path, task, dataclasses.replace(config, max_iterations=3), tmp_path) is not None
     with pytest.raises(TrainError, match="is at iteration 12 of its unwrapped stage .*past --max-iterations 2; "

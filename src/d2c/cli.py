@@ -148,7 +148,7 @@ def train_cmd(
     seed: int = typer.Option(0, help="Seed of every random number the run draws."),
     threads: Optional[int] = typer.Option(None, help="Rollout threads (default: all cores)."),
     max_iterations: Optional[int] = typer.Option(
-        None, help="Open-loop iteration cap (default: the method's own); in a race, per stage (the unwrapped stage 5x; grow's shorter horizons keep 200)."),
+        None, help="Open-loop iteration cap (default: the method's own); in a race, per stage (the unwrapped stage 5x, at most 40; grow's shorter horizons keep 200)."),
     learning_rate: Optional[float] = typer.Option(None, help="gd only: Adam step, fraction of the control half-range (default 0.03)."),
     id_samples: Optional[int] = typer.Option(None, help="Perturbations per step for identification (default nx + nu)."),
     id_sigma: Optional[float] = typer.Option(

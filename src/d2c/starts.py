@@ -16,11 +16,16 @@ Warm starts (``W``):
 
 - ``unwrap``: a first stage in which every hinge term of the cost aims at one
   fixed copy of its target (theta* + 2 pi k, the nearest below or above the
-  start angle; the starts take the copies in turn) without the wrap, run to
-  convergence without eliminations; then the race goes on with the task's own
-  cost. A wrapped cost has a goal at every turn, and iLQR from a poor start
-  often ends a turn too far (cart-pole: 5462 from zero controls, one extra turn;
-  the unwrapped first stage finds 3093 from 91 % of small random starts).
+  start angle; the starts take the copies in turn) without the wrap, without
+  eliminations, for at most :func:`warm_stage_cap` iterations; then the race
+  goes on with the task's own cost. A wrapped cost has a goal at every turn, and
+  iLQR from a poor start often ends a turn too far (cart-pole: 5462 from zero
+  controls, one extra turn; the unwrapped first stage finds 3093 from 91 % of
+  small random starts, but only after a descent of about 150 iterations). Start
+  0 is first grown on its unwrapped goal (horizon continuation, as ``grow``):
+  on the cart-poles that finds the best basin known in a fraction of that
+  descent, so the others' stage can be cut short; where growing loses (a
+  pendulum that must pump) the other starts carry the race.
 - ``cem``: the cross-entropy method over spline knots
   (:mod:`d2c.optimize.sampling`) before the race; its best distinct candidates
   replace the noise draws.
@@ -53,6 +58,8 @@ import numpy as np
 
 from d2c import optimize
 from d2c.optimize import OpenLoopResult, Problem, continuation, multistart, sampling
+from d2c.optimize.problem import OpenLoop
+from d2c.system import SimulationDiverged
 from d2c.task import Task
 
 WARM_STARTS = ("auto", "none", "unwrap", "cem", "grow")
@@ -83,11 +90,17 @@ CHEAP_ITERATION = 5_000
 # in about the same time; the fish (96000) 0.4-1.5 % worse in 2.2x the time. A line drawn between the
 # built-ins after seeing them, like CHEAP_ITERATION: a time budget, not a quality rule.
 GROW_ITERATION = 50_000
-# The unwrapped stage must run to convergence (cut short, its starts fall back into the
-# basin of the extra turn): a long descent, 140-170 iterations on cart-pole and 240 on the
-# held-out heavy cart-pole, where the optimiser's cap of 200 cut it off (docs/multistart.md).
-# Its cap is this multiple of the optimiser's; the stall rule ends a creep before it.
+# The unwrapped stage's cap is this multiple of the optimiser's (a user's small --max-iterations
+# bounds it), and at most UNWRAPPED_STAGE_CAP. Without the grown start, the stage had to run to
+# convergence: cut short, its starts fell back into the basin of the extra turn, and on cart-pole
+# their descent took 140-170 iterations (240 on the held-out heavy cart-pole). With start 0 grown,
+# which reaches the cart-pole's best basin known within 1-4 iterations of this stage, the cap is a
+# time budget for the others: those that end in a worse basin converge in 25-30 iterations, and
+# the long descents no longer decide the race. 80 rather than 40 or 60: on the held-out tasks 40
+# lost a seed of the double cart-pole that the uncapped race solves (docs/multistart.md, "Growing
+# start 0"); a time budget chosen after seeing them, like CHEAP_ITERATION.
 WARM_STAGE_ITERATIONS = 5
+UNWRAPPED_STAGE_CAP = 80
 
 
 def identification_steps(task: Task) -> int:
@@ -144,8 +157,9 @@ class Plan:
 
 def plan(task: Task, problem: Problem, n: int, warm_start: str, u0: np.ndarray, rng_open: np.random.Generator,
          seed: int, method: ModuleType | None = None, options: Any = None, callback: Callable | None = None) -> Plan:
-    """Start 0 (the task's own initial controls u0, optimiser stream rng_open) and n - 1 more; ``grow`` solves
-    start 0's prefixes with ``method`` and its ``options`` (``callback`` after each of their iterations)."""
+    """Start 0 (the task's own initial controls u0, optimiser stream rng_open) and n - 1 more; ``grow``, and
+    ``unwrap`` on its unwrapped goal, solve start 0's prefixes with ``method`` and its ``options``
+    (``callback`` after each of their iterations)."""
     mid = 0.5 * (task.control_high + task.control_low)
     half = 0.5 * (task.control_high - task.control_low)
     scale = task.init_noise if task.init_noise > 0 else EXTRA_NOISE
@@ -166,15 +180,36 @@ def plan(task: Task, problem: Problem, n: int, warm_start: str, u0: np.ndarray, 
             labels[first + j], u0s[first + j] = f"cem {j}", u
         warm.update(best_cost=found.costs[0] if found.costs else None, history=found.history,
                     rollouts=found.rollouts, physics_steps=found.physics_steps, diverged=found.diverged)
-    elif warm_start == "grow":
+    elif warm_start == "grow" or has_warm_stage(task, warm_start):
         if method is None:
-            raise ValueError("the grow warm start needs the optimiser (method and options)")
-        grown = continuation.grow(method, problem, u0s[0], options, _stream(seed, 5), callback=callback)
-        labels[0], u0s[0] = "grow", grown.u
-        warm.update(initial_cost=grown.initial_cost, horizons=grown.horizons, prefix_costs=grown.costs,
-                    iterations=grown.iterations, rollouts=grown.rollouts, physics_steps=grown.physics_steps,
-                    diverged=grown.diverged)
+            raise ValueError(f"the {warm_start} warm start needs the optimiser (method and options)")
+        # unwrap: start 0 grown on its own stage's problem (its goal copy, unwrapped), see the module docstring
+        on = problem if warm_start == "grow" else unwrapped_problems(task, problem, 1)[0]
+        try:
+            grown = continuation.grow(method, on, u0s[0], options, _stream(seed, 5), callback=callback)
+        except (ValueError, SimulationDiverged) as exc:
+            if warm_start == "grow":
+                raise
+            # a start of the race, not the whole plan: start 0 races as drawn (it may still fail there)
+            warm["grow_failed"] = str(exc)
+            return Plan(labels=labels, u0s=u0s, rngs=rngs, warm=warm)
+        initial, extra = grown.initial_cost, 0
+        if on is not problem:  # the summary's initial cost is on the task's own cost
+            out = OpenLoop(problem.x0, u0s[0][None]).run(problem.system)
+            initial = float("inf") if out.diverged[0] else float(problem.cost.total(out.x, u0s[0][None],
+                                                                                   out.sensordata)[0])
+            extra = 1
+        labels[0], u0s[0] = ("grow" if warm_start == "grow" else "task, grown"), grown.u
+        warm.update(initial_cost=initial, horizons=grown.horizons, prefix_costs=grown.costs,
+                    iterations=grown.iterations, rollouts=grown.rollouts + extra,
+                    physics_steps=grown.physics_steps + extra * problem.horizon * problem.system.substeps,
+                    diverged=grown.diverged + extra * int(initial == float("inf")))
     return Plan(labels=labels, u0s=u0s, rngs=rngs, warm=warm)
+
+
+def grew_start_0(warm: dict[str, Any]) -> bool:
+    """Whether a race's warm-stage record says start 0 was grown (``grow``, and ``unwrap`` since it grows too)."""
+    return "horizons" in warm
 
 
 def on_plateau(result: OpenLoopResult, race: dict | None, method: str) -> bool:
@@ -183,7 +218,7 @@ def on_plateau(result: OpenLoopResult, race: dict | None, method: str) -> bool:
     cost along the initial trajectory. Local steps cannot leave such a plateau; samples can."""
     if method == "gd" or not result.converged:
         return False
-    if race is not None and race["warm_start"].get("kind") == "grow" and race["warm_start"].get("iterations", 0) > 0:
+    if race is not None and grew_start_0(race["warm_start"]) and race["warm_start"].get("iterations", 0) > 0:
         return False  # the prefixes moved; a final solve with nothing left to do is no plateau
     if race is None:
         return result.iterations == 0
@@ -192,7 +227,7 @@ def on_plateau(result: OpenLoopResult, race: dict | None, method: str) -> bool:
 
 def warm_stage_cap(max_iterations: int) -> int:
     """The iteration cap of the unwrapped stage, for the optimiser's cap ``max_iterations``."""
-    return WARM_STAGE_ITERATIONS * max_iterations
+    return min(WARM_STAGE_ITERATIONS * max_iterations, UNWRAPPED_STAGE_CAP)
 
 
 def has_warm_stage(task: Task, warm_start: str) -> bool:
@@ -209,11 +244,16 @@ def stages(task: Task, problem: Problem, n: int, warm_start: str,
         return [final], [{} for _ in range(n)]
     copies = task.cost.goal_copies(task.x0)
     goals = [copies[k % len(copies)] for k in range(n)]
-    # one problem per goal copy, shared: starts on the same problem can merge
+    return [multistart.Stage(unwrapped_problems(task, problem, n), rounds=None, eliminate=False,
+                             max_iterations=warm_stage_cap(max_iterations)), final], goals
+
+
+def unwrapped_problems(task: Task, problem: Problem, n: int) -> list[Problem]:
+    """The unwrapped stage's problem of each of n starts: start k aims at goal copy k mod (copies). One
+    problem per copy, shared: starts on the same problem can merge."""
+    copies = task.cost.goal_copies(task.x0)
     per_copy = [dataclasses.replace(problem, cost=task.cost.with_targets(c)) for c in copies]
-    first = [per_copy[k % len(copies)] for k in range(n)]
-    return [multistart.Stage(first, rounds=None, eliminate=False, max_iterations=warm_stage_cap(max_iterations)),
-            final], goals
+    return [per_copy[k % len(copies)] for k in range(n)]
 
 
 def _record(race: multistart.RaceState, labels: list[str], goals: list[dict], warm: dict) -> dict[str, Any]:

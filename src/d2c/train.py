@@ -258,7 +258,7 @@ def _initial_cost(result: OpenLoopResult, race: dict | None) -> float:
     if race is None:
         return result.history[0]
     warm = race["warm_start"]
-    if warm.get("kind") == "grow" and race["winner"] == 0:
+    if starts.grew_start_0(warm) and race["winner"] == 0:
         return warm["initial_cost"]
     return race["per_start"][race["winner"]]["initial_cost"]
 
@@ -350,9 +350,15 @@ def _resume_state(path: Path, task: Task, config: TrainConfig, out: Path) -> dic
     warm_stage = (state.get("race_stage") == 0 and "plateau" not in state
                   and starts.has_warm_stage(task, _starts_and_warm(task, config)[1]))
     limit = starts.warm_stage_cap(cap) if warm_stage else cap
+    if warm_stage and at > starts.UNWRAPPED_STAGE_CAP:  # a checkpoint of a d2c from before the stage's own cap
+        raise TrainError(
+            f"{path} is at iteration {at} of its unwrapped stage, past that stage's cap of "
+            f"{starts.UNWRAPPED_STAGE_CAP} iterations (an older d2c wrote it); start over with --overwrite"
+        )
     if limit < at:
         need = -(-at // starts.WARM_STAGE_ITERATIONS) if warm_stage else at
-        where = f" of its unwrapped stage (cap: {starts.WARM_STAGE_ITERATIONS}x --max-iterations)" if warm_stage else (
+        where = (f" of its unwrapped stage (cap: {starts.WARM_STAGE_ITERATIONS}x --max-iterations, at most "
+                 f"{starts.UNWRAPPED_STAGE_CAP})") if warm_stage else (
             " of its current stage" if "race_alive" in state else "")
         raise TrainError(
             f"{path} is at iteration {at}{where}, past --max-iterations {cap}; resume with --max-iterations "
