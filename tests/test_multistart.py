@@ -138,6 +138,24 @@ def test_multistart_finds_the_better_basin_where_one_start_does_not():
     assert task.cost.total(x, u, multi.open_loop.sensordata) == pytest.approx(s["final_cost"])
 
 
+def test_a_start_0_that_cannot_be_grown_races_as_drawn(monkeypatch: pytest.MonkeyPatch):
+    """Growing start 0 is part of the unwrapped race, not a precondition: where its prefixes diverge (injected
+    here) it races with its own controls, the record says why, and the race finds the pendulum's basin."""
+    from d2c.optimize import continuation
+    from d2c.system import SimulationDiverged
+
+    def diverges(*args, **kwargs):
+        raise SimulationDiverged("the perturbed rollouts around the initial controls diverge")
+
+    monkeypatch.setattr(continuation, "grow", diverges)
+    task = tasks.load("pendulum")
+    s = train(task, TrainConfig(task="pendulum", starts=3, warm_start="unwrap", threads=1)).summary
+    warm = s["race"]["warm_start"]
+    assert s["race"]["per_start"][0]["draw"] == "task" and "diverge" in warm["grow_failed"]
+    assert "horizons" not in warm and s["initial_cost"] == s["race"]["per_start"][s["race"]["winner"]]["initial_cost"]
+    assert s["final_cost"] < 0.7
+
+
 # ------------------------------------------------------------ failed starts
 SLIDER = """<mujoco><option timestep="0.01"/>
   <worldbody><body><joint name="x" type="slide" axis="1 0 0"/><geom type="sphere" size="0.1" mass="1"/></body></worldbody>
@@ -197,7 +215,7 @@ def test_resume_a_race_from_any_round_is_bit_for_bit(tmp_path: Path, warm: str, 
 
 
 def test_each_stage_has_its_own_iteration_cap(tmp_path: Path):
-    """The unwrapped stage has its own cap: warm_stage_cap(cap) iterations (5x, at most 40), the task's own
+    """The unwrapped stage has its own cap: warm_stage_cap(cap) iterations (5x, at most 80), the task's own
     stage the cap; a checkpoint in the unwrapped stage past the cap resumes (the CLI's check counts per stage)."""
     from d2c.starts import warm_stage_cap
     from d2c.train import TrainError, _resume_state, checkpoint_meta
@@ -286,6 +304,7 @@ def test_cli_race_survives_sigkill_and_resumes_to_the_uninterrupted_policy(tmp_p
     args = ["train", "cartpole", "--starts", "3", "--seed", "1", "-q"]
     r = d2c(*args, "--out", "ref", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
+    ref_out = r.stdout
     proc = d2c_popen(*args, "--out", "killed", "--checkpoint-seconds", "0", cwd=tmp_path)
     killed_at = wait_for_checkpoint(proc, tmp_path / "killed", 20)
     proc.send_signal(signal.SIGKILL)
@@ -302,6 +321,9 @@ def test_cli_race_survives_sigkill_and_resumes_to_the_uninterrupted_policy(tmp_p
     s_got = json.loads((tmp_path / "killed" / "summary.json").read_text())
     assert s_got["resumed_from_iteration"] >= killed_at
     assert s_got["race"] == s_ref["race"] and s_ref["race"]["starts"] == 3 and s_ref["final_cost"] < 3500
+    # the grown start 0 won: the line says where its iterations went (the prefixes), next to the final count
+    warm = s_ref["race"]["warm_start"]
+    assert s_ref["race"]["winner"] == 0 and f"after {warm['iterations']} on {len(warm['horizons'])} shorter horizons" in ref_out
 
 
 @pytest.mark.parametrize("flag,value,message", [

@@ -148,7 +148,7 @@ def train_cmd(
     seed: int = typer.Option(0, help="Seed of every random number the run draws."),
     threads: Optional[int] = typer.Option(None, help="Rollout threads (default: all cores)."),
     max_iterations: Optional[int] = typer.Option(
-        None, help="Open-loop iteration cap (default: the method's own); in a race, per stage (the unwrapped stage 5x, at most 40; grow's shorter horizons keep 200)."),
+        None, help="Open-loop iteration cap (default: the method's own); in a race, per stage (the unwrapped stage 5x, at most 80; grow's shorter horizons keep 200)."),
     learning_rate: Optional[float] = typer.Option(None, help="gd only: Adam step, fraction of the control half-range (default 0.03)."),
     id_samples: Optional[int] = typer.Option(None, help="Perturbations per step for identification (default nx + nu)."),
     id_sigma: Optional[float] = typer.Option(
@@ -170,6 +170,7 @@ def train_cmd(
 
     def body():
         from d2c import rundir
+        from d2c import starts as starts_mod  # the option `starts` holds the name
         from d2c.train import TrainConfig, train_to_dir
 
         if threads is not None and threads < 1:
@@ -212,7 +213,7 @@ def train_cmd(
             typer.echo(f"-> {rundir.cost_plot_path(out)}")
         race = f", best of {s['starts']} starts" if s.get("starts", 1) > 1 else ""
         warm = (s.get("race") or {}).get("warm_start") or {}
-        if warm.get("kind") == "grow":  # the prefixes did most of the work; say so next to the final count
+        if starts_mod.grew_start_0(warm) and s["race"]["winner"] == 0:  # the prefixes did most of the work
             race += f", after {warm['iterations']} on {len(warm['horizons'])} shorter horizons"
         typer.echo(
             f"{t.name}: cost {s['initial_cost']:.6g} -> {s['final_cost']:.6g}, terminal error {s['terminal_error']:.4g}, "

@@ -23,9 +23,9 @@ Warm starts (``W``):
   controls, one extra turn; the unwrapped first stage finds 3093 from 91 % of
   small random starts, but only after a descent of about 150 iterations). Start
   0 is first grown on its unwrapped goal (horizon continuation, as ``grow``):
-  on the cart-poles that finds the best basin known in a fraction of that
-  descent, so the others' stage can be cut short; where growing loses (a
-  pendulum that must pump) the other starts carry the race.
+  on cart-pole that finds the best basin known in a fraction of that descent,
+  so the others' stage can be cut short; where growing loses (a pendulum that
+  must pump) the other starts carry the race.
 - ``cem``: the cross-entropy method over spline knots
   (:mod:`d2c.optimize.sampling`) before the race; its best distinct candidates
   replace the noise draws.
