@@ -217,3 +217,20 @@ def test_ctrl_c_while_the_prefixes_run_stops_at_once_and_leaves_nothing(tmp_path
     assert err.strip().splitlines()[-1] == ("d2c: error: interrupted before the first checkpoint; nothing to "
                                             "resume, start again")
     assert "Traceback" not in err and not out.exists()
+
+
+def test_the_default_race_grows_start_0_towards_the_nearest_goal_copy_and_balances(double_pole):
+    """Both hinges start tilted (0.2, -0.2) and their goals wrap: four goal copies, nearest first (0, 0); the
+    default race of nine unwrapped starts grows start 0 towards it, and that start balances the poles
+    (towards the product order's first copy, (0, -2 pi), it made the upper pole turn once and lost)."""
+    task = taskfile.load(double_pole)
+    copies = task.cost.goal_copies(task.x0)
+    assert copies[0] == {"lower": 0.0, "upper": 0.0} and len(copies) == 4
+    dist = [sum(abs(t - task.x0[i]) for i, t in zip((1, 2), (c["lower"], c["upper"]))) for c in copies]
+    assert dist == sorted(dist)
+    s = train(task, TrainConfig(task="double_pole")).summary
+    race = s["race"]
+    assert s["starts"] == 9 and s["warm_start"] == "unwrap"
+    assert race["winner"] == 0 and race["per_start"][0]["draw"] == "task, grown"
+    assert race["per_start"][0]["goal"] == {"lower": 0.0, "upper": 0.0}
+    assert s["terminal_error"] < 0.05

@@ -190,17 +190,20 @@ class Cost:
         term with a position weight: the nearest copy at or below the start angle
         and the nearest at or above it (one copy if the start is on one). Returns
         every combination, as {joint name: unwrapped target}, for
-        :meth:`with_targets` ([{}] when no term wraps).
+        :meth:`with_targets` ([{}] when no term wraps), nearest first (the sum over
+        the hinges of |copy - start angle|; ties in the order below, then above):
+        the race grows start 0 towards the first one (:mod:`d2c.starts`).
         """
-        choices = []
+        choices, start = [], {}
         for j in self.joints:
             if not (j.wrap and (j.running > 0 or j.terminal > 0)):
                 continue
-            theta = float(x0[j.qpos_adr])
+            theta = start[j.name] = float(x0[j.qpos_adr])
             below = j.target + 2.0 * np.pi * np.floor((theta - j.target) / (2.0 * np.pi))
             above = j.target + 2.0 * np.pi * np.ceil((theta - j.target) / (2.0 * np.pi))
             choices.append([(j.name, float(below))] + ([(j.name, float(above))] if above != below else []))
-        return [dict(c) for c in itertools.product(*choices)]
+        combos = [dict(c) for c in itertools.product(*choices)]
+        return sorted(combos, key=lambda c: sum(abs(t - start[n]) for n, t in c.items()))
 
     def with_targets(self, targets: dict[str, float]) -> "Cost":
         """This cost with the named hinge terms unwrapped: a plain squared difference to the given angle.

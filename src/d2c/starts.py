@@ -16,13 +16,13 @@ Warm starts (``W``):
 
 - ``unwrap``: a first stage in which every hinge term of the cost aims at one
   fixed copy of its target (theta* + 2 pi k, the nearest below or above the
-  start angle; the starts take the copies in turn) without the wrap, without
+  start angle; the starts take the copies in turn, nearest first) without the wrap, without
   eliminations, for at most :func:`warm_stage_cap` iterations; then the race
   goes on with the task's own cost. A wrapped cost has a goal at every turn, and
   iLQR from a poor start often ends a turn too far (cart-pole: 5462 from zero
   controls, one extra turn; the unwrapped first stage finds 3093 from 91 % of
   small random starts, but only after a descent of about 150 iterations). Start
-  0 is first grown on its unwrapped goal (horizon continuation, as ``grow``):
+  0 is first grown on its unwrapped goal, the nearest copy (horizon continuation, as ``grow``):
   on cart-pole that finds the best basin known in a fraction of that descent,
   so the others' stage can be cut short; where growing loses (a pendulum that
   must pump) the other starts carry the race.
