@@ -21,7 +21,7 @@ from d2c.checkpoint import FORMAT, encode
 from d2c.fileio import write_npz
 from d2c.optimize import Problem, ilqr
 from d2c.optimize import multistart as ms
-from d2c.starts import default_starts
+from d2c.starts import BEHIND_AFTER, BEHIND_FACTOR, default_starts
 from d2c.task import build_task
 from d2c.mjwarnings import MujocoWarnings
 from d2c.train import TrainConfig, train
@@ -46,6 +46,32 @@ def test_survivors_keep_the_lowest_costs_ties_to_the_lower_index():
     assert ms.survivors({4: 2.0, 7: 1.0}, 0.0) == [7]  # never nobody
     assert ms.survivors({2: 1.0, 0: 1.0, 1: 1.0}, 0.34) == [0, 1]
     assert ms.survivors({0: 3.0, 1: 2.0, 2: 1.0}, 1.0) == [0, 1, 2]
+
+
+@dataclasses.dataclass
+class _Start:  # what the rule reads of an optimiser state
+    cost: float
+    iterations: int
+    converged: bool = False
+
+    @property
+    def done(self) -> bool:
+        return self.converged
+
+    @property
+    def history(self) -> list[float]:
+        return [0.0] * (self.iterations + 1)
+
+
+def test_a_start_far_behind_a_converged_one_leaves_after_its_grace_iterations():
+    starts = [_Start(10.0, 2, converged=True), _Start(31.0, 20), _Start(29.0, 20), _Start(99.0, 19), _Start(50.0, 25)]
+    assert ms.behind(starts, [0, 1, 2, 3, 4], 20, 3.0) == [1, 4]  # 3 is still in its grace iterations
+    assert ms.behind(starts, [1, 2, 3, 4], 20, 3.0) == []  # no converged start: nobody to be behind
+    assert ms.behind(starts, [0, 1, 2, 3, 4], None, 3.0) == []  # the rule off
+    starts[2] = _Start(5.0, 30, converged=True)  # the best converged start sets the bar (15)
+    assert ms.behind(starts, [0, 1, 2, 3, 4], 20, 3.0) == [1, 4]
+    assert ms.behind(starts, [0, 1, 2, 3, 4], 20, 10.0) == []
+    assert ms.behind([_Start(0.0, 1, converged=True), _Start(1.0, 30)], [0, 1], 20, 3.0) == []  # no ratio to 0
 
 
 def test_race_keeps_the_eventual_winner_when_costs_are_well_separated(pendulum):
@@ -121,19 +147,22 @@ def test_multistart_finds_the_better_basin_where_one_start_does_not():
     assert {tuple(r["goal"].values()) for r in rows} == {(0.0,), (2 * np.pi,)}
     assert sum(r["winner"] for r in rows) == 1 and rows[race["winner"]]["final_cost"] == s["final_cost"]
     assert all(r["final_cost"] >= s["final_cost"] for r in rows)
-    # the grown start wins; the others' unwrapped stage is cut at its cap instead of descending ~150 iterations
+    # the grown start wins; the others, still far behind it after BEHIND_AFTER iterations of the unwrapped
+    # stage, leave there instead of descending to its cap (or ~150 iterations uncapped)
     warm = race["warm_start"]
     assert race["winner"] == 0 and warm["kind"] == "unwrap" and warm["iterations"] > 0 and len(warm["horizons"]) >= 3
     unwrapped_stage, = race["winner_stage_history"]
     assert len(unwrapped_stage) - 1 <= 10
+    assert [r["eliminated_at_round"] for r in rows[1:]] == [BEHIND_AFTER] * 4
+    assert all(r["final_cost"] > BEHIND_FACTOR * unwrapped_stage[-1] for r in rows[1:])
     # the initial cost is the task's own controls' (zeros) on the task's cost, before the prefixes changed them
     assert s["initial_cost"] == pytest.approx(single.summary["initial_cost"])
     # totals over every start and the prefixes, not the winner's alone
     assert s["rollouts"] == race["rollouts"] == sum(r["rollouts"] for r in rows) + warm["rollouts"]
     assert race["physics_steps"] == sum(r["physics_steps"] for r in rows) + warm["physics_steps"]
     assert s["physics_steps"] >= race["physics_steps"] > 4 * single.summary["physics_steps"]
-    # the others' unwrapped descents (~150 iterations each, 370-480k physics steps in all) are cut at the cap
-    assert race["physics_steps"] < 300_000
+    # the others' unwrapped descents (~150 iterations each, 370-480k physics steps in all; 250k at the cap of 80)
+    assert race["physics_steps"] < 120_000
     x, u = multi.policy.x_nominal, multi.policy.u_nominal
     assert task.cost.total(x, u, multi.open_loop.sensordata) == pytest.approx(s["final_cost"])
 

@@ -37,7 +37,7 @@ import numpy as np
 
 from d2c.optimize.batch import serve_many
 from d2c.optimize.problem import Problem
-from d2c.optimize.state import from_dict, to_dict
+from d2c.optimize.state import from_dict, stage_iterations, to_dict
 
 
 @dataclass
@@ -67,12 +67,18 @@ class Stage:
         whose early costs do not predict its final ones should not race).
     max_iterations: every start's iteration cap in this stage (None: the
         optimiser options' own; each stage counts its own iterations).
+    behind_after, behind_factor: a start that has taken at least
+        ``behind_after`` iterations of this stage and costs more than
+        ``behind_factor`` times the best start that has converged in it leaves
+        (None: never; see the module docstring).
     """
 
     problems: Sequence[Problem]
     rounds: int | None = None
     eliminate: bool = True
     max_iterations: int | None = None
+    behind_after: int | None = None
+    behind_factor: float = 3.0
 
 
 def merged(starts: list[Any], alive: list[int], problems: Sequence[Problem], merge: float) -> list[int]:
@@ -89,6 +95,18 @@ def merged(starts: list[Any], alive: list[int], problems: Sequence[Problem], mer
                     np.abs(starts[i].u - starts[j].u) <= merge * problems[i].half_range):
                 out.add(j)
     return sorted(out)
+
+
+def behind(starts: list[Any], alive: list[int], after: int | None, factor: float) -> list[int]:
+    """The live starts that, after ``after`` iterations of their stage, cost more than ``factor`` times the best
+    converged one (see :class:`Stage`; none while no start has converged, or when its cost is not positive)."""
+    if after is None:
+        return []
+    finished = [starts[j].cost for j in alive if starts[j].converged]
+    if not finished or min(finished) <= 0:
+        return []
+    bar = factor * min(finished)
+    return [i for i in alive if not starts[i].done and stage_iterations(starts[i]) >= after and starts[i].cost > bar]
 
 
 def survivors(costs: dict[int, float], keep: float) -> list[int]:
@@ -188,6 +206,8 @@ def step(method: ModuleType, stages: Sequence[Stage], race: RaceState, options: 
     alive, eliminated = list(race.alive), dict(race.eliminated_at)
     rnd = race.round + 1
     gone = merged(starts, alive, problems, race_options.merge)
+    gone += [i for i in behind(starts, alive, stages[race.stage].behind_after, stages[race.stage].behind_factor)
+             if i not in gone]
     eliminated.update({i: rnd for i in gone})
     alive = [i for i in alive if i not in gone]
     if stages[race.stage].eliminate and len(alive) > 1 and rnd % max(1, race_options.rung) == 0:
