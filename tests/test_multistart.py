@@ -148,13 +148,16 @@ def test_multistart_finds_the_better_basin_where_one_start_does_not():
     assert sum(r["winner"] for r in rows) == 1 and rows[race["winner"]]["final_cost"] == s["final_cost"]
     assert all(r["final_cost"] >= s["final_cost"] for r in rows)
     # the grown start wins; the others, still far behind it after BEHIND_AFTER iterations of the unwrapped
-    # stage, leave there instead of descending to its cap (or ~150 iterations uncapped)
+    # stage, do not hold that stage up to its cap (nor for their ~150-iteration descents uncapped)
     warm = race["warm_start"]
     assert race["winner"] == 0 and warm["kind"] == "unwrap" and warm["iterations"] > 0 and len(warm["horizons"]) >= 3
     unwrapped_stage, = race["winner_stage_history"]
     assert len(unwrapped_stage) - 1 <= 10
-    assert [r["eliminated_at_round"] for r in rows[1:]] == [BEHIND_AFTER] * 4
-    assert all(r["final_cost"] > BEHIND_FACTOR * unwrapped_stage[-1] for r in rows[1:])
+    # the stage ended when the others had spent BEHIND_AFTER iterations there far behind the grown start;
+    # they went on to the task's cost from there, and its racing dropped them
+    assert all(len(r["stage_final_costs"]) == 1 for r in rows)
+    assert all(r["stage_final_costs"][0] > BEHIND_FACTOR * unwrapped_stage[-1] for r in rows[1:])
+    assert race["rounds"] < BEHIND_AFTER + 15 and all(r["eliminated_at_round"] > BEHIND_AFTER for r in rows[1:])
     # the initial cost is the task's own controls' (zeros) on the task's cost, before the prefixes changed them
     assert s["initial_cost"] == pytest.approx(single.summary["initial_cost"])
     # totals over every start and the prefixes, not the winner's alone

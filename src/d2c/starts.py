@@ -17,8 +17,8 @@ Warm starts (``W``):
 - ``unwrap``: a first stage in which every hinge term of the cost aims at one
   fixed copy of its target (theta* + 2 pi k, the nearest below or above the
   start angle; the starts take the copies in turn, nearest first) without the wrap, without
-  rung eliminations (only the starts far behind a converged one leave, :data:`BEHIND_AFTER`), for at
-  most :func:`warm_stage_cap` iterations; then the race
+  eliminations, for at most :func:`warm_stage_cap` iterations or until every start has converged or is
+  far behind a converged one (:data:`BEHIND_AFTER`); then the race
   goes on with the task's own cost. A wrapped cost has a goal at every turn, and
   iLQR from a poor start often ends a turn too far (cart-pole: 5462 from zero
   controls, one extra turn; the unwrapped first stage finds 3093 from 91 % of
@@ -102,12 +102,14 @@ GROW_ITERATION = 50_000
 # start 0"); a time budget chosen after seeing them, like CHEAP_ITERATION.
 WARM_STAGE_ITERATIONS = 5
 UNWRAPPED_STAGE_CAP = 80
-# In the unwrapped stage a start that after BEHIND_AFTER iterations still costs more than BEHIND_FACTOR
-# times a converged start leaves (multistart.Stage): on cart-pole the grown start 0 has converged in the
-# best basin known after 1-3 iterations while the others descend at 3-4x its cost to the cap, and the
-# stage waited for them. Not earlier, and not closer: starts that end in the best basin were up to 7-9x
-# the best at rounds 3-9 on cart-pole, and on the held-out pumping pendulum some were 200x the converged
-# start 0 at iteration 15 and below it by 20 (docs/multistart.md, "Dropping the starts far behind").
+# The unwrapped stage ends once every start has converged or, after BEHIND_AFTER iterations, still costs
+# more than BEHIND_FACTOR times a converged start (multistart.Stage); all go on to the task's cost, whose
+# racing decides. On cart-pole the grown start 0 has converged in the best basin known after 1-3
+# iterations while the others descend at 3-4x its cost, and the stage waited for them to its cap.
+# Not earlier, and not closer: on the held-out pumping pendulum starts that end in the best basin were
+# 200x the converged start 0 at iteration 15 and below it by 20. Not a drop: with --starts 5 on the
+# acrobot a start 47x behind a converged one (13x on the task's cost) went on to win on it (docs/multistart.md,
+# "Not waiting for the starts far behind").
 BEHIND_AFTER = 20
 BEHIND_FACTOR = 3.0
 

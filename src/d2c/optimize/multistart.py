@@ -21,6 +21,15 @@ A start whose initial controls cannot be used (their rollout diverges) drops
 out before the first round and is reported in ``RaceState.failed``; the race
 fails only if every start does.
 
+A stage that does not race (its early costs do not predict its final ones)
+need not wait for the hopeless either: with ``behind_after`` set, a start that
+after that many iterations of the stage still costs more than ``behind_factor``
+times a start that has converged in it counts as finished there, so the stage
+ends once every live start has converged or is that far behind; they all go on
+to the next stage from where they are, and its own racing decides (the next
+stage's costs can reverse the order: on the acrobot a start 47x behind on the
+unwrapped cost won on the task's).
+
 The race state (every start's optimiser state, who is alive, the round, the
 stage) is a dict of arrays and plain values like an optimiser state, so
 multi-start runs are checkpointed and resumed bit for bit too.
@@ -69,8 +78,9 @@ class Stage:
         optimiser options' own; each stage counts its own iterations).
     behind_after, behind_factor: a start that has taken at least
         ``behind_after`` iterations of this stage and costs more than
-        ``behind_factor`` times the best start that has converged in it leaves
-        (None: never; see the module docstring).
+        ``behind_factor`` times the best start that has converged in it does not
+        hold up the move to the next stage (None: every start does until it is
+        done; see the module docstring).
     """
 
     problems: Sequence[Problem]
@@ -99,7 +109,8 @@ def merged(starts: list[Any], alive: list[int], problems: Sequence[Problem], mer
 
 def behind(starts: list[Any], alive: list[int], after: int | None, factor: float) -> list[int]:
     """The live starts that, after ``after`` iterations of their stage, cost more than ``factor`` times the best
-    converged one (see :class:`Stage`; none while no start has converged, or when its cost is not positive)."""
+    converged one (see :class:`Stage`; none while no start has converged, or when its cost is not positive):
+    the starts a stage need not wait for."""
     if after is None:
         return []
     finished = [starts[j].cost for j in alive if starts[j].converged]
@@ -185,11 +196,13 @@ def init(method: ModuleType, stages: Sequence[Stage], u0s: Sequence[np.ndarray],
                      initial_costs=initial)
 
 
-def _stage_over(stages: Sequence[Stage], race: RaceState, starts: list[Any], rnd: int) -> bool:
+def _stage_over(stages: Sequence[Stage], race: RaceState, starts: list[Any], alive: list[int], rnd: int) -> bool:
     stage = stages[race.stage]
     if race.stage == len(stages) - 1:
         return False
-    return (stage.rounds is not None and rnd >= stage.rounds) or all(starts[i].done for i in race.alive)
+    lagging = set(behind(starts, alive, stage.behind_after, stage.behind_factor))
+    return (stage.rounds is not None and rnd >= stage.rounds) or all(starts[i].done or i in lagging
+                                                                     for i in race.alive)
 
 
 def step(method: ModuleType, stages: Sequence[Stage], race: RaceState, options: Any,
@@ -206,8 +219,6 @@ def step(method: ModuleType, stages: Sequence[Stage], race: RaceState, options: 
     alive, eliminated = list(race.alive), dict(race.eliminated_at)
     rnd = race.round + 1
     gone = merged(starts, alive, problems, race_options.merge)
-    gone += [i for i in behind(starts, alive, stages[race.stage].behind_after, stages[race.stage].behind_factor)
-             if i not in gone]
     eliminated.update({i: rnd for i in gone})
     alive = [i for i in alive if i not in gone]
     if stages[race.stage].eliminate and len(alive) > 1 and rnd % max(1, race_options.rung) == 0:
@@ -215,7 +226,7 @@ def step(method: ModuleType, stages: Sequence[Stage], race: RaceState, options: 
         eliminated.update({i: rnd for i in alive if i not in kept})
         alive = kept
     stage, history = race.stage, {k: [list(h) for h in v] for k, v in race.stage_history.items()}
-    if _stage_over(stages, race, starts, rnd):
+    if _stage_over(stages, race, starts, alive, rnd):
         for i in alive:
             history.setdefault(i, []).append(list(starts[i].history))
             starts[i] = method.rebase(stages[stage + 1].problems[i], starts[i], options)
