@@ -63,7 +63,7 @@ class _Start:  # what the rule reads of an optimiser state
         return [0.0] * (self.iterations + 1)
 
 
-def test_a_start_far_behind_a_converged_one_leaves_after_its_grace_iterations():
+def test_a_stage_need_not_wait_for_a_start_far_behind_a_converged_one_after_its_grace_iterations():
     starts = [_Start(10.0, 2, converged=True), _Start(31.0, 20), _Start(29.0, 20), _Start(99.0, 19), _Start(50.0, 25)]
     assert ms.behind(starts, [0, 1, 2, 3, 4], 20, 3.0) == [1, 4]  # 3 is still in its grace iterations
     assert ms.behind(starts, [1, 2, 3, 4], 20, 3.0) == []  # no converged start: nobody to be behind
