@@ -117,6 +117,23 @@ def test_grow_balances_what_one_plain_start_lets_fall(double_pole):
     assert grown.physics_steps > 0 and grown.iterations >= len(grown.horizons) - 1
 
 
+def test_grow_reports_the_initial_cost_on_another_cost_from_the_same_rollout():
+    """The unwrapped race grows start 0 on a goal copy but reports its initial cost on the task's cost: from
+    the rollout grow makes anyway, so the report costs no rollout and changes nothing else."""
+    task = tasks.load("cartpole")
+    u0 = np.zeros((task.horizon, task.nu))
+    with task.system(1) as system:
+        problem = Problem.from_task(task, system)
+        copy = dataclasses.replace(problem, cost=task.cost.with_targets(task.cost.goal_copies(task.x0)[1]))
+        plain = continuation.grow(ilqr, copy, u0, ilqr.ILQROptions(), np.random.default_rng(3))
+        told = continuation.grow(ilqr, copy, u0, ilqr.ILQROptions(), np.random.default_rng(3), report_cost=problem.cost)
+        out = optimize.problem.OpenLoop(problem.x0, u0[None]).run(system)
+    on_task = float(problem.cost.total(out.x, u0[None], out.sensordata)[0])
+    assert told.initial_cost == on_task and plain.initial_cost != on_task
+    assert (told.rollouts, told.physics_steps, told.costs) == (plain.rollouts, plain.physics_steps, plain.costs)
+    np.testing.assert_array_equal(told.u, plain.u)
+
+
 def test_train_with_grow_is_deterministic_and_counts_the_prefix_work(double_pole):
     task = taskfile.load(double_pole)
     config = TrainConfig(task=str(double_pole), starts=1, warm_start="grow", seed=3)

@@ -59,7 +59,6 @@ import numpy as np
 
 from d2c import optimize
 from d2c.optimize import OpenLoopResult, Problem, continuation, multistart, sampling
-from d2c.optimize.problem import OpenLoop
 from d2c.system import SimulationDiverged
 from d2c.task import Task
 
@@ -197,24 +196,19 @@ def plan(task: Task, problem: Problem, n: int, warm_start: str, u0: np.ndarray, 
         # unwrap: start 0 grown on its own stage's problem (its goal copy, unwrapped), see the module docstring
         on = problem if warm_start == "grow" else unwrapped_problems(task, problem, 1)[0]
         try:
-            grown = continuation.grow(method, on, u0s[0], options, _stream(seed, 5), callback=callback)
+            # the summary's initial cost is on the task's own cost, whatever goal the prefixes aim at
+            grown = continuation.grow(method, on, u0s[0], options, _stream(seed, 5), callback=callback,
+                                      report_cost=problem.cost)
         except (ValueError, SimulationDiverged) as exc:
             if warm_start == "grow":
                 raise
             # a start of the race, not the whole plan: start 0 races as drawn (it may still fail there)
             warm["grow_failed"] = str(exc)
             return Plan(labels=labels, u0s=u0s, rngs=rngs, warm=warm)
-        initial, extra = grown.initial_cost, 0
-        if on is not problem:  # the summary's initial cost is on the task's own cost
-            out = OpenLoop(problem.x0, u0s[0][None]).run(problem.system)
-            initial = float("inf") if out.diverged[0] else float(problem.cost.total(out.x, u0s[0][None],
-                                                                                   out.sensordata)[0])
-            extra = 1
         labels[0], u0s[0] = ("grow" if warm_start == "grow" else "task, grown"), grown.u
-        warm.update(initial_cost=initial, horizons=grown.horizons, prefix_costs=grown.costs,
-                    iterations=grown.iterations, rollouts=grown.rollouts + extra,
-                    physics_steps=grown.physics_steps + extra * problem.horizon * problem.system.substeps,
-                    diverged=grown.diverged + extra * int(initial == float("inf")))
+        warm.update(initial_cost=grown.initial_cost, horizons=grown.horizons, prefix_costs=grown.costs,
+                    iterations=grown.iterations, rollouts=grown.rollouts, physics_steps=grown.physics_steps,
+                    diverged=grown.diverged)
     return Plan(labels=labels, u0s=u0s, rngs=rngs, warm=warm)
 
 

@@ -60,7 +60,7 @@ class GrowOptions:
 @dataclass
 class GrowResult:
     """u (T, nu): initial controls for the full problem; initial_cost: the cost of u0 on the full problem
-    (what the prefixes started from); per prefix its length and final cost; work spent."""
+    (what the prefixes started from; or on grow's ``report_cost``); per prefix its length and final cost; work spent."""
 
     u: np.ndarray
     initial_cost: float
@@ -84,12 +84,13 @@ def horizons(T: int, options: GrowOptions) -> list[int]:
 
 def grow(method: ModuleType, problem: Problem, u0: np.ndarray, method_options: Any, rng: np.random.Generator,
          options: GrowOptions | None = None,
-         callback: Callable[[int, float, dict], Any] | None = None) -> GrowResult:
+         callback: Callable[[int, float, dict], Any] | None = None, report_cost: Any = None) -> GrowResult:
     """Solve the prefixes of :func:`horizons` with ``method`` (the module ``ilqr`` or ``gd``) and its options
     (the tolerance ``options.tol``), each to its own convergence or iteration cap, the next from the last
     one's controls; see the module docstring. ``callback(prefix iterations so far, cost, {"prefix": h})``
     after every prefix iteration (progress, and a Ctrl-C is seen there); a True return ends the growing
-    with the controls so far."""
+    with the controls so far. ``report_cost``: the cost that ``initial_cost`` is on (default: the problem's;
+    a race that grows start 0 on another goal reports the task's, from the same rollout)."""
     options = options or GrowOptions()
     u = np.array(u0, dtype=float, copy=True)
     if options.tol is not None and hasattr(method_options, "tol"):
@@ -99,7 +100,8 @@ def grow(method: ModuleType, problem: Problem, u0: np.ndarray, method_options: A
     method_options = dataclasses.replace(method_options, max_iterations=options.max_iterations)
     lengths, costs = horizons(problem.horizon, options), []
     out = OpenLoop(problem.x0, u[None]).run(problem.system)
-    initial_cost = float("inf") if out.diverged[0] else float(problem.cost.total(out.x, u[None], out.sensordata)[0])
+    cost = problem.cost if report_cost is None else report_cost
+    initial_cost = float("inf") if out.diverged[0] else float(cost.total(out.x, u[None], out.sensordata)[0])
     iterations, rollouts = 0, 1
     physics_steps, diverged = problem.horizon * problem.system.substeps, int(out.diverged[0])
     stopped = False
