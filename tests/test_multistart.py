@@ -48,32 +48,6 @@ def test_survivors_keep_the_lowest_costs_ties_to_the_lower_index():
     assert ms.survivors({0: 3.0, 1: 2.0, 2: 1.0}, 1.0) == [0, 1, 2]
 
 
-@dataclasses.dataclass
-class _Start:  # what the rule reads of an optimiser state
-    cost: float
-    iterations: int
-    converged: bool = False
-
-    @property
-    def done(self) -> bool:
-        return self.converged
-
-    @property
-    def history(self) -> list[float]:
-        return [0.0] * (self.iterations + 1)
-
-
-def test_a_stage_need_not_wait_for_a_start_far_behind_a_converged_one_after_its_grace_iterations():
-    starts = [_Start(10.0, 2, converged=True), _Start(31.0, 20), _Start(29.0, 20), _Start(99.0, 19), _Start(50.0, 25)]
-    assert ms.behind(starts, [0, 1, 2, 3, 4], 20, 3.0) == [1, 4]  # 3 is still in its grace iterations
-    assert ms.behind(starts, [1, 2, 3, 4], 20, 3.0) == []  # no converged start: nobody to be behind
-    assert ms.behind(starts, [0, 1, 2, 3, 4], None, 3.0) == []  # the rule off
-    starts[2] = _Start(5.0, 30, converged=True)  # the best converged start sets the bar (15)
-    assert ms.behind(starts, [0, 1, 2, 3, 4], 20, 3.0) == [1, 4]
-    assert ms.behind(starts, [0, 1, 2, 3, 4], 20, 10.0) == []
-    assert ms.behind([_Start(0.0, 1, converged=True), _Start(1.0, 30)], [0, 1], 20, 3.0) == []  # no ratio to 0
-
-
 def test_race_keeps_the_eventual_winner_when_costs_are_well_separated(pendulum):
     """One start near the optimum among poor ones: rung 1 halves them each round; the winner's
     trajectory is exactly a single solve from its start (racing decides who goes on, nothing else)."""
@@ -125,6 +99,92 @@ def test_a_race_of_one_is_the_single_solve_bit_for_bit(pendulum):
     got = optimize.result(race.starts[0])
     assert np.array_equal(got.u, alone.u) and np.array_equal(got.A, alone.A) and got.history == alone.history
     assert got.rollouts == alone.rollouts and got.physics_steps == alone.physics_steps
+
+
+# ---------------------------------------------- stages that stop waiting
+class _Scripted:
+    """A pure stand-in for an optimiser module (the race's control flow only, no simulator): start i's cost
+    after k iterations of stage s is script[s][i][k]; it has converged at the script's last entry."""
+
+    def __init__(self, script: list[list[list[float]]]):
+        self.script = script
+
+    @dataclasses.dataclass
+    class State:
+        start: int
+        stage: int
+        history: list
+        cost: float = 0.0
+        done: bool = False
+        converged: bool = False
+        x: None = None
+        u: None = None
+        sensordata: None = None
+
+        @property
+        def iteration(self) -> int:  # counts on over the stages, as an optimiser's does
+            return 1000 * self.stage + len(self.history) - 1
+
+    def _at(self, start: int, stage: int, k: int) -> "_Scripted.State":
+        costs = self.script[stage][start]
+        last = k >= len(costs) - 1
+        return self.State(start, stage, costs[:k + 1], cost=costs[min(k, len(costs) - 1)], done=last, converged=last)
+
+    def init_steps(self, problem, u0, options, rng):
+        return self._at(int(u0), 0, 0)
+        yield  # a generator that asks for no rollouts
+
+    def step_steps(self, problem, state, options):
+        return self._at(state.start, state.stage, len(state.history))
+        yield
+
+    def rebase(self, problem, state, options):
+        return self._at(state.start, state.stage + 1, 0)
+
+    def info(self, problem, state):
+        return {}
+
+
+class _Problem:
+    system = None  # no rollouts are asked for
+
+    class cost:  # noqa: N801 (what init reads: the last stage's cost of the initial controls)
+        @staticmethod
+        def total(x, u, sensordata):
+            return 0.0
+
+
+def _start(cost: float, iterations: int, converged: bool = False) -> "_Scripted.State":
+    """What the rule reads of an optimiser state: its cost, iterations in the stage and convergence."""
+    return _Scripted.State(0, 0, [0.0] * (iterations + 1), cost=cost, done=converged, converged=converged)
+
+
+def test_a_stage_need_not_wait_for_a_start_far_behind_a_converged_one_after_its_grace_iterations():
+    starts = [_start(10.0, 2, converged=True), _start(31.0, 20), _start(29.0, 20), _start(99.0, 19), _start(50.0, 25)]
+    assert ms.behind(starts, [0, 1, 2, 3, 4], 20, 3.0) == [1, 4]  # 3 is still in its grace iterations
+    assert ms.behind(starts, [1, 2, 3, 4], 20, 3.0) == []  # no converged start: nobody to be behind
+    assert ms.behind(starts, [0, 1, 2, 3, 4], None, 3.0) == []  # the rule off
+    starts[2] = _start(5.0, 30, converged=True)  # the best converged start sets the bar (15)
+    assert ms.behind(starts, [0, 1, 2, 3, 4], 20, 3.0) == [1, 4]
+    assert ms.behind(starts, [0, 1, 2, 3, 4], 20, 10.0) == []
+    assert ms.behind([_start(0.0, 1, converged=True), _start(1.0, 30)], [0, 1], 20, 3.0) == []  # no ratio to 0
+
+
+def test_a_stage_moves_on_without_the_starts_far_behind_and_one_of_them_can_still_win():
+    """Start 0 converges at once on stage 0; start 1 is 10x behind it and still descending at iteration 20.
+    The stage moves on then (not at start 1's convergence, 60 iterations in), and start 1, carried over
+    rather than dropped, wins on stage 1's cost (as on the acrobot, docs/multistart.md)."""
+    slow = [1000.0 - k for k in range(61)]  # converges at iteration 60
+    script = [[[10.0, 5.0], slow], [[5.0, 4.0], [900.0, 2.0, 1.0]]]
+    opts = ilqr.ILQROptions()
+    problems = [_Problem(), _Problem()]
+    for after, switch in ((20, 20), (None, 60)):
+        stages = [ms.Stage(problems, eliminate=False, behind_after=after, behind_factor=3.0),
+                  ms.Stage([_Problem()] * 2, eliminate=False)]
+        race = ms.solve(_Scripted(script), stages, [0, 1], opts, [None, None], ms.RaceOptions(rung=100))
+        assert race.alive == [0, 1] and race.eliminated_at == {}
+        assert len(race.stage_history[1][0]) - 1 == switch  # start 1's iterations on stage 0
+        assert race.best == 1 and race.starts[1].cost == 1.0
 
 
 # ------------------------------------------------------------------ basins
@@ -388,73 +448,3 @@ def test_cli_says_when_a_plateau_was_left_and_what_to_try_when_not(tmp_path: Pat
     assert r.returncode == 0, r.stderr
     assert "note: the open loop did not move from its initial controls" in r.stderr and "--warm-start cem" in r.stderr
     assert json.loads((tmp_path / "none" / "summary.json").read_text())["iterations"] == 0
-
-
-# ------------------------------------------------- a stage that stops waiting
-class _Scripted:
-    """A pure stand-in for an optimiser module (the race's control flow only, no simulator): start i's cost
-    after k iterations of stage s is script[s][i][k]; it has converged at the script's last entry."""
-
-    def __init__(self, script: list[list[list[float]]]):
-        self.script = script
-
-    @dataclasses.dataclass
-    class State:
-        start: int
-        stage: int
-        history: list
-        cost: float = 0.0
-        done: bool = False
-        converged: bool = False
-        x: None = None
-        u: None = None
-        sensordata: None = None
-
-        @property
-        def iteration(self) -> int:  # counts on over the stages, as an optimiser's does
-            return 1000 * self.stage + len(self.history) - 1
-
-    def _at(self, start: int, stage: int, k: int) -> "_Scripted.State":
-        costs = self.script[stage][start]
-        last = k >= len(costs) - 1
-        return self.State(start, stage, costs[:k + 1], cost=costs[min(k, len(costs) - 1)], done=last, converged=last)
-
-    def init_steps(self, problem, u0, options, rng):
-        return self._at(int(u0), 0, 0)
-        yield  # a generator that asks for no rollouts
-
-    def step_steps(self, problem, state, options):
-        return self._at(state.start, state.stage, len(state.history))
-        yield
-
-    def rebase(self, problem, state, options):
-        return self._at(state.start, state.stage + 1, 0)
-
-    def info(self, problem, state):
-        return {}
-
-
-class _Problem:
-    system = None  # no rollouts are asked for
-
-    class cost:  # noqa: N801 (what init reads: the last stage's cost of the initial controls)
-        @staticmethod
-        def total(x, u, sensordata):
-            return 0.0
-
-
-def test_a_stage_moves_on_without_the_starts_far_behind_and_one_of_them_can_still_win():
-    """Start 0 converges at once on stage 0; start 1 is 10x behind it and still descending at iteration 20.
-    The stage moves on then (not at start 1's convergence, 60 iterations in), and start 1, carried over
-    rather than dropped, wins on stage 1's cost (as on the acrobot, docs/multistart.md)."""
-    slow = [1000.0 - k for k in range(61)]  # converges at iteration 60
-    script = [[[10.0, 5.0], slow], [[5.0, 4.0], [900.0, 2.0, 1.0]]]
-    opts = dataclasses.replace(ilqr.ILQROptions(), max_iterations=200)
-    problems = [_Problem(), _Problem()]
-    for after, switch in ((20, 20), (None, 60)):
-        stages = [ms.Stage(problems, eliminate=False, behind_after=after, behind_factor=3.0),
-                  ms.Stage([_Problem()] * 2, eliminate=False)]
-        race = ms.solve(_Scripted(script), stages, [0, 1], opts, [None, None], ms.RaceOptions(rung=100))
-        assert race.alive == [0, 1] and race.eliminated_at == {}
-        assert len(race.stage_history[1][0]) - 1 == switch  # start 1's iterations on stage 0
-        assert race.best == 1 and race.starts[1].cost == 1.0

@@ -201,6 +201,7 @@ def _stage_over(stages: Sequence[Stage], race: RaceState, starts: list[Any], ali
     if race.stage == len(stages) - 1:
         return False
     lagging = set(behind(starts, alive, stage.behind_after, stage.behind_factor))
+    # done over race.alive, as before the rule: a start merged away in this round still holds the stage up once
     return (stage.rounds is not None and rnd >= stage.rounds) or all(starts[i].done or i in lagging
                                                                      for i in race.alive)
 
