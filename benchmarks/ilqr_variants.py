@@ -7,7 +7,8 @@ deterministic, so they can be compared across loaded machines; the seconds canno
 
 ``--train`` runs the default command instead (``d2c train TASK --seed S``: the default starts, warm
 start and threads, the variant's options in every iLQR of it), the variants interleaved per task and
-seed so that their seconds are comparable within one run.
+seed so that their seconds are comparable within one run. ``--tasks`` takes built-in names or task
+files (the held-out ones: ``benchmarks/heldout.py --keep DIR`` writes them).
 
     PYTHONPATH=src python benchmarks/ilqr_variants.py '{}' '{"alpha_trusted": 0.1, "alpha_distrusted": 0.05}' \
         '{"mu_factor": 4}' --tasks swimmer3 swimmer6 --seeds 0 1 2    # variants first
@@ -20,14 +21,19 @@ import dataclasses
 import json
 import time
 
-from d2c import optimize, tasks
+from d2c import optimize, taskfile, tasks
 from d2c import train as train_module
 from d2c.optimize import Problem, ilqr
 from d2c.train import initial_controls, streams
 
 
+def load(name: str):
+    """A built-in task by name, or a task file (e.g. one written by ``benchmarks/heldout.py --keep DIR``)."""
+    return taskfile.load(name) if taskfile.looks_like_path(name) else tasks.load(name)
+
+
 def run(name: str, seed: int, changes: dict) -> dict:
-    task = tasks.load(name)
+    task = load(name)
     options = dataclasses.replace(ilqr.ILQROptions(), **{k: tuple(v) if isinstance(v, list) else v
                                                         for k, v in changes.items()})
     rng_init, rng_open, _ = streams(seed)  # those of d2c train --seed SEED
@@ -53,7 +59,7 @@ def run_train(name: str, seed: int, changes: dict) -> dict:
 
     train_module.method_options = with_changes
     try:
-        result = train_module.train(tasks.load(name), train_module.TrainConfig(task=name, seed=seed))
+        result = train_module.train(load(name), train_module.TrainConfig(task=name, seed=seed))
     finally:
         train_module.method_options = method_options
     s = result.summary
@@ -75,7 +81,7 @@ def main() -> None:
              [(v, n, s) for v in args.variants for n in args.tasks for s in args.seeds])
     for variant, name, seed in order:
         r = (run_train if args.train else run)(name, seed, json.loads(variant))
-        print(f"| `{variant}` | {name} | {seed} | {r['iterations']} | {r['physics_steps'] / 1e6:.2f} M | "
+        print(f"| `{variant}` | {name} | {seed} | {r['iterations']} | {r['physics_steps']:,} | "
               f"{r['cost']:.6g} | {r['within_1pc_iteration']} | {r['seconds']:.2f} |", flush=True)
 
 
