@@ -58,12 +58,14 @@ def rl_curves(name: str) -> dict | None:
             "steps": {a: [r["env_steps"] for r in rec["runs"]] for a, rec in comp.get("rl", {}).items()}}
 
 
-def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, iterations: int, threshold: float) -> dict:
+def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, iterations: int, threshold: float,
+             gains: str = ReplanOptions.gains) -> dict:
     task = tasks.load(name)
     result = train(task, TrainConfig(task=name, threads=threads))
     policy = result.policy
     levels = parse_levels(LEVELS[name])
-    options = ReplanOptions(mode=mode, threshold=threshold, iterations=iterations, min_interval=MIN_INTERVAL.get(name, 1))
+    options = ReplanOptions(mode=mode, threshold=threshold, iterations=iterations, min_interval=MIN_INTERVAL.get(name, 1),
+                            gains=gains)
     with task.system(threads) as system:
         t0 = time.perf_counter()
         ev = evaluate(system, policy, task.cost, task.x0, levels, runs, seed=0, replan=(task, options))
@@ -71,7 +73,7 @@ def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, ite
         speed_level = np.array([0.5])
         sp = evaluate(system, policy, task.cost, task.x0, speed_level, speed_runs, seed=1,
                       replan=(task, ReplanOptions(mode="always", iterations=iterations,
-                                                  min_interval=MIN_INTERVAL.get(name, 1))), loops=())
+                                                  min_interval=MIN_INTERVAL.get(name, 1), gains=gains)), loops=())
     rl = rl_curves(name)
     algos = sorted(rl["curves"]) if rl else []
     rows = []
@@ -151,6 +153,7 @@ def main() -> None:
     parser.add_argument("--mode", default="threshold")
     parser.add_argument("--threshold", type=float, default=ReplanOptions.threshold)
     parser.add_argument("--iterations", type=int, default=ReplanOptions.iterations)
+    parser.add_argument("--gains", default=ReplanOptions.gains, help="ReplanOptions.gains: feedback or cost")
     parser.add_argument("--runs", type=int, default=100)
     parser.add_argument("--speed-runs", type=int, default=20)
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
@@ -169,7 +172,8 @@ def main() -> None:
     load_start = os.getloadavg()[0]
     records = []
     for name in args.tasks:
-        rec = run_task(name, args.mode, args.runs, args.speed_runs, args.threads, args.iterations, args.threshold)
+        rec = run_task(name, args.mode, args.runs, args.speed_runs, args.threads, args.iterations, args.threshold,
+                       args.gains)
         records.append(rec)
         print(f"{name}: evaluation {rec['evaluation_seconds']:.1f} s, replan median "
               f"{1e3 * rec['replan_seconds_always']['median']:.3g} ms; <= LQR everywhere: {rec['wins_vs_lqr']}, "

@@ -29,7 +29,8 @@ def parse_variant(text: str) -> ReplanOptions:
     for item in filter(None, "" if text == "defaults" else text.split(",")):
         key, value = item.split("=", 1)
         kind = types[key]
-        kwargs[key] = int(value) if "int" in str(kind) else float(value) if "float" in str(kind) else value
+        kwargs[key] = (value.lower() in ("1", "true", "yes") if "bool" in str(kind) else int(value) if "int" in str(kind)
+                       else float(value) if "float" in str(kind) else value)
     return ReplanOptions(**kwargs)
 
 

@@ -146,6 +146,42 @@ def test_a_replan_is_kept_only_if_its_sampled_cost_is_lower(trained, seed, kept)
         assert chosen.start == 0 and chosen.kept_at == t and chosen.u is rp.initial_plan.u
 
 
+@pytest.mark.parametrize("gains", ["cost", "feedback"])
+def test_a_replanned_plan_runs_the_gains_asked_for(trained, gains):
+    """gains="cost": a replan's gains are those of iLQR's own backward pass on the task cost around the new nominal
+    (mu = 0, no limits: K does not depend on the gradients), the Riccati solution of that expansion; "feedback":
+    the LQR of the task's feedback weights, as the trained policy's. Either way the plan's P (the threshold's
+    measure) is the feedback design's, and the nominal is the same."""
+    from d2c.lqr import ilqr_backward, tvlqr
+    from d2c.optimize.problem import serve
+    from d2c.replan import cost_gains
+
+    task, policy = trained["cartpole"]
+    t = 8
+    with task.system(1) as system:
+        rp = Replanner(task, policy, ReplanOptions(mode="always", gains=gains, select_samples=0), system=system)
+        full = drifted_full(system, policy, t, 3, 0.2)
+        plan = serve(system, rp.replan_steps(rp.initial_plan, t, full.copy()))
+        other = Replanner(task, policy, ReplanOptions(mode="always", gains={"cost": "feedback", "feedback": "cost"}[gains],
+                                                      select_samples=0), system=system)
+        twin = serve(system, other.replan_steps(other.initial_plan, t, full.copy()))
+        sens = system.sensors(plan.x)
+    fb = task.feedback
+    K_fb, P_fb = tvlqr(plan.A, plan.B, fb.Q, fb.R, fb.QT)
+    lx, lxx, lu, luu = task.cost.derivatives(plan.x, plan.u, sens)
+    inf = np.full((plan.u.shape[0], task.nu), np.inf)
+    K_cost = ilqr_backward(plan.A, plan.B, lx, lxx, lu, luu, None, 0.0, -inf, inf).K
+    np.testing.assert_array_equal(plan.u, twin.u)  # the gains do not change the re-solve
+    np.testing.assert_allclose(plan.P, P_fb, rtol=1e-12)
+    np.testing.assert_allclose(twin.P, P_fb, rtol=1e-12)
+    np.testing.assert_allclose(cost_gains(task.cost, plan.A, plan.B, plan.x, plan.u, sens), K_cost, rtol=1e-9, atol=1e-12)
+    expect, otherwise = (K_cost, K_fb) if gains == "cost" else (K_fb, K_cost)
+    np.testing.assert_allclose(plan.K, expect, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(twin.K, otherwise, rtol=1e-9, atol=1e-12)
+    # the cost's gains are the stiffer ones on the cart-pole (its control weight 0.005 against the feedback's R = 2)
+    assert np.abs(K_cost).max() > 3 * np.abs(K_fb).max()
+
+
 def test_clear_difference_is_a_paired_z_test():
     from d2c.replan import clear_difference
 
@@ -212,6 +248,7 @@ def test_evaluate_with_replanning_writes_the_schema(run_dir):
     (["--replan", "threshold", "--replan-select-samples", "-1"], "--replan-select-samples"),
     (["--replan", "threshold", "--replan-select-stop-z", "-1"], "--replan-select-stop-z"),
     (["--replan", "threshold", "--replan-select-stop-z", "often"], "--replan-select-stop-z"),
+    (["--replan", "threshold", "--replan-gains", "stiff"], "--replan-gains"),
 ])
 def test_bad_replanning_options_are_one_line_errors_and_write_nothing(run_dir, args, needle):
     before = (run_dir / "evaluation.json").read_bytes() if (run_dir / "evaluation.json").exists() else None

@@ -253,6 +253,7 @@ def evaluate_cmd(
     replan_min_interval: int = typer.Option(1, help="Control steps at least between two replans of a run."),
     replan_select_samples: int = typer.Option(16, help="Keep a replan only if its mean cost over this many sampled noise sequences is below the current plan's (0: keep every replan)."),
     replan_select_stop_z: str = typer.Option("2", help="Judge a replan on the first half of those sequences when their paired cost difference is this many standard errors from zero, else on all ('off': always all)."),
+    replan_gains: str = typer.Option("feedback", help="Feedback of a replanned plan: feedback (the LQR of the task's feedback weights, as the trained policy's) or cost (of the task cost's own expansion around it: stiffer)."),
 ) -> None:
     """Terminal error vs process noise, closed loop, open loop (and replanning); writes DIR/evaluation.json."""
 
@@ -266,7 +267,7 @@ def evaluate_cmd(
         levels = parse_levels(noise)
         options = _replan(replan, threshold=replan_threshold, iterations=replan_iterations,
                           min_interval=replan_min_interval, select_samples=replan_select_samples,
-                          select_stop_z=_stop_z(replan_select_stop_z))
+                          select_stop_z=_stop_z(replan_select_stop_z), gains=replan_gains)
         policy, task, _ = rundir.load(run_dir)
         with MujocoSystem(policy.model, policy.substeps, nthread=threads) as system:
             res = evaluate(system, policy, task.cost, task.x0, levels, runs, seed,

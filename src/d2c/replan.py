@@ -8,7 +8,8 @@ design says it costs) or at every step (mode ``always``), it re-solves the rest
 of the horizon from x_t: a new :class:`d2c.optimize.Problem` with x0 = the
 measured full state and horizon T - t, warm-started from the plan's tail, with
 ``iterations`` model-free iLQR steps on the simulator, and new LQR gains around
-the new nominal (its last identification, as in training). Knowing the noise
+the new nominal (its last identification, as in training; of the feedback
+weights or of the task cost's own expansion there, ``gains``). Knowing the noise
 model (``noise_std``), it keeps the new plan only if its LQR closed loop has a
 lower mean cost than the current plan's over ``select_samples`` noise sequences
 it draws itself. Between replans the plan's LQR feedback runs. The replanner
@@ -34,7 +35,7 @@ from typing import Any, Generator
 
 import numpy as np
 
-from d2c.lqr import tvlqr
+from d2c.lqr import riccati, tvlqr
 from d2c.optimize import Problem, ilqr
 from d2c.optimize.batch import serve_many
 from d2c.optimize.problem import ClosedLoop, serve
@@ -42,6 +43,7 @@ from d2c.policy import Policy
 from d2c.system import MujocoSystem
 
 MODES = ("threshold", "always")
+GAINS = ("cost", "feedback")
 # The sequential judgement splits the draws in halves only from this many per half on.
 _MIN_FIRST = 4
 
@@ -78,6 +80,13 @@ class ReplanOptions:
     select_stop_z: the judgement rolls out the first half of the draws, and the
         second half only if the mean paired cost difference of the first is within
         this many standard errors of zero (None: always all of them).
+    gains: the feedback of a replanned plan. ``feedback``: the LQR of the task's
+        feedback weights, as the trained policy's; ``cost``: the LQR of the task
+        cost's own quadratic expansion around the new nominal (the gains of iLQR's
+        backward pass there, without the control limits): stiffer where the cost's
+        control weight is small, better on the cart-pole from 25 % noise on, far
+        worse on the swimmer (docs/replanning.md, "The cost's own gains"). The
+        trained plan keeps its own gains until the first replan.
     """
 
     mode: str = "threshold"
@@ -89,10 +98,13 @@ class ReplanOptions:
     min_interval: int = 1
     select_samples: int = 16
     select_stop_z: float | None = 2.0
+    gains: str = "feedback"
 
     def check(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"--replan {self.mode!r} is not a replanning mode; use one of {', '.join(MODES)}")
+        if self.gains not in GAINS:
+            raise ValueError(f"--replan-gains {self.gains!r} is not a kind of gains; use one of {', '.join(GAINS)}")
         if not (isinstance(self.threshold, (int, float)) and np.isfinite(self.threshold) and self.threshold >= 0):
             raise ValueError(f"--replan-threshold must be a finite number >= 0, got {self.threshold}")
         if not (isinstance(self.iterations, int) and self.iterations >= 1):
@@ -130,6 +142,18 @@ class Plan:
 
     def covers(self, t: int) -> bool:
         return 0 <= t - self.start < self.u.shape[0]
+
+
+def cost_gains(cost: Any, A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray,
+               sensordata: np.ndarray) -> np.ndarray | None:
+    """K (T, nu, nx): the LQR gains of ``cost``'s quadratic expansion around the nominal (x (T+1, nq+nv),
+    u (T, nu), sensordata (T+1, ...)) of the LTV system (A, B): iLQR's backward-pass gains there at mu = 0 and
+    without control limits (the gains depend on the expansion's Hessians, not on its gradients). None where
+    the expansion has no minimum (a control Hessian of the Q function that is not positive definite)."""
+    _, lxx, _, luu = cost.derivatives(x, u, sensordata)
+    horizon, nx, nu = B.shape
+    bp = riccati(A, B, np.zeros((horizon + 1, nx)), lxx, np.zeros((horizon, nu)), luu)
+    return None if bp.failed_at >= 0 else bp.K
 
 
 def policy_plan(policy: Policy, feedback: Any) -> Plan:
@@ -223,7 +247,15 @@ class Replanner:
         while not state.done:
             state = yield from ilqr.step_steps(problem, state, self.ilqr_options)
         fb = self.task.feedback
+        # P (the deviation a threshold is measured in) is the feedback design's in either case, as the trained plan's.
         K, P = tvlqr(state.A, state.B, fb.Q, fb.R, fb.QT)
+        if self.options.gains == "cost":
+            # The re-solved nominal is (nearly) optimal for the task's cost, so that cost's own second-order
+            # expansion says how to correct a drift from it; the feedback weights (cart-pole R = 2 against the
+            # cost's 0.005) correct far more softly. Not the default: on swimmer3 these gains quadruple the
+            # error (docs/replanning.md, "The cost's own gains").
+            stiff = cost_gains(problem.cost, state.A, state.B, state.x, state.u, state.sensordata)
+            K = K if stiff is None else stiff
         new = Plan(start=t, u=state.u, x=state.x, K=K, P=P, A=state.A, B=state.B)
         if self.options.select_samples == 0 or self.options.noise_std == 0 or self.options.window is not None:
             return new
