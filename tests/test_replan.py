@@ -239,6 +239,22 @@ def test_evaluate_with_replanning_writes_the_schema(run_dir):
     assert res["levels"][0]["replanning"]["replans_per_run"] == 0.0
     assert set(res["replanning_seconds_per_step"]) == {"median", "p95"}
     assert "replanning mean" in r.stdout and (run_dir / "noise.png").is_file()
+    assert res["replanning_options"]["gains"] == "feedback"
+
+
+def test_evaluate_with_the_costs_gains_records_them_and_replans_differently(run_dir):
+    """--replan-gains cost reaches the replanner: the options record it, and the same draws give another curve
+    where replans happen (the pendulum at 50 % noise)."""
+    runs = ["--noise", "0.5", "--runs", "6", "--replan", "always"]
+    assert d2c("evaluate", str(run_dir), *runs).returncode == 0
+    soft = json.loads((run_dir / "evaluation.json").read_text())
+    r = d2c("evaluate", str(run_dir), *runs, "--replan-gains", "cost")
+    assert r.returncode == 0, r.stderr
+    stiff = json.loads((run_dir / "evaluation.json").read_text())
+    assert soft["replanning_options"]["gains"] == "feedback" and stiff["replanning_options"]["gains"] == "cost"
+    assert stiff["levels"][0]["closed_loop"] == soft["levels"][0]["closed_loop"]  # the same draws
+    assert stiff["levels"][0]["replanning"]["replans_per_run"] > 0
+    assert stiff["levels"][0]["replanning"]["mean"] != soft["levels"][0]["replanning"]["mean"]
 
 
 @pytest.mark.parametrize("args, needle", [
