@@ -83,10 +83,9 @@ class ReplanOptions:
     gains: the feedback of a replanned plan. ``feedback``: the LQR of the task's
         feedback weights, as the trained policy's; ``cost``: the LQR of the task
         cost's own quadratic expansion around the new nominal (the gains of iLQR's
-        backward pass there, without the control limits): stiffer where the cost's
-        control weight is small, better on the cart-pole from 25 % noise on, far
-        worse on the swimmer (docs/replanning.md, "The cost's own gains"). The
-        trained plan keeps its own gains until the first replan.
+        backward pass there, without the control limits), stiffer where the cost's
+        control weight is small (when it pays: docs/replanning.md, "The cost's own
+        gains"). The trained plan keeps its own gains until the first replan.
     """
 
     mode: str = "threshold"
