@@ -22,7 +22,7 @@ import sys
 import time
 from contextlib import contextmanager
 
-from d2c import starts, taskfile, tasks
+from d2c import starts, taskfile
 from d2c.optimize import sampling
 from d2c.train import TrainConfig, train
 
@@ -48,7 +48,7 @@ def patched(variant: dict):
 
 
 def run(path: str, variant: dict, seeds: list[int], solved_below: float) -> dict:
-    task = taskfile.load(path) if taskfile.looks_like_path(path) else tasks.load(path)
+    task = taskfile.load_task(path)
     t0 = time.perf_counter()
     with patched(variant):
         rows = [train(task, TrainConfig(task=path, seed=s)).summary for s in seeds]

@@ -21,19 +21,14 @@ import dataclasses
 import json
 import time
 
-from d2c import optimize, taskfile, tasks
+from d2c import optimize, taskfile
 from d2c import train as train_module
 from d2c.optimize import Problem, ilqr
 from d2c.train import initial_controls, streams
 
 
-def load(name: str):
-    """A built-in task by name, or a task file (e.g. one written by ``benchmarks/heldout.py --keep DIR``)."""
-    return taskfile.load(name) if taskfile.looks_like_path(name) else tasks.load(name)
-
-
 def run(name: str, seed: int, changes: dict) -> dict:
-    task = load(name)
+    task = taskfile.load_task(name)
     options = dataclasses.replace(ilqr.ILQROptions(), **{k: tuple(v) if isinstance(v, list) else v
                                                         for k, v in changes.items()})
     rng_init, rng_open, _ = streams(seed)  # those of d2c train --seed SEED
@@ -59,7 +54,7 @@ def run_train(name: str, seed: int, changes: dict) -> dict:
 
     train_module.method_options = with_changes
     try:
-        result = train_module.train(load(name), train_module.TrainConfig(task=name, seed=seed))
+        result = train_module.train(taskfile.load_task(name), train_module.TrainConfig(task=name, seed=seed))
     finally:
         train_module.method_options = method_options
     s = result.summary

@@ -94,11 +94,9 @@ def _stop_z(text: str) -> float | None:
 
 def load_task(name_or_path: str):
     """A built-in task by name, or a TOML task file by path."""
-    from d2c import taskfile, tasks
+    from d2c import taskfile
 
-    if taskfile.looks_like_path(name_or_path):
-        return taskfile.load(name_or_path)
-    return tasks.load(name_or_path)
+    return taskfile.load_task(name_or_path)
 
 
 @app.command("tasks")

@@ -224,13 +224,13 @@ def _check(config: CompareConfig, out: Path) -> list[RLConfig]:
 
 def compare(config: CompareConfig, out: str | Path, log: Callable[[str], Any] = print) -> dict:
     """Run the comparison and write DIR; returns the comparison.json record."""
-    from d2c import compare_report, compare_rl, taskfile, tasks
+    from d2c import compare_report, compare_rl, taskfile
     from d2c.baselines.common import require_baselines
 
     require_baselines()
     out = Path(out)
     rl_configs = _check(config, out)
-    task = taskfile.load(config.task) if taskfile.looks_like_path(config.task) else tasks.load(config.task)
+    task = taskfile.load_task(config.task)
     fileio.make_dirs(out)
 
     d2c = run_d2c(task, config, out, log)

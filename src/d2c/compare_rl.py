@@ -84,10 +84,10 @@ def _noise_curve(task, run, noise: NoiseSettings) -> list[dict]:
 def run_job(task_source: str, config: RLConfig, run_dir: str, noise: NoiseSettings | None,
             log: Callable[[str], Any] = _log) -> dict:
     """Train (or continue, or reuse) one run and measure its noise curve; returns its record."""
-    from d2c import taskfile, tasks
+    from d2c import taskfile
     from d2c.baselines.rl import train_rl
 
-    task = taskfile.load(task_source) if taskfile.looks_like_path(task_source) else tasks.load(task_source)
+    task = taskfile.load_task(task_source)
     run = train_rl(task, config, run_dir, log=log)
     record = {
         "seed": config.seed,

@@ -20,6 +20,7 @@ from typing import Any
 
 import mujoco
 
+from d2c import tasks
 from d2c.task import Task, TaskError, build_task, strip_cost_sensors
 
 if sys.version_info >= (3, 11):
@@ -101,6 +102,11 @@ def load(path: str | Path) -> Task:
     config = {k: v for k, v in config.items() if k != "model"}
     # The name defaults to the file name without its extension.
     return build_task(spec, config, name=path.stem, where=str(path))
+
+
+def load_task(name_or_path: str) -> Task:
+    """A built-in task by name (:func:`d2c.tasks.load`), or a TOML task file by path (:func:`load`)."""
+    return load(name_or_path) if looks_like_path(name_or_path) else tasks.load(name_or_path)
 
 
 # ------------------------------------------------------------------- writing
