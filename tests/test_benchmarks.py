@@ -134,3 +134,17 @@ def test_creep_grid_probes_a_race_start_on_its_unwrapped_goal():
     assert all(row["ratio"] is not None and 0.5 < row["ratio"] < 2.0 for row in rec["rows"])
     with pytest.raises(SystemExit, match="race-start"):
         creep_grid.grid("cartpole", [1], race_start=5)
+
+
+def test_merge_variants_trains_with_the_tolerance_and_restores_the_default():
+    # Pendulum seed 0: its two starts aimed at 2 pi stay 1.1-6 % apart for 20 rounds, so the 1 % rule
+    # runs both to the end (docs/multistart.md, "Merging at 5 %"); the default merges them at once.
+    from d2c import starts, train
+
+    merge_variants = _load("merge_variants")
+    default = merge_variants.run("pendulum", 0, starts.MERGE, None)
+    tight = merge_variants.run("pendulum", 0, 0.01, None)
+    assert starts.MERGE == 0.05
+    plain = train.train(tasks.load("pendulum"), train.TrainConfig(task="pendulum")).summary
+    assert (default["final_cost"], default["physics_steps"]) == (plain["final_cost"], plain["physics_steps"])
+    assert tight["physics_steps"] > 1.2 * default["physics_steps"]
