@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from d2c import tasks
+from d2c import taskfile
 from d2c.evaluate import evaluate
 from d2c.replan import ReplanOptions
 from d2c.train import TrainConfig, train
@@ -36,12 +36,12 @@ def parse_variant(text: str) -> ReplanOptions:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("task")
+    parser.add_argument("task", help="a built-in task name or a task file")
     parser.add_argument("variants", nargs="*", default=["defaults"])
     parser.add_argument("--runs", type=int, default=30)
     parser.add_argument("--levels", default="0.1,0.25,0.5,1.0")
     args = parser.parse_intermixed_args()
-    task = tasks.load(args.task)
+    task = taskfile.load_task(args.task)
     policy = train(task, TrainConfig(task=args.task, threads=1)).policy
     levels = np.array([float(v) for v in args.levels.split(",")])
     print(f"{args.task}, {args.runs} runs per level, noise {', '.join(f'{100 * v:g} %' for v in levels)}")
