@@ -30,6 +30,30 @@ sys.path.insert(0, str(Path(__file__).parent))
 from replan_variants import parse_variant  # noqa: E402
 
 
+def run(task_arg: str, variants: list[str], steps: str | None, level: float, runs: int, seed: int) -> list[dict]:
+    """One row per variant: the terminal errors (runs,) and the mean re-solves (kept) per run."""
+    task = taskfile.load_task(task_arg)
+    policy = train(task, TrainConfig(task=task_arg, threads=1)).policy
+    u_max = float(np.max(np.abs(policy.u_nominal)))  # as d2c.evaluate defines the noise levels
+    a, b = (0, task.horizon) if steps is None else (int(v) for v in steps.split(":"))
+    rows = []
+    with task.system(1) as system:
+        w = np.random.default_rng(seed).standard_normal((runs, task.horizon, system.nu))
+        window = np.zeros_like(w)
+        window[:, a:b] = w[:, a:b]
+        std = level * u_max
+        for variant in variants:
+            options = dataclasses.replace(parse_variant(variant), noise_std=std)
+            ep = run_episodes(Replanner(task, policy, options, system=system), std * window)
+            e = task.cost.terminal_error(ep.x[:, -1], ep.sensordata)
+            rows.append({"variant": variant, "steps": (a, b), "errors": e, "replans": float(ep.replans.mean()),
+                         "kept": float(ep.kept.mean())})
+            print(f"noise {100 * level:g} % in steps {a}:{b}  {variant:40s} terminal error mean {np.mean(e):.3f}"
+                  f" median {np.median(e):.3f} p90 {np.quantile(e, 0.9):.3f}  re-solves {ep.replans.mean():.1f}"
+                  f" (kept {ep.kept.mean():.1f})", flush=True)
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("task", help="a built-in task name or a task file")
@@ -39,22 +63,7 @@ def main(argv=None) -> int:
     parser.add_argument("--runs", type=int, default=60)
     parser.add_argument("--seed", type=int, default=5, help="seed of the noise draws")
     args = parser.parse_intermixed_args(argv)
-    task = taskfile.load_task(args.task)
-    policy = train(task, TrainConfig(task=args.task, threads=1)).policy
-    u_max = float(np.max(np.abs(policy.u_nominal)))  # as d2c.evaluate defines the noise levels
-    a, b = (0, task.horizon) if args.steps is None else (int(v) for v in args.steps.split(":"))
-    with task.system(1) as system:
-        w = np.random.default_rng(args.seed).standard_normal((args.runs, task.horizon, system.nu))
-        window = np.zeros_like(w)
-        window[:, a:b] = w[:, a:b]
-        std = args.level * u_max
-        for variant in args.variants:
-            options = dataclasses.replace(parse_variant(variant), noise_std=std)
-            ep = run_episodes(Replanner(task, policy, options, system=system), std * window)
-            e = task.cost.terminal_error(ep.x[:, -1], ep.sensordata)
-            print(f"noise {100 * args.level:g} % in steps {a}:{b}  {variant:40s} terminal error mean {np.mean(e):.3f}"
-                  f" median {np.median(e):.3f} p90 {np.quantile(e, 0.9):.3f}  re-solves {ep.replans.mean():.1f}"
-                  f" (kept {ep.kept.mean():.1f})", flush=True)
+    run(args.task, args.variants, args.steps, args.level, args.runs, args.seed)
     return 0
 
 

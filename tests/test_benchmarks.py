@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from d2c import tasks
@@ -148,3 +149,13 @@ def test_merge_variants_trains_with_the_tolerance_and_restores_the_default():
     plain = train.train(tasks.load("pendulum"), train.TrainConfig(task="pendulum")).summary
     assert (default["final_cost"], default["physics_steps"]) == (plain["final_cost"], plain["physics_steps"])
     assert tight["physics_steps"] > 1.2 * default["physics_steps"]
+
+
+def test_replan_window_confines_the_noise_to_its_steps():
+    # No noise inside the window's complement: the window 0:0 is the noiseless nominal (no re-solve, the
+    # trained plan's terminal error); noise in the last step only cannot be corrected, so it shows.
+    replan_window = _load("replan_window")
+    quiet, = replan_window.run("pendulum", ["defaults"], "0:0", 0.3, 4, 0)
+    last, = replan_window.run("pendulum", ["defaults"], "29:30", 0.3, 4, 0)
+    assert quiet["replans"] == 0 and np.all(quiet["errors"] < 1e-3)
+    assert last["replans"] == 0 and np.all(last["errors"] > quiet["errors"])
