@@ -72,9 +72,8 @@ PLATEAU_STARTS = 5
 # Rounds between eliminations in the race on the task's cost.
 RUNG = 3
 # Two starts whose controls agree within this fraction of the half-range at every
-# step have met in one basin; the worse leaves. Same-goal pendulum starts come
-# within 1-6 % from round 8 on and often never within 1 %; 5 % cut the slowest
-# pendulum seeds' physics by a quarter at the same costs (docs/multistart.md).
+# step have met in one basin; the worse leaves (why 5 %: docs/multistart.md,
+# "Merging at 5 %").
 MERGE = 0.05
 # A task with wrapped angle goals whose iteration costs at most this many physics
 # steps (one identification: T x substeps x (nx + nu + 1)) races two starts per
