@@ -51,7 +51,7 @@ def assert_same_policy(a: Path, b: Path) -> None:
 
 def serial_train(task_arg: str, out: Path, **options) -> Path:
     """What `d2c train TASK --out OUT ...` does, with the default (all-core) threads."""
-    from d2c.cli import load_task
+    from d2c.taskfile import load_task
 
     train_to_dir(load_task(task_arg), TrainConfig(task=task_arg, **options), out)
     return out

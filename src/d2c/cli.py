@@ -92,13 +92,6 @@ def _stop_z(text: str) -> float | None:
         raise ValueError(f"--replan-select-stop-z must be a number >= 0 or 'off', got {text!r}") from None
 
 
-def load_task(name_or_path: str):
-    """A built-in task by name, or a TOML task file by path."""
-    from d2c import taskfile
-
-    return taskfile.load_task(name_or_path)
-
-
 @app.command("tasks")
 def tasks_cmd(
     toml: Optional[str] = typer.Option(None, "--toml", metavar="NAME", help="Print the built-in task NAME as a task file."),
@@ -183,7 +176,9 @@ def train_cmd(
             raise ValueError(f"--learning-rate is a gd option; add --method gd or drop it (method is {method})")
         config = TrainConfig(task=task, method=method, seed=seed, threads=threads, max_iterations=max_iterations, learning_rate=learning_rate,
                              id_samples=id_samples, id_sigma=id_sigma, starts=starts, warm_start=warm_start)
-        t = load_task(task)
+        from d2c import taskfile
+
+        t = taskfile.load_task(task)
         from tqdm import tqdm
 
         bars = []  # made at the first iteration, so a refused command prints its error line only
