@@ -40,7 +40,7 @@ def markdown(rows: list[dict], merges: list[float], meta: dict) -> str:
     head = " | ".join(f"cost / physics / s at {m:g}" for m in merges)
     out = [f"| task | seed | {head} |", "|---|---|" + "---|" * len(merges)]
     by = {(r["task"], r["seed"], r["merge"]): r for r in rows}
-    keys = sorted({(r["task"], r["seed"]) for r in rows}, key=lambda k: (k[0], k[1]))
+    keys = sorted({(r["task"], r["seed"]) for r in rows})
     for t, s in keys:
         cells = [f"{by[t, s, m]['final_cost']:.6g} / {by[t, s, m]['physics_steps']} / "
                  f"{by[t, s, m]['open_loop_seconds']:.3g}" for m in merges]
