@@ -137,3 +137,22 @@ def test_a_first_run_on_an_empty_cache_interprets_and_fills_the_cache_in_the_bac
     assert json.loads((tmp_path / "run2" / "summary.json").read_text())["final_cost"] == summary["final_cost"]
     assert (tmp_path / "run" / "policy.npz").read_bytes() == (tmp_path / "run2" / "policy.npz").read_bytes()
     assert os.listdir(tmp_path / "numba")
+
+
+def test_a_compile_into_one_cache_does_not_turn_away_a_compile_into_another(tmp_path, monkeypatch):
+    import fcntl
+
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "a"))
+    lock_a = _jit._lock_path()
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "b"))
+    lock_b = _jit._lock_path()
+    assert lock_a != lock_b
+    loaded = []
+    monkeypatch.setattr(_jit, "_kernels", [("m", lambda: False, lambda: loaded.append(1))])
+    with open(lock_a, "a") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # a compile into cache a is running
+        assert _jit._compile_all([]) == 0 and loaded == [1]  # the one into cache b still runs
+        monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "a"))
+        assert _jit._compile_all([]) == 0 and loaded == [1]  # a second one into cache a is turned away
+    os.unlink(lock_a)
+    os.unlink(lock_b)

@@ -13,7 +13,7 @@ hold them yet:
   MuJoCo's bindings. Same operations in the same order, so the results are
   bit-identical to the compiled ones (tested); only slower;
 - one background process (``python -m d2c._jit MODULE...``, one at a time per
-  user) compiles them into the cache for the next runs;
+  user and cache) compiles them into the cache for the next runs;
 - a larger problem compiles them in the foreground as before (interpreted,
   the swimmers would be slower than the compile).
 
@@ -30,6 +30,7 @@ compile or load in the foreground.
 from __future__ import annotations
 
 import functools
+import hashlib
 import importlib.util
 import os
 import subprocess
@@ -157,7 +158,14 @@ def start_background_compile() -> None:
 
 
 def _lock_path() -> str:
-    return os.path.join(tempfile.gettempdir(), f"d2c-jit-{os.getuid() if hasattr(os, 'getuid') else 0}.lock")
+    """The lock of the background compile into the cache this process uses: numba's ``NUMBA_CACHE_DIR`` if
+    set, else the ``__pycache__`` next to this installation's kernels. One lock per user would let a compile
+    into one cache (another installation, another ``NUMBA_CACHE_DIR``) turn away the compile into another,
+    whose cache then stays cold for as long as the first runs."""
+    cache = os.environ.get("NUMBA_CACHE_DIR") or os.path.dirname(os.path.abspath(__file__))
+    key = hashlib.sha256(os.path.abspath(cache).encode()).hexdigest()[:16]
+    user = os.getuid() if hasattr(os, "getuid") else 0
+    return os.path.join(tempfile.gettempdir(), f"d2c-jit-{user}-{key}.lock")
 
 
 def _compile_all(modules: list[str]) -> int:
