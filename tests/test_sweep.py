@@ -216,6 +216,7 @@ def test_a_job_that_fails_returns_its_one_line_error(sweep_dir: Path) -> None:
 
 
 # ------------------------------------------------------------- a local Ray instance
+@pytest.mark.xdist_group("ray")  # the worker that runs every test that starts Ray (see test_sweep_cluster)
 def test_a_local_sweep_trains_evaluates_records_and_skips_what_is_done(sweep_dir: Path,
                                                                      ray_env: dict[str, str]) -> None:
     pytest.importorskip("ray")

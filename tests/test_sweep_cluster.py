@@ -24,6 +24,10 @@ if not sys.platform.startswith("linux"):
 
 from raycluster import LocalCluster  # noqa: E402
 
+# One pytest-xdist worker runs every test that starts Ray, one after another: two Ray instances at once
+# would compete for the ports Ray picks for itself.
+pytestmark = pytest.mark.xdist_group("ray")
+
 # gd, so that a job lasts long enough to be killed in the middle (seconds, not 0.1 s)
 SLOW = """[grid]
 task = {tasks}
