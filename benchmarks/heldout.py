@@ -28,6 +28,10 @@ built-in uses, or uses differently, and were not used to choose any default:
 - ``ball_in_cup``: the suite's ball in cup, the ball from hanging on its string
   into the cup (a target relative to the moving cup, ``relative_to``) in
   100 x 0.02 s; solved when it ends within the cup's 5 cm radius of its centre.
+- ``walker``: the suite's planar walker (feet on the floor, six motors at +-1),
+  from standing, torso 0.5 m forward at its standing height and upright after
+  150 x 0.01 s: a step, through contacts, that it cannot take by leaning alone
+  (added 2026-12-22, after the defaults of that day were chosen).
 
 For every (task, seed): ``d2c train FILE --seed S`` through :func:`d2c.train.train`
 and the run directory it writes, then the saved policy replayed closed loop
@@ -198,8 +202,23 @@ def _ball_in_cup() -> tuple[mujoco.MjSpec, dict, float]:
     return spec, config, 0.05  # inside the cup: its radius
 
 
+def _walker() -> tuple[mujoco.MjSpec, dict, float]:
+    spec = load_spec("walker.xml")
+    config = {
+        "name": "walker", "description": "from standing, step the torso 0.5 m forward, upright",
+        "horizon": 150, "control_dt": 0.01,
+        "cost": {
+            "control": 0.01,
+            "term": [{"kind": "body", "name": "torso", "target": [0.5, 0.0, 1.3], "running": 1.0, "terminal": 1000.0},
+                     {"kind": "joint", "name": "rooty", "target": 0.0, "running": 5.0, "terminal": 500.0,
+                      "velocity_terminal": 10.0}],
+        },
+    }
+    return spec, config, 0.1
+
+
 TASKS = {"pendulum_pump": _pendulum_pump, "cartpole_heavy": _cartpole_heavy, "cartpole2": _cartpole2, "cheetah": _cheetah, "finger": _finger, "reacher": _reacher, "point_mass": _point_mass,
-         "ball_in_cup": _ball_in_cup}
+         "ball_in_cup": _ball_in_cup, "walker": _walker}
 
 
 def write_task(name: str, where: Path) -> tuple[Path, float]:
