@@ -242,6 +242,28 @@ def test_evaluate_with_replanning_writes_the_schema(run_dir):
     assert res["replanning_options"]["gains"] == "feedback"
 
 
+def test_evaluate_shows_the_replanning_progress_unless_quiet_and_it_changes_nothing(run_dir):
+    args = ["--noise", "0.3,0.5", "--runs", "3", "--replan", "always"]
+    r = d2c("evaluate", str(run_dir), *args)
+    assert r.returncode == 0, r.stderr
+    shown = json.loads((run_dir / "evaluation.json").read_text())
+    # one bar over both levels' 30 control steps (tqdm draws it at most every 0.1 s, and erases it when done)
+    assert "pendulum replanning" in r.stderr and "/60 [" in r.stderr and "Traceback" not in r.stderr
+    r = d2c("evaluate", str(run_dir), *args, "-q")
+    assert r.returncode == 0 and r.stderr == ""
+    assert json.loads((run_dir / "evaluation.json").read_text())["levels"] == shown["levels"]
+
+
+def test_the_progress_counts_every_replanned_step_once_in_order(trained):
+    task, policy = trained["pendulum"]
+    seen = []
+    with task.system(2) as system:
+        evaluate(system, policy, task.cost, task.x0, np.array([0.2, 0.5]), 2, seed=0, loops=(),
+                 replan=(task, ReplanOptions(mode="always")), progress=lambda done, total: seen.append((done, total)))
+    total = 2 * task.horizon
+    assert seen == [(k, total) for k in range(1, total + 1)]
+
+
 def test_evaluate_with_the_costs_gains_records_them_and_replans_differently(run_dir):
     """--replan-gains cost reaches the replanner: the options record it, and the same draws give another curve
     where replans happen (the pendulum at 50 % noise)."""
@@ -366,14 +388,14 @@ def test_an_error_in_one_lane_ends_the_evaluation_and_stops_the_other(trained, m
     ended_after, failed = [], []
     real = rp.run_episodes
 
-    def flaky(replanner, noise, x0=None, stop=None):
+    def flaky(replanner, noise, x0=None, stop=None, on_step=None):
         if replanner.options.noise_std > 0.8 * u_max:  # the 100 % level fails at once
             failed.append(time.perf_counter())
             raise RuntimeError("lane failure")
         while failed == [] and not stop.is_set():  # the other lane: still running when the error comes
             time.sleep(0.01)
         try:
-            return real(replanner, noise, x0, stop)
+            return real(replanner, noise, x0, stop, on_step)
         finally:
             ended_after.append(time.perf_counter() - failed[0])
 

@@ -247,6 +247,7 @@ def evaluate_cmd(
     replan_select_samples: int = typer.Option(16, help="Keep a replan only if its mean cost over this many sampled noise sequences is below the current plan's (0: keep every replan)."),
     replan_select_stop_z: str = typer.Option("2", help="Judge a replan on the first half of those sequences when their paired cost difference is this many standard errors from zero, else on all ('off': always all)."),
     replan_gains: str = typer.Option("feedback", help="Feedback of a replanned plan: feedback (the LQR of the task's feedback weights, as the trained policy's) or cost (of the task cost's own expansion around it: stiffer)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar (shown while replanning runs)."),
 ) -> None:
     """Terminal error vs process noise, closed loop, open loop (and replanning); writes DIR/evaluation.json."""
 
@@ -262,9 +263,23 @@ def evaluate_cmd(
                           min_interval=replan_min_interval, select_samples=replan_select_samples,
                           select_stop_z=_stop_z(replan_select_stop_z), gains=replan_gains)
         policy, task, _ = rundir.load(run_dir)
-        with MujocoSystem(policy.model, policy.substeps, nthread=threads) as system:
-            res = evaluate(system, policy, task.cost, task.x0, levels, runs, seed,
-                           replan=None if options is None else (task, options))
+        from tqdm import tqdm
+
+        bars = []  # made at the first replanned step: the closed and open loops take a moment, replanning minutes
+
+        def progress(done: int, total: int) -> None:
+            if not bars:
+                bars.append(tqdm(desc=f"{task.name} replanning", unit="step", total=total, disable=quiet,
+                                 file=sys.stderr, dynamic_ncols=True, leave=False))
+            bars[0].update(done - bars[0].n)
+
+        try:
+            with MujocoSystem(policy.model, policy.substeps, nthread=threads) as system:
+                res = evaluate(system, policy, task.cost, task.x0, levels, runs, seed,
+                               replan=None if options is None else (task, options), progress=progress)
+        finally:
+            if bars:
+                bars[0].close()
         fileio.write_json(rundir.evaluation_path(run_dir), res)
         for line in table_lines(res):
             typer.echo(line)

@@ -12,7 +12,7 @@ import dataclasses
 import queue
 import threading
 from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -88,7 +88,7 @@ def simulate(
 def evaluate(
     system: MujocoSystem, policy: Policy, cost: Cost, x0: np.ndarray, levels: np.ndarray, runs: int, seed: int = 0,
     u_max: float | None = None, loops: tuple[str, ...] = ("closed_loop", "open_loop"),
-    replan: tuple[Any, Any] | None = None,
+    replan: tuple[Any, Any] | None = None, progress: Callable[[int, int], Any] | None = None,
 ) -> dict:
     """Terminal error statistics per noise level, closed and open loop.
 
@@ -101,7 +101,9 @@ def evaluate(
     adds a third loop, "replanning" (:mod:`d2c.replan`, told the noise model of
     each level), on the same draws (common random numbers), and the wall time
     per replan, "replanning_seconds_per_step" (median, p95 over the batches of
-    replans, each batch's time divided by its size).
+    replans, each batch's time divided by its size). ``progress(done, total)`` is
+    called after every control step of the replanning (total: levels x horizon
+    steps, each of all runs of a level; from the lanes' threads), for a display.
 
     Raises:
         ResourceError: the runs would not fit in the available memory (checked first).
@@ -126,7 +128,7 @@ def evaluate(
         stats[name] = (err, div.reshape(len(levels), runs))
     replans = kept = None
     if replan is not None:
-        err, div, replans, kept, seconds = _replanning(system, policy, replan, x0, levels, w, u_max)
+        err, div, replans, kept, seconds = _replanning(system, policy, replan, x0, levels, w, u_max, progress)
         stats["replanning"] = (err, div)
         result["replanning_options"] = dataclasses.asdict(replan[1])
         result["replanning_seconds_per_step"] = (
@@ -149,7 +151,7 @@ def evaluate(
 
 
 def _replanning(system: MujocoSystem, policy: Policy, replan: tuple[Any, Any], x0: np.ndarray, levels: np.ndarray,
-                w: np.ndarray, u_max: float):
+                w: np.ndarray, u_max: float, progress: Callable[[int, int], Any] | None = None):
     """Terminal errors, diverged, re-solves and kept re-solves, each (L, runs), and seconds per replan.
 
     The levels run in :func:`replanning_lanes` lanes side by side, each on its own one-thread
@@ -165,11 +167,17 @@ def _replanning(system: MujocoSystem, policy: Policy, replan: tuple[Any, Any], x
     task, options = replan
 
     stop = threading.Event()
+    total, steps, count = len(levels) * policy.horizon, [0], threading.Lock()
+
+    def step_done() -> None:
+        with count:  # called from the lanes' threads
+            steps[0] += 1
+            progress(steps[0], total)
 
     def level(i: int, lane_system: MujocoSystem, lane_task: Any):
         opts = dataclasses.replace(options, noise_std=float(levels[i]) * u_max)
         return run_episodes(Replanner(lane_task, policy, opts, system=lane_system), float(levels[i]) * u_max * w[i],
-                            x0=x0, stop=stop)
+                            x0=x0, stop=stop, on_step=None if progress is None else step_done)
 
     lanes = replanning_lanes(system, len(levels))
     if lanes == 1:

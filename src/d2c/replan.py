@@ -31,7 +31,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
-from typing import Any, Generator
+from typing import Any, Callable, Generator
 
 import numpy as np
 
@@ -368,11 +368,12 @@ class Stopped(Exception):
 
 
 def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None = None,
-                 stop: Any = None) -> Episodes:
+                 stop: Any = None, on_step: Callable[[], Any] | None = None) -> Episodes:
     """Noisy episodes under the replanner, all runs in lockstep.
 
     ``stop``: a ``threading.Event``; when it is set, the episodes end at the next control
-    step with :class:`Stopped` (another thread's way to interrupt them).
+    step with :class:`Stopped` (another thread's way to interrupt them). ``on_step``: called
+    after every control step of all runs (a progress display; it cannot change the episodes).
 
     noise: (N, T, nu) already scaled, added to every control before clipping
     (as in :func:`d2c.evaluate.evaluate`, so the same draws give the LQR's and
@@ -409,6 +410,8 @@ def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None 
         u = us[:, t] = np.stack([rp.control(plans[i], t, x[i], noise[i, t]) for i in range(n)])
         sims.step(u)
         xs[:, t + 1] = system.state_of(sims.full)
+        if on_step is not None:
+            on_step()
     sens = sims.sensors(us[:, -1]) if horizon else np.empty((n, system.nsensordata))
     return Episodes(x=xs, u=us, sensordata=sens, diverged=sims.stopped.copy(), replans=replans,
                     kept=kept, replan_seconds=seconds)
