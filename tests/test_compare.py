@@ -164,6 +164,11 @@ def test_compare_with_replanning_adds_the_third_d2c_curve(tmp_path):
     # without noise nothing is replanned: the closed loop exactly
     assert len(curve["mean"]) == 2 and curve["mean"][0] == rec["noise"]["d2c_closed_loop"]["mean"][0]
     assert "D2C replanning" in (out / "table.md").read_text()
+    # the minutes of replanning are not silent: four progress lines, in order, then the end
+    said = [line for line in result.stderr.splitlines() if line.startswith("D2C: ")]
+    done = [line.split(" % ")[0].rsplit(" ", 1)[1] for line in said if "of the control steps done" in line]
+    assert done == ["25", "50", "75", "100"], said
+    assert said[-1].startswith("D2C: noise evaluation done in")
 
 
 def test_ctrl_c_keeps_the_rl_checkpoints_and_a_rerun_goes_on_from_them(tmp_path):

@@ -152,9 +152,19 @@ def run_d2c(task: Task, config: CompareConfig, out: Path, log: Callable[[str], A
     else:
         policy, record = _train_d2c(task, train_config, out, log)
     levels = np.asarray(config.levels, dtype=float)
+    t0, quarters = time.perf_counter(), [0]
+
+    def progress(done: int, total: int) -> None:  # the replanning takes minutes: say how far it is
+        while 4 * done >= (quarters[0] + 1) * total:
+            quarters[0] += 1
+            log(f"D2C: replanning {25 * quarters[0]} % of the control steps done ({time.perf_counter() - t0:.0f} s)")
+
+    log(f"D2C: noise evaluation, {len(levels)} levels x {config.noise_runs} runs"
+        + ("" if config.replan is None else f", replanning ({config.replan.mode})"))
     with task.system(config.threads) as system:
         evaluation = evaluate(system, policy, task.cost, task.x0, levels, config.noise_runs, config.seed,
-                              replan=None if config.replan is None else (task, config.replan))
+                              replan=None if config.replan is None else (task, config.replan), progress=progress)
+    log(f"D2C: noise evaluation done in {time.perf_counter() - t0:.3g} s")
     fileio.write_json(rundir.evaluation_path(out / D2C_RUN), evaluation)
     return {**record, "_evaluation": evaluation, "_policy": policy}
 
