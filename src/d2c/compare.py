@@ -155,7 +155,7 @@ def run_d2c(task: Task, config: CompareConfig, out: Path, log: Callable[[str], A
     t0, quarters = time.perf_counter(), [0]
 
     def progress(done: int, total: int) -> None:  # the replanning takes minutes: say how far it is
-        while 4 * done >= (quarters[0] + 1) * total:
+        while quarters[0] < 4 and 4 * done >= (quarters[0] + 1) * total:
             quarters[0] += 1
             log(f"D2C: replanning {25 * quarters[0]} % of the control steps done ({time.perf_counter() - t0:.0f} s)")
 
