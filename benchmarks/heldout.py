@@ -234,8 +234,9 @@ def write_task(name: str, where: Path) -> tuple[Path, float]:
     return path, solved_below
 
 
-def run_one(path: Path, seed: int, threads: int, starts: int | None, warm: str, workdir: Path) -> dict:
-    return train_and_replay(taskfile.load(path), str(path), seed, threads, starts, warm, workdir)
+def run_one(path: Path, seed: int, threads: int, starts: int | None, warm: str, workdir: Path,
+            momentum: float | None = None) -> dict:
+    return train_and_replay(taskfile.load(path), str(path), seed, threads, starts, warm, workdir, momentum)
 
 
 def summarise(name: str, rows: list[dict], solved_below: float) -> dict:
@@ -268,6 +269,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--starts", type=int, default=None, help="override the default number of starts")
     ap.add_argument("--warm-start", default="auto")
+    ap.add_argument("--momentum", type=float, default=None, help="d2c train's --momentum (default off)")
     ap.add_argument("--name", default="heldout", help="output file names: NAME.json, NAME.md")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     ap.add_argument("--keep", type=Path, default=None, help="write the task files and models here and keep them")
@@ -279,7 +281,8 @@ def main(argv=None) -> int:
         files.mkdir(parents=True, exist_ok=True)
         for name in args.tasks:
             path, solved_below = write_task(name, files)
-            mine = [run_one(path, seed, args.threads, args.starts, args.warm_start, Path(tmp)) for seed in args.seeds]
+            mine = [run_one(path, seed, args.threads, args.starts, args.warm_start, Path(tmp), args.momentum)
+                    for seed in args.seeds]
             rows += mine
             summary.append(summarise(name, mine, solved_below))
     write_results(args.out, args.name, rows, summary, meta, markdown)

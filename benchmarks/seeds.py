@@ -45,15 +45,17 @@ COST_BELOW = {"cartpole": 3500.0}
 MEDIAN_SECONDS = {"acrobot": 3.0, "fish": 10.0}
 
 
-def run_one(name: str, seed: int, threads: int, starts: int | None, warm: str, workdir: Path) -> dict:
-    return train_and_replay(tasks.load(name), name, seed, threads, starts, warm, workdir)
+def run_one(name: str, seed: int, threads: int, starts: int | None, warm: str, workdir: Path,
+            momentum: float | None = None) -> dict:
+    return train_and_replay(tasks.load(name), name, seed, threads, starts, warm, workdir, momentum)
 
 
 def train_and_replay(task, task_arg: str, seed: int, threads: int, starts: int | None, warm: str,
-                     workdir: Path) -> dict:
+                     workdir: Path, momentum: float | None = None) -> dict:
     """``d2c train TASK_ARG --seed SEED`` (the task already built), its run directory, the replay: one row."""
     name = task.name
-    config = TrainConfig(task=task_arg, seed=seed, threads=threads, starts=starts, warm_start=warm)
+    config = TrainConfig(task=task_arg, seed=seed, threads=threads, starts=starts, warm_start=warm,
+                         momentum=momentum)
     t0 = time.perf_counter()
     result = train(task, config)
     seconds = time.perf_counter() - t0
@@ -130,6 +132,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--starts", type=int, default=None, help="override the default number of starts")
     ap.add_argument("--warm-start", default="auto")
+    ap.add_argument("--momentum", type=float, default=None, help="d2c train's --momentum (default off)")
     ap.add_argument("--name", default="seeds", help="output file names: NAME.json, NAME.md")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = ap.parse_args(argv)
@@ -137,7 +140,8 @@ def main(argv=None) -> int:
     rows, summary = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.tasks:
-            mine = [run_one(name, seed, args.threads, args.starts, args.warm_start, Path(tmp)) for seed in args.seeds]
+            mine = [run_one(name, seed, args.threads, args.starts, args.warm_start, Path(tmp), args.momentum)
+                    for seed in args.seeds]
             rows += mine
             summary.append(summarise(name, mine))
     write_results(args.out, args.name, rows, summary, meta, markdown)

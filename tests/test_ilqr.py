@@ -319,3 +319,59 @@ def test_checkpoint_resume_is_bit_identical():
         np.testing.assert_array_equal(getattr(resumed, name), getattr(whole, name))
     assert resumed.history == whole.history
     assert (resumed.rollouts, resumed.physics_steps) == (whole.rollouts, whole.physics_steps)
+
+
+def test_momentum_direction_only_after_two_steps_and_not_after_a_newton_step():
+    u = np.ones((3, 1))
+    state = type("S", (), {})()
+    state.u, state.u_back, state.last_alpha, state.last_mu = u, np.zeros((0, 3, 1)), 0.25, 1.0
+    on = ilqr.ILQROptions(momentum=(2.0,))
+    assert ilqr._momentum(state, on) is None  # no memory yet
+    state.u_back = np.stack([np.zeros((3, 1)), 0.5 * np.ones((3, 1))])
+    np.testing.assert_array_equal(ilqr._momentum(state, on), u)  # ubar_k - ubar_{k-2}
+    assert ilqr._momentum(state, ilqr.ILQROptions()) is None  # off by default
+    state.last_alpha, state.last_mu = 1.0, 0.0
+    assert ilqr._momentum(state, on) is None  # after the Newton step the expansion acts instead
+
+
+def test_momentum_cuts_the_swimmers_zigzag_creep():
+    # On the swimmer the accepted steps alternate (consecutive control changes at -0.5 cosine, every
+    # other one at +0.9): their two-step sum extended twice gets to the plain run's answer with a
+    # fraction of its physics and goes on lower (measured seed 1, T = 300: 0.36x, 308.9 against 314.1).
+    import dataclasses
+    task = dataclasses.replace(tasks.load("swimmer3"), horizon=300)
+    traces = {}
+    for momentum in ((), (2.0,)):
+        options = ilqr.ILQROptions(momentum=momentum)
+        rng_init, rng_open = (np.random.default_rng(s) for s in np.random.SeedSequence(1).spawn(2))
+        with task.system(2) as system:
+            problem = Problem.from_task(task, system)
+            state = ilqr.init(problem, initial_controls(task, rng_init), options, rng_open)
+            trace = [(state.physics_steps, state.cost)]
+            while not state.done:
+                state = ilqr.step(problem, state, options)
+                trace.append((state.physics_steps, state.cost))
+        assert state.converged, state.message
+        traces[momentum] = trace
+    plain, fast = traces[()], traces[(2.0,)]
+    assert fast[-1][1] <= plain[-1][1]
+    reached = next(p for p, j in fast if j <= plain[-1][1])
+    assert reached <= 0.7 * plain[-1][0], (reached, plain[-1][0])
+
+
+def test_checkpoint_resume_with_momentum_is_bit_identical():
+    task = tasks.load("cartpole")
+    options = ilqr.ILQROptions(max_iterations=12, momentum=(2.0,))
+    states = []
+    whole = run(task, options, checkpoint=lambda s: states.append(copy.deepcopy(s)))
+    mid = next(s for s in states if s["u_back"].shape[0] == 2)
+    with task.system(2) as system:
+        resumed = solve(ilqr, Problem.from_task(task, system), np.zeros((task.horizon, task.nu)), options,
+                        np.random.default_rng(123), resume=mid)
+    for name in ("u", "x", "full", "sensordata"):
+        np.testing.assert_array_equal(getattr(resumed, name), getattr(whole, name))
+    assert resumed.history == whole.history
+    assert (resumed.rollouts, resumed.physics_steps) == (whole.rollouts, whole.physics_steps)
+    # the momentum candidates were rolled out: one more closed loop per iteration after a short step
+    plain = run(task, ilqr.ILQROptions(max_iterations=12))
+    assert whole.rollouts != plain.rollouts

@@ -154,6 +154,9 @@ def train_cmd(
                      "grow (ever longer prefixes of the horizon first: unstable systems). "
                      "auto: unwrap on angle goals when racing, grow a single start whose iterations are cheap "
                      "(not with --starts 1), and cem when no start can take a step (a plateau)."),
+    momentum: Optional[float] = typer.Option(
+        None, help="iLQR only: also try this multiple of the last two iterations' control change as a "
+                   "line-search candidate while the descent creeps (e.g. 2; default off; docs/design-ilqr.md)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     plot: bool = typer.Option(False, "--plot", help="Also draw the cost per iteration to DIR/cost.png."),
 ) -> None:
@@ -175,7 +178,8 @@ def train_cmd(
         if learning_rate is not None and method != "gd":
             raise ValueError(f"--learning-rate is a gd option; add --method gd or drop it (method is {method})")
         config = TrainConfig(task=task, method=method, seed=seed, threads=threads, max_iterations=max_iterations, learning_rate=learning_rate,
-                             id_samples=id_samples, id_sigma=id_sigma, starts=starts, warm_start=warm_start)
+                             id_samples=id_samples, id_sigma=id_sigma, starts=starts, warm_start=warm_start,
+                             momentum=momentum)
         from d2c import taskfile
 
         t = taskfile.load_task(task)

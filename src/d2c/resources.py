@@ -102,8 +102,9 @@ def _linear_model(z: Sizes, copies: int) -> int:
 
 
 def training(task: Task, method: str, id_samples: int | None = None, directions: int | None = None,
-             central: bool = False, threads: int | None = None) -> Estimate:
-    """The peak memory of ``d2c train`` on ``task`` with ``method`` (ilqr, ilqr-model, gd)."""
+             central: bool = False, threads: int | None = None, momentum: int = 0) -> Estimate:
+    """The peak memory of ``d2c train`` on ``task`` with ``method`` (ilqr, ilqr-model, gd);
+    ``momentum``: the number of iLQR's momentum candidates (``ILQROptions.momentum``)."""
     z = Sizes.of(task)
     samples = max(1, id_samples or z.nx + z.nu)
     e = Estimate()
@@ -122,8 +123,8 @@ def training(task: Task, method: str, id_samples: int | None = None, directions:
     else:
         # Every step size of ILQROptions.alphas, when bracketing rolls them all out. The expansion's two
         # longer steps follow only when the full step won, which with the default batches of two ends the
-        # search at the first batch: 2 + 2 held then.
-        line_search = 8
+        # search at the first batch: 2 + 2 held then. The momentum candidates come with the first batch.
+        line_search = 8 + momentum
         e.parts["line-search rollouts"] = (_trajectories(z, line_search) + _F8 * line_search * z.T * z.nu
                                            + line_search * _MJDATA)
         if method == "ilqr":
@@ -140,7 +141,8 @@ def training(task: Task, method: str, id_samples: int | None = None, directions:
 def require_training(task: Task, method: str, options: Any, threads: int | None) -> None:
     """Raise ResourceError if ``d2c train`` (``method`` with its ``options``) would not fit in memory."""
     est = training(task, method, getattr(options, "id_samples", None), getattr(options, "directions", None),
-                   central=getattr(options, "id_central", False), threads=threads)
+                   central=getattr(options, "id_central", False), threads=threads,
+                   momentum=len(getattr(options, "momentum", ())))
     lower = "the horizon or the physics steps per control step (control_dt / timestep)"
     lower += ", or --id-samples" if method == "ilqr" else ""
     if est.largest().startswith("simulator data"):

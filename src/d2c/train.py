@@ -83,6 +83,9 @@ class TrainConfig:
     starts: initial control sequences raced side by side (default: the rule
         of :func:`d2c.starts.default_starts`); 1 is the plain single start.
     warm_start: ``auto``, ``none``, ``unwrap``, ``cem`` or ``grow`` (see :mod:`d2c.starts`).
+    momentum: iLQR only: the multiple of the two-iteration displacement rolled out as one more
+        line-search candidate during a creep (``ILQROptions.momentum``; default off; 2 measured
+        in docs/design-ilqr.md, "Momentum along the zigzag").
     """
 
     task: str
@@ -95,6 +98,7 @@ class TrainConfig:
     learning_rate: float | None = None
     starts: int | None = None
     warm_start: str = "auto"
+    momentum: float | None = None
 
     def check(self) -> None:
         """TrainError naming the option, for values no run can use (the CLI checks the rest)."""
@@ -104,6 +108,11 @@ class TrainConfig:
             raise TrainError(f"--id-samples must be >= 1 (nx + nu or more identify A_t, B_t), got {self.id_samples}")
         if self.id_sigma is not None and not 0 < self.id_sigma <= 1:
             raise TrainError(f"--id-sigma must be in (0, 1] (e.g. 1e-6), got {self.id_sigma}")
+        if self.momentum is not None:
+            if not 0 < self.momentum <= 100:
+                raise TrainError(f"--momentum must be in (0, 100] (e.g. 2), got {self.momentum}")
+            if self.method == "gd":
+                raise TrainError("--momentum is an iLQR option; drop it or use --method ilqr / ilqr-model")
 
 
 @dataclass
@@ -148,6 +157,8 @@ def method_options(config: TrainConfig) -> tuple[ModuleType, Any]:
             opts.id_samples = config.id_samples
         if config.id_sigma is not None:
             opts.id_sigma = config.id_sigma
+        if config.momentum is not None:
+            opts.momentum = (float(config.momentum),)
     if config.max_iterations is not None:
         opts.max_iterations = config.max_iterations
     return (gd if config.method == "gd" else ilqr), opts

@@ -83,6 +83,9 @@ class ILQROptions:
     expand_alphas, expand_ratio: step sizes beyond the full step, rolled out together when
         the full step won the line search and gained at least ``expand_ratio`` times its
         predicted decrease (() turns it off; see :mod:`d2c.optimize.line_search`).
+    momentum: multiples of the two-iteration displacement ubar_k - ubar_{k-2}, rolled out
+        with the line search's first batch after a step that was not a full step at mu = 0
+        (() turns it off; see :mod:`d2c.optimize.line_search`).
     tol: relative decrease below which the optimiser has converged.
     stall_window: iterations over which an average relative decrease below
         ``tol`` also counts as converged (0: off).
@@ -106,6 +109,7 @@ class ILQROptions:
     accept_ratio: float = 0.1
     expand_alphas: tuple[float, ...] = (3.0, 10.0)
     expand_ratio: float = 1.5
+    momentum: tuple[float, ...] = ()
     tol: float = 3e-4
     stall_window: int = 10
 
@@ -121,8 +125,9 @@ class ILQRState:
     history: cost after every iteration (history[0]: the initial nominal);
     last_decrease, last_alpha, last_mu: the last accepted step; predicted,
     clamped: the last backward pass; rollouts, physics_steps, diverged: work
-    spent; rng: the generator of the perturbations; done, converged, message:
-    whether and why it stopped.
+    spent; u_back (k, T, nu), k <= 2: the controls of the last nominals before this one,
+    oldest first (the momentum's memory; empty after init and rebase); rng: the generator
+    of the perturbations; done, converged, message: whether and why it stopped.
     """
 
     iteration: int
@@ -145,6 +150,7 @@ class ILQRState:
     rollouts: int
     physics_steps: int
     diverged: int
+    u_back: np.ndarray
     rng: np.random.Generator
     done: bool = False
     converged: bool = False
@@ -213,7 +219,7 @@ def init_steps(problem: Problem, u0: np.ndarray, options: ILQROptions,
         iteration=0, u=u, x=x, full=full, sensordata=sens, cost=cost, A=AB[0], B=AB[1], mu=options.mu_init,
         mu_delta=1.0, k_warm=np.zeros_like(u), history=[cost], last_decrease=0.0, last_alpha=0.0, last_mu=0.0,
         predicted=0.0, clamped=0, rollouts=counts.rollouts, physics_steps=counts.physics_steps,
-        diverged=counts.diverged, rng=rng,
+        diverged=counts.diverged, u_back=np.zeros((0,) + u.shape), rng=rng,
     )
 
 
@@ -247,6 +253,19 @@ def _shrink(mu: float, delta: float, options: ILQROptions) -> tuple[float, float
     delta = min(1.0 / options.mu_factor, delta / options.mu_factor)
     mu = mu * delta
     return (mu if mu >= options.mu_min else 0.0), delta
+
+
+def _momentum(state: ILQRState, options: ILQROptions) -> np.ndarray | None:
+    """The direction ubar_k - ubar_{k-2} of the momentum candidates, or None when there are none to roll out.
+
+    Only after a step that was not a full step at mu = 0: there the line search's steps zigzag (consecutive
+    steps point against each other, every other one the same way), and their two-step sum is the progress
+    a longer step along it can take at once. A full step at mu = 0 is the Newton step, which the expansion
+    extends instead.
+    """
+    if not options.momentum or state.u_back.shape[0] < 2 or (state.last_alpha >= 1.0 and state.last_mu == 0.0):
+        return None
+    return state.u - state.u_back[0]
 
 
 def step_steps(problem: Problem, state: ILQRState, options: ILQROptions) -> Generator[Any, Any, ILQRState]:
@@ -285,7 +304,8 @@ def step_steps(problem: Problem, state: ILQRState, options: ILQROptions) -> Gene
                 continue
             break
         step = yield from search(problem, state, bp, options, counts,
-                                 lambda f, v: linearise(problem, f, v, options, rng, counts))
+                                 lambda f, v: linearise(problem, f, v, options, rng, counts),
+                                 momentum=_momentum(state, options))
         if step is None:
             mu, delta = _grow(mu, delta, options)
             if mu > options.mu_max:
@@ -305,6 +325,7 @@ def step_steps(problem: Problem, state: ILQRState, options: ILQROptions) -> Gene
     return dataclasses.replace(
         state, **done, iteration=state.iteration + 1, u=step.u, x=step.x, full=step.full, sensordata=step.sensordata,
         cost=step.cost, A=step.A, B=step.B, mu=mu, mu_delta=delta, k_warm=bp.k, history=state.history + [step.cost],
+        u_back=np.concatenate([state.u_back, state.u[None]])[-2:],
         last_decrease=cost - step.cost, last_alpha=step.alpha, last_mu=last_mu, predicted=predicted,
         clamped=bp.clamped,
     )
@@ -320,7 +341,7 @@ def rebase(problem: Problem, state: ILQRState, options: ILQROptions) -> ILQRStat
     cost = float(problem.cost.total(state.x, state.u, state.sensordata))
     return dataclasses.replace(
         state, cost=cost, history=[cost], mu=options.mu_init, mu_delta=1.0, last_decrease=0.0, last_alpha=0.0,
-        last_mu=0.0, predicted=0.0, done=False, converged=False, message="",
+        last_mu=0.0, predicted=0.0, u_back=state.u_back[:0], done=False, converged=False, message="",
     )
 
 

@@ -63,12 +63,15 @@ def predicted_decrease(bp: BackwardPass, alphas: np.ndarray) -> np.ndarray:
 
 
 def forward(problem: Problem, state: Any, bp: BackwardPass, alphas: np.ndarray,
-            counts: Counts) -> Generator[Any, Any, tuple[np.ndarray, ...]]:
-    """Costs (n,) and trajectories (x, full, u, sensordata) of the candidates of step sizes alphas (n,)."""
+            counts: Counts, extra: np.ndarray | None = None) -> Generator[Any, Any, tuple[np.ndarray, ...]]:
+    """Costs (n,) and trajectories (x, full, u, sensordata) of the candidates of step sizes alphas (n,),
+    followed by those of the feedforward controls ``extra`` (m, T, nu) if given (n + m in all)."""
     u_ff = state.u[None] + alphas[:, None, None] * bp.k[None]
+    if extra is not None:
+        u_ff = np.concatenate([u_ff, extra])
     out, U = yield ClosedLoop(state.full[0], u_ff, bp.K, state.x[:problem.horizon], problem.control_low,
                               problem.control_high)
-    counts.add(alphas.shape[0], problem.horizon, problem.system.substeps)
+    counts.add(u_ff.shape[0], problem.horizon, problem.system.substeps)
     counts.diverged += int(out.diverged.sum())
     with np.errstate(invalid="ignore", over="ignore"):
         J = problem.cost.total(out.x, U, out.sensordata)
@@ -95,18 +98,30 @@ def expansion_steps(cost: float, bp: BackwardPass, alphas: np.ndarray, J: np.nda
 
 
 def search(problem: Problem, state: Any, bp: BackwardPass, options: Any, counts: Counts,
-           linearise: Callable[[np.ndarray, np.ndarray], Generator]) -> Generator[Any, Any, Candidate | None]:
+           linearise: Callable[[np.ndarray, np.ndarray], Generator],
+           momentum: np.ndarray | None = None) -> Generator[Any, Any, Candidate | None]:
     """The accepted candidate of the module docstring, or None. A generator (see :mod:`d2c.optimize.problem`).
 
     ``options`` has alphas, line_search_batch, line_search_bracket, accept_ratio,
-    expand_alphas and expand_ratio; ``linearise(full, u)`` is a generator returning (A, B) or None.
+    expand_alphas, expand_ratio, momentum and alpha_trusted; ``linearise(full, u)`` is a generator
+    returning (A, B) or None; ``momentum``: the direction s (T, nu) of the momentum candidates, or None.
     """
     alphas_all = np.asarray(options.alphas, dtype=float)
     batch = max(1, int(options.line_search_batch))
     seen: list[tuple[np.ndarray, ...]] = []  # (alphas, J, X, F, U, S, ok) of the batches rolled out so far
+    betas = np.asarray(getattr(options, "momentum", ()) if momentum is not None else (), dtype=float)
+    pushed: tuple[np.ndarray, ...] | None = None  # the momentum candidates, as a seen entry
     for b0 in range(0, alphas_all.size, batch):
         alphas = alphas_all[b0 : b0 + batch]
-        J, X, F, U, S = yield from forward(problem, state, bp, alphas, counts)
+        if b0 == 0 and betas.size:
+            J, X, F, U, S = yield from forward(problem, state, bp, alphas, counts,
+                                               extra=state.u[None] + betas[:, None, None] * momentum[None])
+            n = alphas.size
+            pushed = (np.full(betas.size, float(options.alpha_trusted)), J[n:], X[n:], F[n:], U[n:], S[n:],
+                      acceptable(J[n:], state.cost, np.zeros(betas.size), options.accept_ratio))
+            J, X, F, U, S = J[:n], X[:n], F[:n], U[:n], S[:n]
+        else:
+            J, X, F, U, S = yield from forward(problem, state, bp, alphas, counts)
         ok = acceptable(J, state.cost, predicted_decrease(bp, alphas), options.accept_ratio)
         seen.append((alphas, J, X, F, U, S, ok))
         if (options.line_search_bracket and ok.any() and b0 + batch < alphas_all.size
@@ -120,6 +135,9 @@ def search(problem: Problem, state: Any, bp: BackwardPass, options: Any, counts:
             ok2 = acceptable(J2, state.cost, np.zeros_like(J2), options.accept_ratio)  # no prediction: the cost decides
             alphas, J, X, F, U, S, ok = (np.concatenate(z) for z in zip(
                 (alphas, J, X, F, U, S, ok), (expand, J2, X2, F2, U2, S2, ok2)))
+        if pushed is not None:  # after the expansion's test, which looks at the step sizes' own winner
+            alphas, J, X, F, U, S, ok = (np.concatenate(z) for z in zip((alphas, J, X, F, U, S, ok), pushed))
+            pushed = None
         for j in np.argsort(np.where(ok, J, np.inf))[: int(ok.sum())]:
             F_j, U_j = np.ascontiguousarray(F[j]), np.ascontiguousarray(U[j])
             AB = yield from linearise(F_j, U_j)
