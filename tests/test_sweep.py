@@ -92,6 +92,11 @@ BAD = [
     ("[grid]\ntask = ['pendulum']\n[train]\nresume = true\n", "[train] resume is not a sweep option"),
     ("[grid]\ntask = ['pendulum']\n[train]\nlearning_rate = 0.1\n", "learning_rate is a gd option"),
     ("[grid]\ntask = ['pendulum']\nmethod = ['ilqr', 'ddp']\n", "unknown method 'ddp'"),
+    ("[grid]\ntask = ['pendulum']\n[train]\nstarts = 0\n", "[train] starts must be a whole number >= 1, got 0"),
+    ("[grid]\ntask = ['pendulum']\n[train]\nwarm_start = 'cmaes'\n",
+     "[train] warm_start must be one of auto, none, unwrap, cem, grow, got 'cmaes'"),
+    ("[grid]\ntask = ['pendulum']\n[train]\nmomentum = 0\n", "[train] momentum must be a number in (0, 100]"),
+    ("[grid]\ntask = ['pendulum']\nmethod = ['gd']\n[train]\nmomentum = 2\n", "momentum is an iLQR option"),
     ("[grid]\ntask = ['pendulum']\nseed = [1, 1]\n", "[grid] seed lists 1 twice"),
     ("[grid]\ntask = ['pendulum']\nseed = [-1]\n", "[grid] seed must be a whole number >= 0, got -1"),
     ("[grid]\ntask = ['missing.toml']\n", "task file"),
@@ -177,6 +182,32 @@ def test_the_grid_names_and_commands_of_the_jobs(sweep_dir: Path) -> None:
     assert train == f"d2c train {sweep_dir / 'task.toml'} --out R --method ilqr --seed 0 --threads 1"
     assert evaluate == "d2c evaluate R --noise 0:0.5:0.25 --runs 5 --seed 0 --threads 1"
     assert sweep.evaluate.levels == [0.0, 0.25, 0.5]
+
+
+def test_starts_warm_start_and_momentum_reach_every_job_and_its_command(sweep_dir: Path) -> None:
+    (sweep_dir / "s.toml").write_text("[grid]\ntask = ['cartpole']\nmethod = ['ilqr', 'gd']\n"
+                                     "[train]\nstarts = 1\nwarm_start = 'none'\nmomentum = 2\n")
+    sweep = load_sweep(sweep_dir / "s.toml")
+    ilqr_job, gd_job = sweep.jobs
+    assert (ilqr_job.config(sweep.train).starts, ilqr_job.config(sweep.train).warm_start,
+            ilqr_job.config(sweep.train).momentum) == (1, "none", 2.0)
+    assert gd_job.config(sweep.train).momentum is None  # an iLQR option: the gd job runs without it
+    assert ilqr_job.commands(sweep.train, None, Path("R")) == [
+        "d2c train cartpole --out R --method ilqr --seed 0 --threads 1 --starts 1 --momentum 2.0 --warm-start none"]
+    assert gd_job.commands(sweep.train, None, Path("R")) == [
+        "d2c train cartpole --out R --method gd --seed 0 --threads 1 --starts 1 --warm-start none"]
+    # the job trains what its command line trains
+    out = sweep_dir / "out"
+    (out / "runs").mkdir(parents=True)
+    (out / SWEEP_ID_FILE).write_text("tok\n")
+    record = run_job(job_spec(ilqr_job, sweep, out, "tok", "train"))
+    assert record["status"] == "finished", record
+    ref = serial_train("cartpole", sweep_dir / "ref", seed=0, starts=1, warm_start="none", momentum=2.0)
+    assert_same_policy(out / "runs" / ilqr_job.name, ref)
+    plain = serial_train("cartpole", sweep_dir / "plain", seed=0, starts=1, warm_start="none")
+    summary = json.loads((out / "runs" / ilqr_job.name / "summary.json").read_text())
+    assert summary["config"]["momentum"] == 2.0 and summary["config"]["starts"] == 1
+    assert summary["rollouts"] != json.loads((plain / "summary.json").read_text())["rollouts"]
 
 
 # ------------------------------------------------------------- one job, no Ray

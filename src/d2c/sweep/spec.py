@@ -36,7 +36,8 @@ from d2c.train import METHODS, TrainConfig
 
 GRID_KEYS = ("task", "method", "seed")
 TABLES = ("grid", "train", "evaluate")
-TRAIN_KEYS = ("threads", "max_iterations", "learning_rate", "id_samples", "id_sigma", "checkpoint_seconds", "plot")
+TRAIN_KEYS = ("threads", "max_iterations", "learning_rate", "id_samples", "id_sigma", "starts", "warm_start", "momentum",
+              "checkpoint_seconds", "plot")
 EVALUATE_KEYS = ("noise", "runs", "seed", "plot")
 # `d2c train` flags that a sweep sets itself, with why.
 _NOT_SWEEP_OPTIONS = {
@@ -84,6 +85,9 @@ class TrainOptions:
     learning_rate: float | None = None
     id_samples: int | None = None
     id_sigma: float | None = None
+    starts: int | None = None
+    warm_start: str = "auto"
+    momentum: float | None = None
     checkpoint_seconds: float = 1.0
     plot: bool = False
 
@@ -114,18 +118,23 @@ class Job:
     def config(self, train: TrainOptions) -> TrainConfig:
         # learning_rate is a gd option: `d2c train --method ilqr` refuses it, so the
         # other methods' jobs are those commands without it.
+        # So is momentum an iLQR one: the gd jobs run without it.
         return TrainConfig(task=self.task.arg, method=self.method, seed=self.seed, threads=train.threads,
                            max_iterations=train.max_iterations, id_samples=train.id_samples,
-                           id_sigma=train.id_sigma, learning_rate=train.learning_rate if self.method == "gd" else None)
+                           id_sigma=train.id_sigma, learning_rate=train.learning_rate if self.method == "gd" else None,
+                           starts=train.starts, warm_start=train.warm_start,
+                           momentum=train.momentum if self.method != "gd" else None)
 
     def commands(self, train: TrainOptions, evaluate: EvaluateOptions | None, run: Path) -> list[str]:
         """The ``d2c train`` (and ``d2c evaluate``) command lines this job equals."""
         cfg = self.config(train)
         parts = ["d2c", "train", cfg.task, "--out", str(run), "--method", cfg.method, "--seed", str(cfg.seed),
                  "--threads", str(train.threads)]
-        for key in ("max_iterations", "learning_rate", "id_samples", "id_sigma"):
+        for key in ("max_iterations", "learning_rate", "id_samples", "id_sigma", "starts", "momentum"):
             if getattr(cfg, key) is not None:
                 parts += ["--" + key.replace("_", "-"), str(getattr(cfg, key))]
+        if cfg.warm_start != "auto":
+            parts += ["--warm-start", cfg.warm_start]
         if train.checkpoint_seconds != 1.0:
             parts += ["--checkpoint-seconds", str(train.checkpoint_seconds)]
         out = [" ".join(parts + (["--plot"] if train.plot else []))]
@@ -179,6 +188,8 @@ def load_sweep(path: str | Path) -> Sweep:
     train = _train(raw.get("train", {}), where)
     if train.learning_rate is not None and "gd" not in methods:
         raise SweepError(f'{where}: [train] learning_rate is a gd option; add "gd" to [grid] method or drop it')
+    if train.momentum is not None and all(m == "gd" for m in methods):
+        raise SweepError(f'{where}: [train] momentum is an iLQR option; add "ilqr" to [grid] method or drop it')
     evaluate = _evaluate(raw["evaluate"], where) if "evaluate" in raw else None
     refs = [_task(t, path.parent, where) for t in _axis(grid, "task", None, str, where)]
     seen: dict[str, TaskRef] = {}
@@ -277,6 +288,16 @@ def _train(table: dict[str, Any], where: str) -> TrainOptions:
         opts.learning_rate = _number(table["learning_rate"], f"{w} learning_rate", 0.0, 1.0, low_open=True)
     if "id_sigma" in table:
         opts.id_sigma = _number(table["id_sigma"], f"{w} id_sigma", 0.0, low_open=True)
+    if "starts" in table:
+        opts.starts = _whole(table["starts"], f"{w} starts", 1)
+    if "warm_start" in table:
+        from d2c.starts import WARM_STARTS
+
+        if table["warm_start"] not in WARM_STARTS:
+            raise SweepError(f"{w} warm_start must be one of {', '.join(WARM_STARTS)}, got {table['warm_start']!r}")
+        opts.warm_start = table["warm_start"]
+    if "momentum" in table:
+        opts.momentum = _number(table["momentum"], f"{w} momentum", 0.0, 100.0, low_open=True)
     if "checkpoint_seconds" in table:
         opts.checkpoint_seconds = _number(table["checkpoint_seconds"], f"{w} checkpoint_seconds", 0.0)
     if "plot" in table:
