@@ -304,13 +304,15 @@ def test_same_seed_gives_identical_arrays():
     assert a.history == b.history
 
 
-def test_checkpoint_resume_is_bit_identical():
+@pytest.mark.parametrize("momentum", [(), (2.0,)])
+def test_checkpoint_resume_is_bit_identical(momentum):
     task = tasks.load("cartpole")
-    options = ilqr.ILQROptions(max_iterations=10)
+    options = ilqr.ILQROptions(max_iterations=10, momentum=momentum)
     states = []
     whole = run(task, options, checkpoint=lambda s: states.append(copy.deepcopy(s)))
     assert [s["iteration"] for s in states] == list(range(1, len(states) + 1))
     mid = states[3]
+    assert mid["u_back"].shape[0] == 2  # the momentum's memory is in the checkpoint
     # Resume in a fresh generator whose state is the checkpoint's (as after a restart).
     with task.system(2) as system:
         resumed = solve(ilqr, Problem.from_task(task, system), np.zeros((task.horizon, task.nu)), options,
@@ -319,6 +321,8 @@ def test_checkpoint_resume_is_bit_identical():
         np.testing.assert_array_equal(getattr(resumed, name), getattr(whole, name))
     assert resumed.history == whole.history
     assert (resumed.rollouts, resumed.physics_steps) == (whole.rollouts, whole.physics_steps)
+    if momentum:  # its candidates were rolled out: one more closed loop per iteration after a short step
+        assert whole.rollouts != run(task, ilqr.ILQROptions(max_iterations=10)).rollouts
 
 
 def test_momentum_direction_only_after_two_steps_and_not_after_a_newton_step():
@@ -357,21 +361,3 @@ def test_momentum_cuts_the_swimmers_zigzag_creep():
     assert fast[-1][1] <= plain[-1][1]
     reached = next(p for p, j in fast if j <= plain[-1][1])
     assert reached <= 0.7 * plain[-1][0], (reached, plain[-1][0])
-
-
-def test_checkpoint_resume_with_momentum_is_bit_identical():
-    task = tasks.load("cartpole")
-    options = ilqr.ILQROptions(max_iterations=12, momentum=(2.0,))
-    states = []
-    whole = run(task, options, checkpoint=lambda s: states.append(copy.deepcopy(s)))
-    mid = next(s for s in states if s["u_back"].shape[0] == 2)
-    with task.system(2) as system:
-        resumed = solve(ilqr, Problem.from_task(task, system), np.zeros((task.horizon, task.nu)), options,
-                        np.random.default_rng(123), resume=mid)
-    for name in ("u", "x", "full", "sensordata"):
-        np.testing.assert_array_equal(getattr(resumed, name), getattr(whole, name))
-    assert resumed.history == whole.history
-    assert (resumed.rollouts, resumed.physics_steps) == (whole.rollouts, whole.physics_steps)
-    # the momentum candidates were rolled out: one more closed loop per iteration after a short step
-    plain = run(task, ilqr.ILQROptions(max_iterations=12))
-    assert whole.rollouts != plain.rollouts
