@@ -117,6 +117,24 @@ def test_grow_balances_what_one_plain_start_lets_fall(double_pole):
     assert grown.physics_steps > 0 and grown.iterations >= len(grown.horizons) - 1
 
 
+def test_the_prefixes_run_without_the_momentum(double_pole):
+    # the momentum acts on the final solve only (docs/design-ilqr.md): the prefixes' paths are the plain ones
+    task = taskfile.load(double_pole)
+    rng_init, _, _ = streams(0)
+    u0 = initial_controls(task, rng_init)
+    with_momentum = ilqr.ILQROptions(momentum=(2.0,))
+    with task.system(1) as system:
+        problem = Problem.from_task(task, system)
+        plain = continuation.grow(ilqr, problem, u0, ilqr.ILQROptions(), np.random.default_rng(1))
+        grown = continuation.grow(ilqr, problem, u0, with_momentum, np.random.default_rng(1))
+        # where it would have acted: the whole horizon solved from the same start
+        a = optimize.solve(ilqr, problem, u0, ilqr.ILQROptions(), np.random.default_rng(1))
+        b = optimize.solve(ilqr, problem, u0, with_momentum, np.random.default_rng(1))
+    np.testing.assert_array_equal(grown.u, plain.u)
+    assert (grown.costs, grown.physics_steps) == (plain.costs, plain.physics_steps)
+    assert b.rollouts != a.rollouts
+
+
 def test_grow_reports_the_initial_cost_on_another_cost_from_the_same_rollout():
     """The unwrapped race grows start 0 on a goal copy but reports its initial cost on the task's cost: from
     the rollout grow makes anyway, so the report costs no rollout and changes nothing else."""
