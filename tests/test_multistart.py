@@ -448,3 +448,15 @@ def test_cli_says_when_a_plateau_was_left_and_what_to_try_when_not(tmp_path: Pat
     assert r.returncode == 0, r.stderr
     assert "note: the open loop did not move from its initial controls" in r.stderr and "--warm-start cem" in r.stderr
     assert json.loads((tmp_path / "none" / "summary.json").read_text())["iterations"] == 0
+
+
+def test_the_race_warm_stage_runs_without_the_momentum():
+    # The pendulum's race: the unwrapped stage's steps are short ones, where the momentum would act
+    # (measured: 75,069 physics steps against 72,499 before this rule); its last stage is Newton steps
+    # at mu = 0, where it never does. So with the warm stage left alone the run is the plain one.
+    task = tasks.load("pendulum")
+    plain = train(task, TrainConfig(task="pendulum")).summary
+    fast = train(task, TrainConfig(task="pendulum", momentum=2.0)).summary
+    assert fast["config"]["momentum"] == 2.0 and fast["starts"] == plain["starts"] == 5
+    assert (fast["final_cost"], fast["physics_steps"], fast["rollouts"]) == \
+        (plain["final_cost"], plain["physics_steps"], plain["rollouts"])

@@ -84,8 +84,8 @@ class TrainConfig:
         of :func:`d2c.starts.default_starts`); 1 is the plain single start.
     warm_start: ``auto``, ``none``, ``unwrap``, ``cem`` or ``grow`` (see :mod:`d2c.starts`).
     momentum: iLQR only: the multiple of the two-iteration displacement rolled out as one more
-        line-search candidate during a creep (``ILQROptions.momentum``; not in the grown start's
-        shorter horizons; default off; 2 measured in docs/design-ilqr.md, "Momentum along the zigzag").
+        line-search candidate during a creep (``ILQROptions.momentum``; not in the warm stages:
+        grow's shorter horizons, the race's unwrapped stage; default off; 2 measured in docs/design-ilqr.md, "Momentum along the zigzag").
     """
 
     task: str

@@ -98,8 +98,9 @@ def grow(method: ModuleType, problem: Problem, u0: np.ndarray, method_options: A
     # The optimiser's default cap, not the user's: a prefix is a warm start whose result must not depend on
     # a cap meant for the solve (a run resumed with a raised --max-iterations equals a straight run).
     method_options = dataclasses.replace(method_options, max_iterations=options.max_iterations)
-    # Nor its momentum: on the swimmers the prefixes' paths then stay the plain ones and the momentum acts on the
-    # long final solve, where its gain is (docs/design-ilqr.md, "Momentum along the zigzag").
+    # Nor its momentum, as in every warm stage (multistart.step): the prefixes pick the basin and keep their plain
+    # paths; the momentum acts on the long final solve, where its gain is (docs/design-ilqr.md, "Momentum along
+    # the zigzag").
     if getattr(method_options, "momentum", ()):
         method_options = dataclasses.replace(method_options, momentum=())
     lengths, costs = horizons(problem.horizon, options), []
