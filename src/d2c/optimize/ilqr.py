@@ -228,6 +228,11 @@ def init(problem: Problem, u0: np.ndarray, options: ILQROptions, rng: np.random.
     return serve(problem.system, init_steps(problem, u0, options, rng))
 
 
+def _newton_step(state: ILQRState) -> bool:
+    """Whether the last accepted step was a full step without regularisation (alpha >= 1 at mu = 0)."""
+    return state.last_alpha >= 1.0 and state.last_mu == 0.0
+
+
 def _stopped(state: ILQRState, options: ILQROptions) -> tuple[bool, str] | None:
     """(converged, message) if the run ends before another iteration, else None."""
     if stage_iterations(state) >= options.max_iterations:
@@ -236,7 +241,7 @@ def _stopped(state: ILQRState, options: ILQROptions) -> tuple[bool, str] | None:
     # A full, unregularised step that gained less than tol: converged. With
     # mu > 0 a small gain only says the regularisation shortened the step;
     # the predicted-decrease test of the step then lowers mu first.
-    if state.last_decrease < options.tol * abs(cost) and state.last_alpha >= 1.0 and state.last_mu == 0.0:
+    if state.last_decrease < options.tol * abs(cost) and _newton_step(state):
         return True, f"relative cost decrease below {options.tol:g}"
     w, history = options.stall_window, state.history
     if w and len(history) > w and history[-1 - w] - cost < w * options.tol * abs(cost):
@@ -263,7 +268,7 @@ def _momentum(state: ILQRState, options: ILQROptions) -> np.ndarray | None:
     a longer step along it can take at once. A full step at mu = 0 is the Newton step, which the expansion
     extends instead.
     """
-    if not options.momentum or state.u_back.shape[0] < 2 or (state.last_alpha >= 1.0 and state.last_mu == 0.0):
+    if not options.momentum or state.u_back.shape[0] < 2 or _newton_step(state):
         return None
     return state.u - state.u_back[0]
 

@@ -113,15 +113,13 @@ def search(problem: Problem, state: Any, bp: BackwardPass, options: Any, counts:
     pushed: tuple[np.ndarray, ...] | None = None  # the momentum candidates, as a seen entry
     for b0 in range(0, alphas_all.size, batch):
         alphas = alphas_all[b0 : b0 + batch]
-        if b0 == 0 and betas.size:
-            J, X, F, U, S = yield from forward(problem, state, bp, alphas, counts,
-                                               extra=state.u[None] + betas[:, None, None] * momentum[None])
+        extra = state.u[None] + betas[:, None, None] * momentum[None] if b0 == 0 and betas.size else None
+        J, X, F, U, S = yield from forward(problem, state, bp, alphas, counts, extra=extra)
+        if extra is not None:  # split off the momentum candidates
             n = alphas.size
             pushed = (np.full(betas.size, float(options.alpha_trusted)), J[n:], X[n:], F[n:], U[n:], S[n:],
                       acceptable(J[n:], state.cost, np.zeros(betas.size), options.accept_ratio))
             J, X, F, U, S = J[:n], X[:n], F[:n], U[:n], S[:n]
-        else:
-            J, X, F, U, S = yield from forward(problem, state, bp, alphas, counts)
         ok = acceptable(J, state.cost, predicted_decrease(bp, alphas), options.accept_ratio)
         seen.append((alphas, J, X, F, U, S, ok))
         if (options.line_search_bracket and ok.any() and b0 + batch < alphas_all.size
