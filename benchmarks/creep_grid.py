@@ -1,6 +1,6 @@
 """How far iLQR's quadratic model reaches during a slow descent (docs/design-ilqr.md, "How far ...").
 
-Runs the default model-free iLQR on one task from its own initial controls (a single start, as
+Runs the default model-free iLQR (without its momentum) on one task from its own initial controls (a single start, as
 ``d2c train TASK --starts 1 --seed S``) and, at the given iterations, rolls out closed-loop candidates
 over a grid of regularisation mu and step size alpha: one backward pass per mu on the state's own
 A_t, B_t and cost derivatives, the line search's own rollouts. It prints, per iteration, the actual
@@ -42,7 +42,9 @@ def grid(name: str, at: list[int], seed: int = 0, race_start: int | None = None,
     ``race_start``: probe that start of the default race (see the module docstring) instead of the single start."""
     task = tasks.load(name)
     rng_init, rng_open, _ = streams(seed)  # those of d2c train --seed SEED
-    options = ilqr.ILQROptions()
+    # without the momentum: the probes in docs/design-ilqr.md (2026-12-19/20) predate it, and the grid
+    # asks what plain (mu, alpha) steps can do
+    options = ilqr.ILQROptions(momentum=())
     alphas = np.array(ALPHAS)
     records = []
     with task.system(1) as system:
@@ -56,7 +58,7 @@ def grid(name: str, at: list[int], seed: int = 0, race_start: int | None = None,
             plan = starts.plan(task, problem, n, warm, u0, rng_open, seed, ilqr, options)
             stages, _ = starts.stages(task, problem, n, warm, options.max_iterations)
             problem, u0, rng = stages[0].problems[race_start], plan.u0s[race_start], plan.rngs[race_start]
-            options = ilqr.ILQROptions(max_iterations=stages[0].max_iterations or options.max_iterations)
+            options = ilqr.ILQROptions(max_iterations=stages[0].max_iterations or options.max_iterations, momentum=())
         state = ilqr.init(problem, u0, options, rng)
         for target in sorted(at):
             while state.iteration < target and not state.done:

@@ -269,7 +269,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--starts", type=int, default=None, help="override the default number of starts")
     ap.add_argument("--warm-start", default="auto")
-    ap.add_argument("--momentum", type=float, default=None, help="d2c train's --momentum (default off)")
+    ap.add_argument("--momentum", type=float, default=None, help="d2c train's --momentum (default: its own, 2; 0 turns it off)")
     ap.add_argument("--name", default="heldout", help="output file names: NAME.json, NAME.md")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     ap.add_argument("--keep", type=Path, default=None, help="write the task files and models here and keep them")

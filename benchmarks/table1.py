@@ -16,6 +16,8 @@ physics per solve.
 
     PYTHONPATH=src python benchmarks/table1.py            # all tasks, writes benchmarks/results/
     PYTHONPATH=src python benchmarks/table1.py --tasks pendulum cartpole --gd-cap 30
+    PYTHONPATH=src python benchmarks/table1.py --gd-cap 30 --momentum 0 2   # iLQR rows without and with
+        # its momentum (d2c train --momentum), interleaved per task: before / after on one machine in one run
 
 Writes benchmarks/results/table1.json and table1.md.
 """
@@ -108,7 +110,8 @@ def replay_error(run_dir: Path, task) -> float:
     return float(task.cost.terminal_error(xs[0, -1], sens[0]))
 
 
-def run_one(name: str, method: str, seed: int, threads: int, gd_cap: float, workdir: Path) -> dict:
+def run_one(name: str, method: str, seed: int, threads: int, gd_cap: float, workdir: Path,
+            momentum: float | None = None) -> dict:
     task = tasks.load(name)
     start = time.perf_counter()
 
@@ -120,9 +123,10 @@ def run_one(name: str, method: str, seed: int, threads: int, gd_cap: float, work
         return method == "gd" and time.perf_counter() - start > gd_cap
 
     load_before = os.getloadavg()
-    result = train(task, TrainConfig(task=name, method=method, seed=seed, threads=threads), callback=cap)
+    result = train(task, TrainConfig(task=name, method=method, seed=seed, threads=threads, momentum=momentum),
+                   callback=cap)
     load_after = os.getloadavg()
-    out = rundir.write(workdir / f"{name}-{method}", task, result.policy, result.summary, seed)
+    out = rundir.write(workdir / f"{name}-{method}-{momentum}", task, result.policy, result.summary, seed)
     s = result.summary
     total = s["open_loop_seconds"] + s["closed_loop_seconds"]
     floor = rollout_floor(task, s["physics_steps"], s["threads"])
@@ -137,6 +141,7 @@ def run_one(name: str, method: str, seed: int, threads: int, gd_cap: float, work
     row = {
         "task": name,
         "method": method,
+        "momentum": momentum,
         "horizon": task.horizon,
         "control_dt": task.control_dt,
         "open_loop_seconds": s["open_loop_seconds"],
@@ -164,7 +169,8 @@ def run_one(name: str, method: str, seed: int, threads: int, gd_cap: float, work
         "d2c2_seconds": D2C2.get(name),
         "target_seconds": TARGETS.get(name) if method == "ilqr" else None,
     }
-    print(f"{name:14s} {method:10s} total {total:8.2f} s  it {s['iterations']:4d}  cost {s['final_cost']:10.5g}  "
+    label = method if momentum is None else f"{method} m{momentum:g}"
+    print(f"{name:14s} {label:14s} total {total:8.2f} s  it {s['iterations']:4d}  cost {s['final_cost']:10.5g}  "
           f"err {error:.4f}  floor {floor:6.2f} s  x{row['total_over_floor']:.2f}  load {load_after[0]:.2f}", flush=True)
     return row
 
@@ -189,7 +195,10 @@ def markdown(rows: list[dict], meta: dict) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         paper = f"{fmt(r['paper_open_loop_seconds'])} / {fmt(r['paper_closed_loop_seconds'])}"
-        cells = (r["task"], f"{r['horizon']} x {r['control_dt']:g}", r["method"] + (f" (cap {r['gd_time_cap_seconds']:g} s)" if r["gd_time_cap_seconds"] else ""),
+        method = r["method"] + (f" (cap {r['gd_time_cap_seconds']:g} s)" if r["gd_time_cap_seconds"] else "")
+        if r.get("momentum") is not None:
+            method += f" (momentum {r['momentum']:g})"
+        cells = (r["task"], f"{r['horizon']} x {r['control_dt']:g}", method,
                  fmt(r["open_loop_seconds"]), fmt(r["closed_loop_seconds"]), fmt(r["total_seconds"]), fmt(r["target_seconds"]),
                  paper, fmt(r["d2c2_seconds"]), fmt(r["seconds_to_within_1pct"]), fmt(r["iterations"]), fmt(r["rollouts"]),
                  fmt(r["physics_steps"]), fmt(r["d2c2_physics_steps"]),
@@ -210,6 +219,8 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--gd-cap", type=float, default=60.0, help="gd wall-clock cap per task, seconds")
+    parser.add_argument("--momentum", nargs="*", type=float, default=None,
+                        help="d2c train's --momentum for the iLQR rows, one row per value (default: its own, 2)")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = parser.parse_args(argv)
     meta = {
@@ -226,7 +237,8 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.tasks:
             for method in args.methods:
-                rows.append(run_one(name, method, args.seed, args.threads, args.gd_cap, Path(tmp)))
+                for momentum in args.momentum if args.momentum and method != "gd" else [None]:
+                    rows.append(run_one(name, method, args.seed, args.threads, args.gd_cap, Path(tmp), momentum))
     meta["loadavg_end"] = list(os.getloadavg())
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "table1.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")

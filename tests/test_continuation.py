@@ -125,10 +125,10 @@ def test_the_prefixes_run_without_the_momentum(double_pole):
     with_momentum = ilqr.ILQROptions(momentum=(2.0,))
     with task.system(1) as system:
         problem = Problem.from_task(task, system)
-        plain = continuation.grow(ilqr, problem, u0, ilqr.ILQROptions(), np.random.default_rng(1))
+        plain = continuation.grow(ilqr, problem, u0, ilqr.ILQROptions(momentum=()), np.random.default_rng(1))
         grown = continuation.grow(ilqr, problem, u0, with_momentum, np.random.default_rng(1))
         # where it would have acted: the whole horizon solved from the same start
-        a = optimize.solve(ilqr, problem, u0, ilqr.ILQROptions(), np.random.default_rng(1))
+        a = optimize.solve(ilqr, problem, u0, ilqr.ILQROptions(momentum=()), np.random.default_rng(1))
         b = optimize.solve(ilqr, problem, u0, with_momentum, np.random.default_rng(1))
     np.testing.assert_array_equal(grown.u, plain.u)
     assert (grown.costs, grown.physics_steps) == (plain.costs, plain.physics_steps)

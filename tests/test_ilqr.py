@@ -214,9 +214,10 @@ def test_line_search_never_accepts_a_cost_increase_and_limits_hold():
 def test_bracketing_line_search_finds_the_better_cartpole_basin():
     # Taking the first acceptable long step (no bracketing) ends in the swing-up
     # that costs about 6850; bracketing reaches about 5460, below the paper's
-    # gradient descent (5476 after 2000 Adam iterations).
+    # gradient descent (5476 after 2000 Adam iterations). The greedy rule alone: its momentum
+    # candidates would rescue part of it (6491).
     task = tasks.load("cartpole")
-    greedy = run(task, ilqr.ILQROptions(line_search_bracket=False, alpha_trusted=0.5))
+    greedy = run(task, ilqr.ILQROptions(line_search_bracket=False, alpha_trusted=0.5, momentum=()))
     bracketed = run(task, ilqr.ILQROptions())
     assert greedy.cost > 6500
     assert bracketed.cost < 5476
@@ -322,7 +323,7 @@ def test_checkpoint_resume_is_bit_identical(momentum):
     assert resumed.history == whole.history
     assert (resumed.rollouts, resumed.physics_steps) == (whole.rollouts, whole.physics_steps)
     if momentum:  # its candidates were rolled out: one more closed loop per iteration after a short step
-        assert whole.rollouts != run(task, ilqr.ILQROptions(max_iterations=10)).rollouts
+        assert whole.rollouts != run(task, ilqr.ILQROptions(max_iterations=10, momentum=())).rollouts
 
 
 def test_momentum_direction_only_after_two_steps_and_not_after_a_newton_step():
@@ -333,9 +334,17 @@ def test_momentum_direction_only_after_two_steps_and_not_after_a_newton_step():
     assert ilqr._momentum(state, on) is None  # no memory yet
     state.u_back = np.stack([np.zeros((3, 1)), 0.5 * np.ones((3, 1))])
     np.testing.assert_array_equal(ilqr._momentum(state, on), u)  # ubar_k - ubar_{k-2}
-    assert ilqr._momentum(state, ilqr.ILQROptions()) is None  # off by default
+    assert ilqr._momentum(state, ilqr.ILQROptions(momentum=())) is None  # () turns it off
     state.last_alpha, state.last_mu = 1.0, 0.0
     assert ilqr._momentum(state, on) is None  # after the Newton step the expansion acts instead
+
+
+def test_momentum_is_on_by_default_and_zero_turns_it_off():
+    from d2c.train import TrainConfig, method_options
+    assert ilqr.ILQROptions().momentum == (2.0,)
+    assert method_options(TrainConfig(task="pendulum"))[1].momentum == (2.0,)
+    assert method_options(TrainConfig(task="pendulum", momentum=0))[1].momentum == ()
+    assert method_options(TrainConfig(task="pendulum", momentum=1.5))[1].momentum == (1.5,)
 
 
 def test_momentum_cuts_the_swimmers_zigzag_creep():

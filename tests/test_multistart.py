@@ -455,8 +455,8 @@ def test_the_race_warm_stage_runs_without_the_momentum():
     # (measured: 75,069 physics steps against 72,499 before this rule); its last stage is Newton steps
     # at mu = 0, where it never does. So with the warm stage left alone the run is the plain one.
     task = tasks.load("pendulum")
-    plain = train(task, TrainConfig(task="pendulum")).summary
-    fast = train(task, TrainConfig(task="pendulum", momentum=2.0)).summary
-    assert fast["config"]["momentum"] == 2.0 and fast["starts"] == plain["starts"] == 5
+    plain = train(task, TrainConfig(task="pendulum", momentum=0)).summary
+    fast = train(task, TrainConfig(task="pendulum")).summary  # the default, momentum 2
+    assert fast["starts"] == plain["starts"] == 5
     assert (fast["final_cost"], fast["physics_steps"], fast["rollouts"]) == \
         (plain["final_cost"], plain["physics_steps"], plain["rollouts"])

@@ -178,8 +178,8 @@ def test_evaluate_with_absurdly_many_runs_is_refused_before_simulating(pendulum_
     (["--id-samples", "-3"], "--id-samples must be >= 1"),  # was "need at least one array to concatenate"
     (["--id-sigma", "nan"], "--id-sigma must be in (0, 1]"),  # was "the perturbed rollouts ... diverge"
     (["--threads", "1000000"], "lower --threads"),  # two MjData per thread: a TB
-    (["--momentum", "0"], "--momentum must be in (0, 100]"),
-    (["--momentum", "nan"], "--momentum must be in (0, 100]"),
+    (["--momentum", "-1"], "--momentum must be in [0, 100]"),
+    (["--momentum", "nan"], "--momentum must be in [0, 100]"),
     (["--momentum", "2", "--method", "gd"], "--momentum is an iLQR option"),
 ])
 def test_extreme_option_values_are_one_line_naming_the_option(option: list[str], words: str, tmp_path: Path) -> None:

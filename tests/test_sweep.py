@@ -95,8 +95,10 @@ BAD = [
     ("[grid]\ntask = ['pendulum']\n[train]\nstarts = 0\n", "[train] starts must be a whole number >= 1, got 0"),
     ("[grid]\ntask = ['pendulum']\n[train]\nwarm_start = 'cmaes'\n",
      "[train] warm_start must be one of auto, none, unwrap, cem, grow, got 'cmaes'"),
-    ("[grid]\ntask = ['pendulum']\n[train]\nmomentum = 0\n", "[train] momentum must be a number in (0, 100]"),
+    ("[grid]\ntask = ['pendulum']\n[train]\nmomentum = -1\n", "[train] momentum must be a number in [0, 100]"),
     ("[grid]\ntask = ['pendulum']\nmethod = ['gd']\n[train]\nmomentum = 2\n", "momentum is an iLQR option"),
+    # was accepted here and failed in every job (d2c train's --id-sigma is in (0, 1])
+    ("[grid]\ntask = ['pendulum']\n[train]\nid_sigma = 2\n", "[train] id_sigma must be a number in (0, 1], got 2"),
     ("[grid]\ntask = ['pendulum']\nseed = [1, 1]\n", "[grid] seed lists 1 twice"),
     ("[grid]\ntask = ['pendulum']\nseed = [-1]\n", "[grid] seed must be a whole number >= 0, got -1"),
     ("[grid]\ntask = ['missing.toml']\n", "task file"),
@@ -186,14 +188,14 @@ def test_the_grid_names_and_commands_of_the_jobs(sweep_dir: Path) -> None:
 
 def test_starts_warm_start_and_momentum_reach_every_job_and_its_command(sweep_dir: Path) -> None:
     (sweep_dir / "s.toml").write_text("[grid]\ntask = ['cartpole']\nmethod = ['ilqr', 'gd']\n"
-                                     "[train]\nstarts = 1\nwarm_start = 'none'\nmomentum = 2\n")
+                                     "[train]\nstarts = 1\nwarm_start = 'none'\nmomentum = 0\n")
     sweep = load_sweep(sweep_dir / "s.toml")
     ilqr_job, gd_job = sweep.jobs
     assert (ilqr_job.config(sweep.train).starts, ilqr_job.config(sweep.train).warm_start,
-            ilqr_job.config(sweep.train).momentum) == (1, "none", 2.0)
+            ilqr_job.config(sweep.train).momentum) == (1, "none", 0.0)
     assert gd_job.config(sweep.train).momentum is None  # an iLQR option: the gd job runs without it
     assert ilqr_job.commands(sweep.train, None, Path("R")) == [
-        "d2c train cartpole --out R --method ilqr --seed 0 --threads 1 --starts 1 --momentum 2.0 --warm-start none"]
+        "d2c train cartpole --out R --method ilqr --seed 0 --threads 1 --starts 1 --momentum 0.0 --warm-start none"]
     assert gd_job.commands(sweep.train, None, Path("R")) == [
         "d2c train cartpole --out R --method gd --seed 0 --threads 1 --starts 1 --warm-start none"]
     # the job trains what its command line trains
@@ -202,12 +204,13 @@ def test_starts_warm_start_and_momentum_reach_every_job_and_its_command(sweep_di
     (out / SWEEP_ID_FILE).write_text("tok\n")
     record = run_job(job_spec(ilqr_job, sweep, out, "tok", "train"))
     assert record["status"] == "finished", record
-    ref = serial_train("cartpole", sweep_dir / "ref", seed=0, starts=1, warm_start="none", momentum=2.0)
+    ref = serial_train("cartpole", sweep_dir / "ref", seed=0, starts=1, warm_start="none", momentum=0.0)
     assert_same_policy(out / "runs" / ilqr_job.name, ref)
-    plain = serial_train("cartpole", sweep_dir / "plain", seed=0, starts=1, warm_start="none")
+    default = serial_train("cartpole", sweep_dir / "default", seed=0, starts=1, warm_start="none")
     summary = json.loads((out / "runs" / ilqr_job.name / "summary.json").read_text())
-    assert summary["config"]["momentum"] == 2.0 and summary["config"]["starts"] == 1
-    assert summary["rollouts"] != json.loads((plain / "summary.json").read_text())["rollouts"]
+    assert summary["config"]["momentum"] == 0.0 and summary["config"]["starts"] == 1
+    # momentum 0 turned the default's (2) off
+    assert summary["rollouts"] != json.loads((default / "summary.json").read_text())["rollouts"]
 
 
 # ------------------------------------------------------------- one job, no Ray

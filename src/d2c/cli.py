@@ -157,7 +157,7 @@ def train_cmd(
     momentum: Optional[float] = typer.Option(
         None, help="iLQR only: also try this multiple of the last two iterations' control change as a "
                    "line-search candidate while the descent creeps, not in the warm stages (grow, unwrap) "
-                   "(e.g. 2; default off; docs/design-ilqr.md)."),
+                   "(default 2; 0 turns it off; docs/design-ilqr.md)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     plot: bool = typer.Option(False, "--plot", help="Also draw the cost per iteration to DIR/cost.png."),
 ) -> None:

@@ -171,6 +171,8 @@ class Replanner:
         system: the simulator to plan on (default: a new one of the task).
         seed: seed of the replans' perturbations (each replan draws from its own
             stream, keyed on (seed, run, t), so results do not depend on batching).
+        ilqr_options: the re-solves' iLQR options (``max_iterations`` is always the replan
+            iterations'); default: iLQR's defaults without the momentum (docs/replanning.md).
     """
 
     def __init__(self, task: Any, policy: Policy, options: ReplanOptions | None = None,
@@ -180,7 +182,9 @@ class Replanner:
         self.options.check()
         self.system = system if system is not None else task.system(1)
         self.seed = seed
-        self.ilqr_options = dataclasses.replace(ilqr_options or ilqr.ILQROptions(),
+        # Without the momentum: a re-solve's few iterations are no creep, and with it the cart-pole's
+        # replanning ended worse at high noise (docs/replanning.md, measured 2026-12-22).
+        self.ilqr_options = dataclasses.replace(ilqr_options or ilqr.ILQROptions(momentum=()),
                                                 max_iterations=self.options.iterations)
         self.initial_plan = policy_plan(policy, task.feedback)
         self.reset()

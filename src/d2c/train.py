@@ -85,7 +85,8 @@ class TrainConfig:
     warm_start: ``auto``, ``none``, ``unwrap``, ``cem`` or ``grow`` (see :mod:`d2c.starts`).
     momentum: iLQR only: the multiple of the two-iteration displacement rolled out as one more
         line-search candidate during a creep (``ILQROptions.momentum``; not in the warm stages:
-        grow's shorter horizons, the race's unwrapped stage; default off; 2 measured in docs/design-ilqr.md, "Momentum along the zigzag").
+        grow's shorter horizons, the race's unwrapped stage); default: ILQROptions' (2), 0 turns
+        it off (docs/design-ilqr.md, "Momentum along the zigzag").
     """
 
     task: str
@@ -109,8 +110,8 @@ class TrainConfig:
         if self.id_sigma is not None and not 0 < self.id_sigma <= 1:
             raise TrainError(f"--id-sigma must be in (0, 1] (e.g. 1e-6), got {self.id_sigma}")
         if self.momentum is not None:
-            if not 0 < self.momentum <= 100:
-                raise TrainError(f"--momentum must be in (0, 100] (e.g. 2), got {self.momentum}")
+            if not 0 <= self.momentum <= 100:
+                raise TrainError(f"--momentum must be in [0, 100] (e.g. 2; 0 turns it off), got {self.momentum}")
             if self.method == "gd":
                 raise TrainError("--momentum is an iLQR option; drop it or use --method ilqr / ilqr-model")
 
@@ -158,7 +159,7 @@ def method_options(config: TrainConfig) -> tuple[ModuleType, Any]:
         if config.id_sigma is not None:
             opts.id_sigma = config.id_sigma
         if config.momentum is not None:
-            opts.momentum = (float(config.momentum),)
+            opts.momentum = (float(config.momentum),) if config.momentum > 0 else ()
     if config.max_iterations is not None:
         opts.max_iterations = config.max_iterations
     return (gd if config.method == "gd" else ilqr), opts

@@ -85,7 +85,8 @@ class ILQROptions:
         predicted decrease (() turns it off; see :mod:`d2c.optimize.line_search`).
     momentum: multiples of the two-iteration displacement ubar_k - ubar_{k-2}, rolled out
         with the line search's first batch after a step that was not a full step at mu = 0
-        (() turns it off; see :mod:`d2c.optimize.line_search`).
+        (() turns it off; see :mod:`d2c.optimize.line_search` and docs/design-ilqr.md,
+        "Momentum along the zigzag").
     tol: relative decrease below which the optimiser has converged.
     stall_window: iterations over which an average relative decrease below
         ``tol`` also counts as converged (0: off).
@@ -109,7 +110,7 @@ class ILQROptions:
     accept_ratio: float = 0.1
     expand_alphas: tuple[float, ...] = (3.0, 10.0)
     expand_ratio: float = 1.5
-    momentum: tuple[float, ...] = ()
+    momentum: tuple[float, ...] = (2.0,)
     tol: float = 3e-4
     stall_window: int = 10
 

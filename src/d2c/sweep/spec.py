@@ -259,7 +259,8 @@ def _whole(v: Any, where: str, minimum: int) -> int:
 def _number(v: Any, where: str, low: float, high: float = math.inf, low_open: bool = False) -> float:
     ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
     if not ok or v > high or v < low or (low_open and v == low):
-        rng = f"in ({low:g}, {high:g}]" if high < math.inf else (f"> {low:g}" if low_open else f">= {low:g}")
+        rng = (f"in {'(' if low_open else '['}{low:g}, {high:g}]" if high < math.inf
+               else (f"> {low:g}" if low_open else f">= {low:g}"))
         raise SweepError(f"{where} must be a number {rng}, got {v!r}")
     return float(v)
 
@@ -287,7 +288,7 @@ def _train(table: dict[str, Any], where: str) -> TrainOptions:
     if "learning_rate" in table:
         opts.learning_rate = _number(table["learning_rate"], f"{w} learning_rate", 0.0, 1.0, low_open=True)
     if "id_sigma" in table:
-        opts.id_sigma = _number(table["id_sigma"], f"{w} id_sigma", 0.0, low_open=True)
+        opts.id_sigma = _number(table["id_sigma"], f"{w} id_sigma", 0.0, 1.0, low_open=True)
     if "starts" in table:
         opts.starts = _whole(table["starts"], f"{w} starts", 1)
     if "warm_start" in table:
@@ -297,7 +298,7 @@ def _train(table: dict[str, Any], where: str) -> TrainOptions:
             raise SweepError(f"{w} warm_start must be one of {', '.join(WARM_STARTS)}, got {table['warm_start']!r}")
         opts.warm_start = table["warm_start"]
     if "momentum" in table:
-        opts.momentum = _number(table["momentum"], f"{w} momentum", 0.0, 100.0, low_open=True)
+        opts.momentum = _number(table["momentum"], f"{w} momentum", 0.0, 100.0)
     if "checkpoint_seconds" in table:
         opts.checkpoint_seconds = _number(table["checkpoint_seconds"], f"{w} checkpoint_seconds", 0.0)
     if "plot" in table:
