@@ -257,6 +257,8 @@ def train(
         "config": asdict(config),
         "starts": n,
         "warm_start": warm,
+        # the multiples the final stage used (config.momentum None is the library default, which can change)
+        "momentum": list(getattr(opts, "momentum", ())) if config.method != "gd" else None,
         "plateau_fallback": plateau is not None,
         "plateau_cost": None if plateau is None else plateau["cost"],
         "race": race,
