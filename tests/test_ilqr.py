@@ -345,11 +345,10 @@ def test_momentum_is_on_by_default_and_zero_turns_it_off():
     assert method_options(TrainConfig(task="pendulum"))[1].momentum == (2.0,)
     assert method_options(TrainConfig(task="pendulum", momentum=0))[1].momentum == ()
     assert method_options(TrainConfig(task="pendulum", momentum=1.5))[1].momentum == (1.5,)
-    from d2c import tasks as builtin
     from d2c.train import train
-    summary = train(builtin.load("pendulum"), TrainConfig(task="pendulum", starts=1, max_iterations=2)).summary
+    summary = train(tasks.load("pendulum"), TrainConfig(task="pendulum", starts=1, max_iterations=2)).summary
     assert summary["momentum"] == [2.0] and summary["config"]["momentum"] is None  # the resolved value is recorded
-    assert train(builtin.load("pendulum"), TrainConfig(task="pendulum", method="gd", max_iterations=2)).summary[
+    assert train(tasks.load("pendulum"), TrainConfig(task="pendulum", method="gd", max_iterations=2)).summary[
         "momentum"] is None
 
 

@@ -258,7 +258,7 @@ def train(
         "starts": n,
         "warm_start": warm,
         # the multiples the final stage used (config.momentum None is the library default, which can change)
-        "momentum": list(getattr(opts, "momentum", ())) if config.method != "gd" else None,
+        "momentum": list(opts.momentum) if config.method != "gd" else None,
         "plateau_fallback": plateau is not None,
         "plateau_cost": None if plateau is None else plateau["cost"],
         "race": race,

@@ -28,6 +28,7 @@ import numpy as np
 
 from d2c.optimize import solve
 from d2c.optimize.problem import OpenLoop, Problem
+from d2c.optimize.state import warm_stage_options
 
 
 @dataclass
@@ -98,11 +99,8 @@ def grow(method: ModuleType, problem: Problem, u0: np.ndarray, method_options: A
     # The optimiser's default cap, not the user's: a prefix is a warm start whose result must not depend on
     # a cap meant for the solve (a run resumed with a raised --max-iterations equals a straight run).
     method_options = dataclasses.replace(method_options, max_iterations=options.max_iterations)
-    # Nor its momentum, as in every warm stage (multistart.step): the prefixes pick the basin and keep their plain
-    # paths; the momentum acts on the long final solve, where its gain is (docs/design-ilqr.md, "Momentum along
-    # the zigzag").
-    if getattr(method_options, "momentum", ()):
-        method_options = dataclasses.replace(method_options, momentum=())
+    # Nor its momentum: the prefixes are warm stages and keep their plain paths.
+    method_options = warm_stage_options(method_options)
     lengths, costs = horizons(problem.horizon, options), []
     out = OpenLoop(problem.x0, u[None]).run(problem.system)
     cost = problem.cost if report_cost is None else report_cost

@@ -46,7 +46,7 @@ import numpy as np
 
 from d2c.optimize.batch import serve_many
 from d2c.optimize.problem import Problem
-from d2c.optimize.state import from_dict, stage_iterations, to_dict
+from d2c.optimize.state import from_dict, stage_iterations, to_dict, warm_stage_options
 
 
 @dataclass
@@ -212,9 +212,8 @@ def step(method: ModuleType, stages: Sequence[Stage], race: RaceState, options: 
     and the move to the next stage at the end of one."""
     problems, cap = stages[race.stage].problems, stages[race.stage].max_iterations
     stage_options = options if cap is None else replace(options, max_iterations=cap)
-    if race.stage < len(stages) - 1 and getattr(stage_options, "momentum", ()):
-        # a warm stage picks the basin; the momentum is for the last stage's creep (as grow's prefixes)
-        stage_options = replace(stage_options, momentum=())
+    if race.stage < len(stages) - 1:
+        stage_options = warm_stage_options(stage_options)
     live = [i for i in race.alive if not race.starts[i].done]
     new = serve_many(problems[0].system, [method.step_steps(problems[i], race.starts[i], stage_options) for i in live])
     starts = list(race.starts)

@@ -29,6 +29,13 @@ def stage_iterations(state: Any) -> int:
     return len(state.history) - 1
 
 
+def warm_stage_options(options: Any) -> Any:
+    """The options of a warm stage (grow's prefixes, a race's stage before the last): the method's own without
+    the momentum. A warm stage picks the basin; the momentum is for the final solve's creep
+    (docs/design-ilqr.md, "Momentum along the zigzag"). Options without a momentum (gd's) are returned as given."""
+    return dataclasses.replace(options, momentum=()) if getattr(options, "momentum", ()) else options
+
+
 def to_dict(state: Any) -> dict[str, Any]:
     """The checkpoint dict of an optimiser state (the generator as its bit-generator state)."""
     out = {}
