@@ -155,3 +155,98 @@ def test_reusing_the_nominal_gives_the_same_data_with_fewer_rollouts(name):
         at_limit = int(np.any(u >= task.control_high, axis=1).sum())
         n = system.nx + task.nu
         assert sizes == [(n + 1) * task.horizon, n * task.horizon + at_limit]
+
+
+def test_known_columns_of_ignorable_coordinates_are_not_fitted():
+    # Pure math: coordinates 0 and 3 of the state never enter the dynamics (A_t e_j = e_j), so data that
+    # never perturb them, with nx + nu - 2 samples, still determine A_t, B_t exactly.
+    rng = np.random.default_rng(4)
+    N, T, nx, nu = 7, 6, 5, 2
+    known = (0, 3)
+    A = rng.standard_normal((T, nx, nx))
+    A[:, :, known] = np.eye(nx)[:, known]
+    B = rng.standard_normal((T, nx, nu))
+    dX = rng.standard_normal((N, T, nx))
+    dX[..., known] = 0.0
+    dU = rng.standard_normal((N, T, nu))
+    dXn = np.einsum("tij,ntj->nti", A, dX) + np.einsum("tij,ntj->nti", B, dU)
+    Ah, Bh = identify_ltv(dX, dU, dXn, ignorable=known)
+    np.testing.assert_allclose(Ah, A, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(Bh, B, rtol=1e-9, atol=1e-9)
+    assert np.array_equal(Ah[:, :, known], np.broadcast_to(np.eye(nx)[:, known], (T, nx, 2)))
+    with pytest.raises(ValueError, match="never perturbed"):
+        identify_ltv(dX, dU, dXn)  # without the structure the unperturbed coordinates are unknowns
+    Ah, Bh = identify_ltv(dX[:5], dU[:5], dXn[:5], ignorable=known)  # nx + nu - 2 samples suffice
+    np.testing.assert_allclose(Ah, A, rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="at least 5"):
+        identify_ltv(dX[:4], dU[:4], dXn[:4], ignorable=known)
+    with pytest.raises(ValueError, match="not all in 0..4"):
+        identify_ltv(dX, dU, dXn, ignorable=(5,))
+
+
+FLOATING = """
+<mujoco><option {option}/><worldbody>
+  <geom name="floor" type="plane" size="5 5 0.1"/>
+  <body name="base">{joints}<geom size="0.1 0.3" type="capsule"/>
+    <body pos="0 0 0.3"><joint name="elbow" axis="0 1 0" {elbow}/><geom size="0.05 0.2" type="capsule"/></body>
+  </body>
+</worldbody><actuator><motor joint="elbow" ctrlrange="-1 1"/></actuator></mujoco>
+"""
+SLIDES = '<joint name="x" type="slide" axis="1 0 0"/><joint name="z" type="slide" axis="0 0 1"/>'
+
+
+def test_ignorable_coordinates_are_found_only_where_nothing_can_see_the_position():
+    from d2c.system import MujocoSystem
+
+    def found(option="", joints=SLIDES, elbow=""):
+        return MujocoSystem(mujoco.MjModel.from_xml_string(FLOATING.format(option=option, joints=joints,
+                                                                              elbow=elbow))).ignorable_coordinates
+
+    off = 'timestep="0.01"><flag contact="disable"/></option><option'
+    assert found(off) == (0, 1)  # a floating base in a uniform world: both slides
+    assert found(off, elbow='range="-1 1"') == (0, 1)  # a limit on another joint changes nothing
+    assert found() == ()  # the floor can touch it
+    assert found(off, joints='<joint type="hinge" axis="0 1 0"/>' + SLIDES) == ()  # slides in a turning frame
+    assert found(off, joints='<joint type="slide" axis="1 0 0" range="-1 1"/>') == ()  # its own limit
+    assert found(off, joints='<joint type="slide" axis="1 0 0" stiffness="1"/>') == ()  # a spring to a position
+    assert found(off, joints='<freejoint/>') == (0, 1, 2)  # a free joint's translation
+    assert tasks.load("swimmer3").system(1).ignorable_coordinates == (0, 1)
+    for name in ("pendulum", "cartpole", "acrobot", "fish"):  # fixed bases, the cart's rail, the fish's contacts
+        assert tasks.load(name).system(1).ignorable_coordinates == (), name
+
+
+@pytest.mark.parametrize("name", ["swimmer3", "swimmer6"])
+def test_structured_identification_matches_the_generic_one_with_fewer_rollouts(name):
+    # The swimmers: the root's translation is ignorable, and a step whose joints are all inside their
+    # limits restarts exactly (recorded end state reused); both checked against the generic plan.
+    from d2c.identify import plan_perturbations
+
+    task = tasks.load(name)
+    with task.system(2) as system:
+        # strong but inside the box (a control at its limit is rolled out anyway, see above)
+        u = 0.9 * task.control_high * np.tanh(np.random.default_rng(6).standard_normal((task.horizon, task.nu)))
+        full = system.rollout_full(system.full_state(task.x0), u).full[0]
+        exact = system.restarts_exactly_at(system.state_of(full[:-1]))
+        assert 0 < exact.sum() < task.horizon  # the random controls push some joints onto their limits
+        np.testing.assert_array_equal(system.step(full[:-1][exact], u[exact]), system.state_of(full[1:][exact]))
+        half = 0.5 * (task.control_high - task.control_low)
+        fits, sizes = [], []
+        for structure in (False, True):
+            plan = plan_perturbations(system, full, u, rng=np.random.default_rng(5), sigma_x=1e-7,
+                                      sigma_u=1e-7 * half, control_low=task.control_low,
+                                      control_high=task.control_high, central=False, structure=structure)
+            fits.append(identify_ltv(*plan.finish(system, system.step(plan.starts, plan.controls)),
+                                     ignorable=plan.ignorable))
+            sizes.append(plan.rollouts)
+    (A0, B0), (A1, B1) = fits
+    e = np.eye(system.nx)[:, :2]
+    assert np.array_equal(A1[:, :, :2], np.broadcast_to(e, A1[:, :, :2].shape))
+    # Both as close to MuJoCo's own derivatives as the identification test above asks.
+    x = system.state_of(full)
+    for t in np.linspace(0, task.horizon - 1, 7).astype(int):
+        Aref, Bref = _control_step_jacobians(task.model, task.substeps, x[t], u[t])
+        for A, B in fits:
+            assert np.abs(A[t] - Aref).max() < 5e-5 * (1 + np.abs(Aref).max()), t
+            assert np.abs(B[t] - Bref).max() < 2e-5 * np.abs(Bref).max(), t
+    n = system.nx + task.nu
+    assert sizes == [(n + 1) * task.horizon, (n - 2) * task.horizon + int((~exact).sum())]

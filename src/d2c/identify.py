@@ -22,7 +22,8 @@ import numpy as np
 from d2c.system import MujocoSystem
 
 
-def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray,
+                 ignorable: tuple[int, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares [A_t | B_t] = argmin sum_n ||dx_{t+1}^n - A_t dx_t^n - B_t du_t^n||^2.
 
     Solves every t at once with a batched QR factorisation of the (column-scaled)
@@ -35,6 +36,10 @@ def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray) -> tuple[n
         dX: (N, T, nx) state deviations at t.
         dU: (N, T, nu) control deviations at t.
         dX_next: (N, T, nx) resulting state deviations at t+1.
+        ignorable: state coordinates j the dynamics do not depend on (see
+            ``MujocoSystem.ignorable_coordinates``): A_t e_j = e_j is known, so those
+            columns are not fitted and the data need not perturb them (N >= nx + nu
+            - len(ignorable) samples suffice).
 
     Returns:
         A (T, nx, nx), B (T, nx, nu).
@@ -50,11 +55,19 @@ def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray) -> tuple[n
     nu = dU.shape[2]
     if dU.shape[:2] != (n, horizon) or dX_next.shape != (n, horizon, nx):
         raise ValueError(f"shapes disagree: dX {dX.shape}, dU {dU.shape}, dX_next {dX_next.shape}; want (N, T, nx), (N, T, nu), (N, T, nx)")
-    m = nx + nu
+    known = np.asarray(sorted(set(int(j) for j in ignorable)), dtype=int)
+    if known.size and (known[0] < 0 or known[-1] >= nx):
+        raise ValueError(f"ignorable state coordinates {known.tolist()} are not all in 0..{nx - 1}")
+    fitted = np.setdiff1d(np.arange(nx + nu), known)
+    m = fitted.size
     if n < m:
-        raise ValueError(f"{n} samples cannot determine A_t, B_t with nx + nu = {m} unknowns per row; use at least {m}")
-    Z = np.concatenate([dX, dU], axis=2).transpose(1, 0, 2)  # (T, N, m)
+        raise ValueError(f"{n} samples cannot determine A_t, B_t with {m} unknowns per row; use at least {m}")
+    Z = np.concatenate([dX, dU], axis=2).transpose(1, 0, 2)  # (T, N, nx + nu)
     Y = dX_next.transpose(1, 0, 2)  # (T, N, nx)
+    if known.size:
+        Y = Y.copy()
+        Y[:, :, known] -= Z[:, :, known]  # the known part A_t e_j dx_j = e_j dx_j
+        Z = Z[:, :, fitted]
     # The same regressors at every t (collect_perturbations' orthogonal
     # directions): one factorisation serves all steps.
     if horizon > 1 and np.array_equal(Z, np.broadcast_to(Z[:1], Z.shape)):
@@ -68,7 +81,12 @@ def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray) -> tuple[n
         raise ValueError("perturbation data are degenerate (regressors linearly dependent); use more or independent samples")
     pinv = np.linalg.solve(r, q.transpose(0, 2, 1)) / scale.transpose(0, 2, 1)  # (T or 1, m, N): R^-1 Q'
     theta = pinv @ Y  # (T, m, nx)
-    AB = theta.transpose(0, 2, 1)  # (T, nx, m)
+    if not known.size:
+        AB = theta.transpose(0, 2, 1)  # (T, nx, nx + nu)
+        return AB[:, :, :nx].copy(), AB[:, :, nx:].copy()
+    AB = np.zeros((horizon, nx, nx + nu))
+    AB[:, :, fitted] = theta.transpose(0, 2, 1)
+    AB[:, known, known] = 1.0
     return AB[:, :, :nx].copy(), AB[:, :, nx:].copy()
 
 
@@ -156,6 +174,8 @@ class PerturbationPlan:
     # ``rerun`` are rolled out (the first rows of the plan) and the others are the nominal's own
     baseline: np.ndarray | None = None
     rerun: np.ndarray | None = None
+    # state coordinates left unperturbed because A_t e_j = e_j is known (identify_ltv's ``ignorable``)
+    ignorable: tuple[int, ...] = ()
 
     @property
     def rollouts(self) -> int:
@@ -176,6 +196,15 @@ class PerturbationPlan:
         return self.dX, self.dU, dX_next
 
 
+def _embed(Z: np.ndarray, columns: np.ndarray, width: int) -> np.ndarray:
+    """Z (..., k) as the given k columns of a zero array (..., width). (Without ignorable coordinates the
+    plan keeps the directions' own array: the fit's summation order, and so its last bits, follow their
+    memory layout.)"""
+    out = np.zeros(Z.shape[:-1] + (width,))
+    out[..., columns] = Z
+    return out
+
+
 def plan_perturbations(
     system: MujocoSystem,
     full_nominal: np.ndarray,
@@ -190,6 +219,7 @@ def plan_perturbations(
     kind: str = "orthogonal",
     central: bool = True,
     reuse_nominal: bool | None = None,
+    structure: bool = False,
 ) -> PerturbationPlan:
     """The perturbations and one-step rollouts of :func:`collect_perturbations` (same arguments), not yet run.
 
@@ -199,20 +229,33 @@ def plan_perturbations(
     xbar_t. Bit for bit the same data when the model restarts exactly (no
     constraint can be active, so the solver's warmstart, which a full physics
     state does not hold, is never read): 1 of the N + 1 rollouts per step fewer.
+
+    ``structure``: also use what the model says about its dynamics (docs/design-ilqr.md,
+    "What the model says about its dynamics"): the coordinates of
+    ``system.ignorable_coordinates`` are not perturbed (``plan.ignorable``, for
+    :func:`identify_ltv`; N defaults to nx + nu minus their number), and with forward
+    differences the nominal's own x_{t+1} is the baseline at every step whose state
+    ``system.restarts_exactly_at`` (not only on models that always restart exactly).
+    Without it the plan is the generic one, whatever the model.
     """
     horizon, nu = u_nominal.shape
     nx = system.nx
-    n = samples or nx + nu
+    ignorable = tuple(system.ignorable_coordinates) if structure else ()
+    free = np.setdiff1d(np.arange(nx + nu), ignorable)
+    n = samples or free.size
     sig = np.concatenate([np.broadcast_to(np.asarray(sigma_x, float), (nx,)), np.broadcast_to(np.asarray(sigma_u, float), (nu,))])
     if kind == "orthogonal":
         # One random orthogonal set for every t: the simulator is deterministic,
         # so independent sets per t buy nothing, and shared regressors are
         # factorised once by identify_ltv (a batched QR per t was 12 % of a
         # swimmer3 training).
-        Z = np.broadcast_to(perturbation_directions(rng, n, nx + nu, kind)[:, None], (n, horizon, nx + nu))
+        Z = perturbation_directions(rng, n, free.size, kind)
+        if ignorable:
+            Z = _embed(Z, free, nx + nu)
+        Z = np.broadcast_to(Z[:, None], (n, horizon, nx + nu))
     else:  # the paper's estimator: i.i.d. Gaussian samples at every t
-        Z = perturbation_directions(rng, horizon * n, nx + nu, kind).reshape(horizon, n, nx + nu).transpose(1, 0, 2)
-        Z = np.clip(Z, -4.0, 4.0)
+        Z = perturbation_directions(rng, horizon * n, free.size, kind).reshape(horizon, n, free.size).transpose(1, 0, 2)
+        Z = np.clip(_embed(Z, free, nx + nu) if ignorable else Z, -4.0, 4.0)
     Z = Z * sig
     dX, dU = Z[..., :nx], Z[..., nx:]
     u_centre = np.asarray(u_nominal, float)
@@ -226,18 +269,20 @@ def plan_perturbations(
         starts = np.stack([system.with_x(full_nominal, system.add(x_nominal[None], s * dX)) for s in (1.0, -1.0)])
         controls = np.stack([u_centre[None] + s * dU for s in (1.0, -1.0)])  # (2, n, T, nu)
         return PerturbationPlan(dX=dX, dU=dU, starts=starts.reshape(-1, system.nstate),
-                                controls=controls.reshape(-1, nu), central=True)
+                                controls=controls.reshape(-1, nu), central=True, ignorable=ignorable)
     # Forward: the unperturbed step (the same for every sample: rolled out once, or the
     # nominal's own next state), then the perturbed ones.
-    if reuse_nominal is None:
-        reuse_nominal = system.restarts_exactly
+    if reuse_nominal is None:  # the model's word, per step with ``structure``
+        exact = system.restarts_exactly_at(x_nominal) if structure else np.full(horizon, system.restarts_exactly)
+    else:
+        exact = np.full(horizon, bool(reuse_nominal))
     baseline = np.zeros_like(x_nominal)
     rerun = np.arange(horizon)
-    if reuse_nominal and full_trajectory.shape[0] == horizon + 1:
+    if exact.any() and full_trajectory.shape[0] == horizon + 1:
         baseline = system.state_of(full_trajectory[1:])
-        rerun = np.flatnonzero(np.any(u_centre != np.asarray(u_nominal, float), axis=1))
+        rerun = np.flatnonzero(~exact | np.any(u_centre != np.asarray(u_nominal, float), axis=1))
     starts = np.concatenate([full_nominal[rerun], system.with_x(full_nominal, system.add(x_nominal[None], dX))
                             .reshape(-1, system.nstate)])
     controls = np.concatenate([u_centre[rerun], (u_centre[None] + dU).reshape(-1, nu)])
     return PerturbationPlan(dX=dX, dU=dU, starts=starts, controls=controls, central=False, baseline=baseline,
-                            rerun=rerun)
+                            rerun=rerun, ignorable=ignorable)

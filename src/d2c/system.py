@@ -170,6 +170,87 @@ class MujocoSystem:
             and flags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
         )
 
+    @functools.cached_property
+    def _limit_only(self) -> bool:
+        """Whether joint limits of hinge and slide joints are the only constraints that can ever be active,
+        and one physics step per control step: then which constraints a control step has is fixed by its
+        start state (see :meth:`restarts_exactly_at`)."""
+        m, flags = self.model, int(self.model.opt.disableflags)
+        sleep = getattr(mujoco.mjtEnableBit, "mjENBL_SLEEP", None)
+        if self.substeps != 1 or (sleep is not None and int(m.opt.enableflags) & int(sleep)):
+            return False
+        hinge_slide = np.isin(m.jnt_type, [int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)])
+        return bool(
+            m.neq == 0 and getattr(m, "nflex", 0) == 0 and not np.any(m.tendon_limited)
+            and not np.any(m.dof_frictionloss) and not np.any(m.tendon_frictionloss)
+            and flags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT) and np.all(hinge_slide[m.jnt_limited.astype(bool)])
+        )
+
+    def restarts_exactly_at(self, x: np.ndarray) -> np.ndarray:
+        """(N,) bool for states x (N, nq+nv): whether one control step restarted from x (a full physics state
+        without the solver's warmstart) ends bit for bit where the recorded simulation did. True everywhere
+        when :attr:`restarts_exactly`; for a model whose only constraints are hinge / slide joint limits, with
+        one physics step per control step, True where no limit is active at x (MuJoCo activates a limit when
+        its distance is below the joint's margin): a step without constraint rows never reads the warmstart.
+        False elsewhere."""
+        x = np.atleast_2d(np.asarray(x, dtype=float))
+        if self.restarts_exactly:
+            return np.ones(x.shape[0], bool)
+        if not self._limit_only:
+            return np.zeros(x.shape[0], bool)
+        m = self.model
+        if int(m.opt.disableflags) & int(mujoco.mjtDisableBit.mjDSBL_LIMIT) or int(m.opt.disableflags) & int(
+                mujoco.mjtDisableBit.mjDSBL_CONSTRAINT):
+            return np.ones(x.shape[0], bool)
+        free = np.ones(x.shape[0], bool)
+        for j in np.flatnonzero(m.jnt_limited):
+            q = x[:, m.jnt_qposadr[j]]
+            low, high = m.jnt_range[j]
+            free &= (q - low > m.jnt_margin[j]) & (high - q > m.jnt_margin[j])
+        return free
+
+    @functools.cached_property
+    def ignorable_coordinates(self) -> tuple[int, ...]:
+        """Tangent indices of position coordinates the dynamics provably do not depend on (cyclic coordinates):
+        the translations of a free-floating base in a uniform world, i.e. slide joints of a body attached to
+        the world and preceded on it only by slides, and a free joint's translation, when nothing can see
+        where the body is: no contacts (disabled, or no geom pair can collide), no equality constraints,
+        flex, spatial tendons, plugins or site / body / slider-crank transmissions, and the joint itself
+        unlimited, without stiffness or friction loss, not in a tendon and not driven by an actuator.
+        Gravity, wind and the fluid model are the same everywhere. Perturbing such a coordinate by d shifts
+        the next state by d in that coordinate only, so its column of A_t is the unit vector, exactly up to
+        rounding (measured on the swimmers: 2e-9 against perturbations of 1e-4): identification need not
+        perturb it. A conservative test of the model alone; () when in doubt."""
+        m, flags = self.model, int(self.model.opt.disableflags)
+        collide = (m.geom_contype[:, None] & m.geom_conaffinity[None, :]) | (m.geom_conaffinity[:, None] & m.geom_contype[None, :])
+        contacts = not (flags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT)) and (m.npair > 0 or bool(np.any(collide)))
+        site_like = [int(mujoco.mjtTrn.mjTRN_SITE), int(mujoco.mjtTrn.mjTRN_BODY), int(mujoco.mjtTrn.mjTRN_SLIDERCRANK)]
+        spatial = bool(np.any(m.wrap_type[:m.nwrap] != int(mujoco.mjtWrap.mjWRAP_JOINT))) if m.nwrap else False
+        if (contacts or m.neq or getattr(m, "nflex", 0) or getattr(m, "nplugin", 0) or spatial
+                or np.any(np.isin(m.actuator_trntype, site_like))):
+            return ()
+        driven = set()
+        for a in range(m.nu):
+            if m.actuator_trntype[a] in (int(mujoco.mjtTrn.mjTRN_JOINT), int(mujoco.mjtTrn.mjTRN_JOINTINPARENT)):
+                driven.add(int(m.actuator_trnid[a, 0]))
+        in_tendon = {int(m.wrap_objid[w]) for w in range(m.nwrap)}  # every wrap is a joint here
+        out = []
+        for j in range(m.njnt):
+            body, kind = int(m.jnt_bodyid[j]), int(m.jnt_type[j])
+            if m.body_parentid[body] != 0 or j in driven or j in in_tendon:
+                continue
+            before = [k for k in range(m.body_jntadr[body], j)]
+            if any(int(m.jnt_type[k]) != int(mujoco.mjtJoint.mjJNT_SLIDE) for k in before):
+                continue
+            if m.jnt_limited[j] or m.jnt_stiffness[j] != 0:
+                continue
+            dof = int(m.jnt_dofadr[j])
+            if kind == int(mujoco.mjtJoint.mjJNT_SLIDE) and m.dof_frictionloss[dof] == 0:
+                out.append(dof)
+            elif kind == int(mujoco.mjtJoint.mjJNT_FREE) and not np.any(m.dof_frictionloss[dof:dof + 3]):
+                out.extend(range(dof, dof + 3))
+        return tuple(out)
+
     # ------------------------------------------------------------ lifecycle
     def close(self) -> None:
         if self._pool is not None:

@@ -259,6 +259,9 @@ def train(
         "warm_start": warm,
         # the multiples the final stage used (config.momentum None is the library default, which can change)
         "momentum": list(opts.momentum) if config.method != "gd" else None,
+        # state coordinates the model-free identification did not perturb (their columns of A_t are known)
+        "ignorable_coordinates": (list(system.ignorable_coordinates)
+                                  if getattr(opts, "id_structure", False) and opts.derivatives == "rollouts" else []),
         "plateau_fallback": plateau is not None,
         "plateau_cost": None if plateau is None else plateau["cost"],
         "race": race,

@@ -67,11 +67,16 @@ class ILQROptions:
     max_iterations: iteration cap (an iteration = one accepted step), per problem: each
         stage of a race gets its own (:func:`d2c.optimize.state.stage_iterations`).
     id_samples: perturbations per time step (default nx + nu, the fewest that
-        determine A_t, B_t; orthogonal directions make that exact).
+        determine A_t, B_t, less the model's ignorable coordinates; orthogonal directions
+        make that exact).
     id_sigma: perturbation size (states; controls: times the half-range).
         Forward differences at 1e-7 are as accurate as central ones at 1e-6
         against ``mjd_transitionFD`` on the built-in tasks, for half the rollouts.
     id_central: central (True) or forward differences.
+    id_structure: let the identification use what the model says about its dynamics
+        (:func:`d2c.identify.plan_perturbations`' ``structure``): coordinates the dynamics cannot
+        depend on are not perturbed, and steps that provably restart exactly reuse the nominal's end
+        state. False: the generic plan on every model (docs/design-ilqr.md).
     mu_init, mu_min, mu_max, mu_factor: the regularisation schedule.
     alphas: candidate step sizes, largest first.
     regularization: ``state`` (Vxx + mu I) or ``control`` (Quu + mu I).
@@ -97,6 +102,7 @@ class ILQROptions:
     id_samples: int | None = None
     id_sigma: float = 1e-7
     id_central: bool = False
+    id_structure: bool = True
     mu_init: float = 1e-3
     mu_min: float = 1e-6
     mu_max: float = 1e10
@@ -182,16 +188,16 @@ def linearise(problem: Problem, full: np.ndarray, u: np.ndarray, options: ILQROp
         counts.physics_steps += horizon * system.substeps * (2 * (system.nx + nu) + 1)
         return transition_jacobians(system, full, u)
     plan = plan_perturbations(
-        system, full, u, rng=rng, samples=options.id_samples or system.nx + nu, sigma_x=options.id_sigma,
+        system, full, u, rng=rng, samples=options.id_samples, sigma_x=options.id_sigma,
         sigma_u=options.id_sigma * problem.half_range, control_low=problem.control_low,
-        control_high=problem.control_high, central=options.id_central,
+        control_high=problem.control_high, central=options.id_central, structure=options.id_structure,
     )
     answer = yield OneStep(plan.starts, plan.controls)
     if answer.x_end is None:
         counts.diverged += answer.diverged
         return None
     counts.add(plan.rollouts, 1, system.substeps, sensors=False)
-    return identify_ltv(*plan.finish(system, answer.x_end))
+    return identify_ltv(*plan.finish(system, answer.x_end), ignorable=plan.ignorable)
 
 
 # ---------------------------------------------------------------- init/step
