@@ -72,6 +72,16 @@ def test_diverging_candidates_are_rejected_and_training_carries_on(blowup: Path)
         assert np.max(np.abs(z["u_nominal"])) < 0.5  # the nominal stays where the model is stable
 
 
+def test_the_library_call_counts_mujocos_warnings_instead_of_printing_them(blowup: Path, capfd) -> None:
+    from d2c.train import TrainConfig, train
+
+    task = taskfile.load(blowup / "blowup.toml")
+    s = train(task, TrainConfig(task="blowup", method="gd", max_iterations=30, learning_rate=0.6)).summary
+    out, err = capfd.readouterr()
+    assert s["diverged_rollouts"] > 0 and s["mujoco_warnings"] > 0 and "unstable" in s["first_mujoco_warning"]
+    assert "unstable" not in out + err
+
+
 def test_ilqr_rejects_diverging_candidates_and_their_linearisations(blowup: Path) -> None:
     # iLQR drives the late controls to the stability edge |u| = 0.5; closed-loop
     # candidates and identification rollouts beyond it diverge and are rejected.

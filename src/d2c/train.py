@@ -219,7 +219,10 @@ def train(
     # A kernel load or compile is not training time; and before the BLAS limit, which holds only for the
     # libraries loaded when it is set (numba's load brings one more).
     _jit.prepare(_jit.problem_size(task.horizon, task.nx, task.nu))
-    with task.system(config.threads) as system, threadpool_limits(limits=1, user_api="blas"):
+    # MuJoCo prints a warning for every rejected candidate that went unstable (hundreds in a run); counted
+    # into the summary instead, for library callers as for the CLI.
+    with MujocoWarnings() as warnings, task.system(config.threads) as system, \
+            threadpool_limits(limits=1, user_api="blas"):
         u0 = initial_controls(task, rng_init)
         problem = Problem.from_task(task, system)
         t0 = time.perf_counter()
@@ -265,6 +268,8 @@ def train(
         "plateau_fallback": plateau is not None,
         "plateau_cost": None if plateau is None else plateau["cost"],
         "race": race,
+        "mujoco_warnings": warnings.count,
+        "first_mujoco_warning": warnings.first,
     }
     return TrainResult(policy=policy, open_loop=result, summary=summary)
 
@@ -471,33 +476,30 @@ def _train_into(task: Task, config: TrainConfig, out: Path, ckpt: checkpoint.Che
             raise Interrupted(f"interrupted; {resume_hint()}")
         return callback(it, cost, info) if callback is not None else None
 
-    with MujocoWarnings() as warnings:
-        try:
-            result = train(task, config, callback=step, checkpoint=ckpt, resume=state)
-            if requested():
-                ckpt.flush()
-                raise Interrupted(f"interrupted after the open loop; {resume_hint()}")
-            result.summary["mujoco_warnings"] = warnings.count
-            result.summary["first_mujoco_warning"] = warnings.first
-            result.summary["resumed_from_iteration"] = int(state["iteration"]) if state is not None else None
-            rundir.write(out, task, result.policy, result.summary, config.seed)  # replaces the checkpoint too
-        except Interrupted:
-            if ckpt.writes == 0 and state is None:
-                raise Interrupted("interrupted before the first checkpoint; nothing to resume, start again") from None
+    try:
+        result = train(task, config, callback=step, checkpoint=ckpt, resume=state)
+        if requested():
+            ckpt.flush()
+            raise Interrupted(f"interrupted after the open loop; {resume_hint()}")
+        result.summary["resumed_from_iteration"] = int(state["iteration"]) if state is not None else None
+        rundir.write(out, task, result.policy, result.summary, config.seed)  # replaces the checkpoint too
+    except Interrupted:
+        if ckpt.writes == 0 and state is None:
+            raise Interrupted("interrupted before the first checkpoint; nothing to resume, start again") from None
+        raise
+    except KeyboardInterrupt:
+        ckpt.flush()  # the last finished iteration (the one in progress is lost)
+        if ckpt.iteration is None and state is None:
             raise
-        except KeyboardInterrupt:
-            ckpt.flush()  # the last finished iteration (the one in progress is lost)
-            if ckpt.iteration is None and state is None:
-                raise
-            raise Interrupted(f"interrupted; {resume_hint()}") from None
-        except fileio.WriteError:
-            # The disk, not the run: a checkpoint stays, to resume once there is space.
-            if ckpt.writes == 0 and state is None:
-                ckpt.discard()
-            raise
-        except BaseException:
-            # A failure that is not an interruption would recur on resume.
-            if state is None:
-                ckpt.discard()
-            raise
+        raise Interrupted(f"interrupted; {resume_hint()}") from None
+    except fileio.WriteError:
+        # The disk, not the run: a checkpoint stays, to resume once there is space.
+        if ckpt.writes == 0 and state is None:
+            ckpt.discard()
+        raise
+    except BaseException:
+        # A failure that is not an interruption would recur on resume.
+        if state is None:
+            ckpt.discard()
+        raise
     return result
