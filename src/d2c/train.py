@@ -107,6 +107,11 @@ class TrainConfig:
             raise TrainError(f"--seed must be >= 0, got {self.seed}")
         if self.id_samples is not None and self.id_samples < 1:
             raise TrainError(f"--id-samples must be >= 1 (nx + nu or more identify A_t, B_t), got {self.id_samples}")
+        if self.starts is not None and (isinstance(self.starts, bool) or not isinstance(self.starts, int)
+                                        or self.starts < 1):
+            raise TrainError(f"--starts must be a whole number >= 1, got {self.starts!r}")
+        if self.warm_start not in starts.WARM_STARTS:
+            raise TrainError(f"--warm-start must be one of {', '.join(starts.WARM_STARTS)}, got {self.warm_start!r}")
         if self.id_sigma is not None and not 0 < self.id_sigma <= 1:
             raise TrainError(f"--id-sigma must be in (0, 1] (e.g. 1e-6), got {self.id_sigma}")
         if self.momentum is not None:
@@ -208,11 +213,6 @@ def train(
     """
     config.check()
     method, opts = method_options(config)
-    if config.starts is not None and (isinstance(config.starts, bool) or not isinstance(config.starts, int)
-                                      or config.starts < 1):
-        raise TrainError(f"--starts must be a whole number >= 1, got {config.starts!r}")
-    if config.warm_start not in starts.WARM_STARTS:
-        raise TrainError(f"--warm-start must be one of {', '.join(starts.WARM_STARTS)}, got {config.warm_start!r}")
     n, warm = _starts_and_warm(task, config)
     check_memory(task, config)
     rng_init, rng_open, rng_id = streams(config.seed)

@@ -200,7 +200,15 @@ def load_sweep(path: str | Path) -> Sweep:
             raise SweepError(f"{where}: [grid] task {other.given!r} and {ref.given!r} are {same} named "
                              f"{ref.label!r}; list it once, or give one of them another name "
                              "(name = ... in its task file)")
-    return Sweep(path=path, tasks=refs, methods=methods, seeds=seeds, train=train, evaluate=evaluate)
+    sweep = Sweep(path=path, tasks=refs, methods=methods, seeds=seeds, train=train, evaluate=evaluate)
+    from d2c.train import TrainError
+
+    for job in sweep.jobs:  # what d2c train itself refuses (its own words), before any job runs
+        try:
+            job.config(train).check()
+        except TrainError as exc:
+            raise SweepError(f"{where}: job {job.name}: {exc}") from None
+    return sweep
 
 
 def _read(path: Path) -> dict[str, Any]:
