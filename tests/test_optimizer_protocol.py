@@ -132,3 +132,23 @@ def test_serve_many_advances_several_states_exactly_as_separate_steps(pendulum):
                                                      opts, np.random.default_rng(s)) for s in range(3)])
     for a, b in zip(starts, inits):
         assert _equal(_snapshot(a), _snapshot(b))
+
+
+def test_structured_identification_is_repeatable_resumable_and_cheaper_on_a_swimmer():
+    # The swimmer's ignorable root translation and its per-step baseline reuse: the same protocol
+    # guarantees as the generic plan (a step from a state restored from its dict repeats exactly),
+    # with fewer one-step rollouts per identification.
+    task = tasks.load("swimmer3")
+    with task.system(1) as system:
+        assert system.ignorable_coordinates == (0, 1)
+        prob = dataclasses.replace(Problem.from_task(task, system), horizon=60)
+        u0 = initial_controls(task, np.random.default_rng(0))[:60]
+        opts = ilqr.ILQROptions()
+        s = ilqr.init(prob, u0, opts, np.random.default_rng(1))
+        generic = ilqr.init(prob, u0, dataclasses.replace(opts, id_structure=False), np.random.default_rng(1))
+        assert s.cost == generic.cost and s.rollouts < generic.rollouts - 2 * 60 + 1
+        for _ in range(2):
+            s = ilqr.step(prob, s, opts)
+        back = from_dict(type(s), to_dict(s))
+        assert _equal(_snapshot(ilqr.step(prob, back, opts)), _snapshot(ilqr.step(prob, s, opts)))
+        assert np.array_equal(s.A[:, :, :2], np.broadcast_to(np.eye(system.nx)[:, :2], s.A[:, :, :2].shape))
