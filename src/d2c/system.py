@@ -202,12 +202,12 @@ class MujocoSystem:
         if int(m.opt.disableflags) & int(mujoco.mjtDisableBit.mjDSBL_LIMIT) or int(m.opt.disableflags) & int(
                 mujoco.mjtDisableBit.mjDSBL_CONSTRAINT):
             return np.ones(x.shape[0], bool)
-        free = np.ones(x.shape[0], bool)
+        inside = np.ones(x.shape[0], bool)
         for j in np.flatnonzero(m.jnt_limited):
             q = x[:, m.jnt_qposadr[j]]
             low, high = m.jnt_range[j]
-            free &= (q - low > m.jnt_margin[j]) & (high - q > m.jnt_margin[j])
-        return free
+            inside &= (q - low > m.jnt_margin[j]) & (high - q > m.jnt_margin[j])
+        return inside
 
     @functools.cached_property
     def ignorable_coordinates(self) -> tuple[int, ...]:
@@ -218,9 +218,9 @@ class MujocoSystem:
         flex, spatial tendons, plugins or site / body / slider-crank transmissions, and the joint itself
         unlimited, without stiffness or friction loss, not in a tendon and not driven by an actuator.
         Gravity, wind and the fluid model are the same everywhere. Perturbing such a coordinate by d shifts
-        the next state by d in that coordinate only, so its column of A_t is the unit vector, exactly up to
-        rounding (measured on the swimmers: 2e-9 against perturbations of 1e-4): identification need not
-        perturb it. A conservative test of the model alone; () when in doubt."""
+        the next state by d in that coordinate only, so its column of A_t is the unit vector up to rounding
+        (docs/design-ilqr.md): identification need not perturb it. A conservative test of the model alone;
+        () when in doubt."""
         m, flags = self.model, int(self.model.opt.disableflags)
         collide = (m.geom_contype[:, None] & m.geom_conaffinity[None, :]) | (m.geom_conaffinity[:, None] & m.geom_contype[None, :])
         contacts = not (flags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT)) and (m.npair > 0 or bool(np.any(collide)))
@@ -239,8 +239,7 @@ class MujocoSystem:
             body, kind = int(m.jnt_bodyid[j]), int(m.jnt_type[j])
             if m.body_parentid[body] != 0 or j in driven or j in in_tendon:
                 continue
-            before = [k for k in range(m.body_jntadr[body], j)]
-            if any(int(m.jnt_type[k]) != int(mujoco.mjtJoint.mjJNT_SLIDE) for k in before):
+            if any(int(m.jnt_type[k]) != int(mujoco.mjtJoint.mjJNT_SLIDE) for k in range(m.body_jntadr[body], j)):
                 continue
             if m.jnt_limited[j] or m.jnt_stiffness[j] != 0:
                 continue
