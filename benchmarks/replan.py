@@ -144,6 +144,8 @@ def markdown(records: list[dict], meta: dict) -> str:
                 f"{wins}; <= the best RL algorithm at every level: {r['wins_vs_best_rl']}.", ""]
     out.append(f"Machine: {meta['machine']}; load average at start {meta['load_start']:.2f}, at end {meta['load_end']:.2f}. "
                f"Command: `{meta['command']}`.")
+    if meta.get("note"):
+        out += ["", meta["note"]]
     return "\n".join(out) + "\n"
 
 
