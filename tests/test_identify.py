@@ -229,6 +229,11 @@ def test_structured_identification_matches_the_generic_one_with_fewer_rollouts(n
         exact = system.restarts_exactly_at(system.state_of(full[:-1]))
         assert 0 < exact.sum() < task.horizon  # the random controls push some joints onto their limits
         np.testing.assert_array_equal(system.step(full[:-1][exact], u[exact]), system.state_of(full[1:][exact]))
+        # iLQR's nominals come from the compiled closed loop (its line search): the same there
+        out, applied = system.closed_loop(full[0], u[None], None, system.state_of(full[:-1]), task.control_low,
+                                          task.control_high)
+        cl, ok = out.full[0], system.restarts_exactly_at(out.x[0, :-1])
+        np.testing.assert_array_equal(system.step(cl[:-1][ok], applied[0][ok]), out.x[0, 1:][ok])
         half = 0.5 * (task.control_high - task.control_low)
         fits, sizes = [], []
         for structure in (False, True):
@@ -250,3 +255,38 @@ def test_structured_identification_matches_the_generic_one_with_fewer_rollouts(n
             assert np.abs(B[t] - Bref).max() < 2e-5 * np.abs(Bref).max(), t
     n = system.nx + task.nu
     assert sizes == [(n + 1) * task.horizon, (n - 2) * task.horizon + int((~exact).sum())]
+
+
+FREE_FLYER = """
+<mujoco><option timestep="0.01" gravity="0 0 -1" density="1000"><flag contact="disable"/></option><worldbody>
+  <body name="base" pos="0 0 1"><freejoint/><geom type="box" size="0.1 0.05 0.03" mass="1"/>
+    <body pos="0.1 0 0"><joint name="a" axis="0 0 1" range="-1 1"/><geom type="capsule" fromto="0 0 0 0.2 0 0" size="0.02"/>
+      <body pos="0.2 0 0"><joint name="b" axis="0 1 0"/><geom type="capsule" fromto="0 0 0 0.2 0 0" size="0.02"/></body>
+    </body>
+  </body>
+</worldbody><actuator><motor joint="a" ctrlrange="-1 1"/><motor joint="b" ctrlrange="-1 1"/></actuator></mujoco>"""
+
+
+def test_a_free_joints_translation_is_ignorable_and_identified_as_exactly_as_the_rest():
+    # A model no built-in resembles: a two-link arm on a free-floating base (quaternion state) in a fluid
+    # under gravity, contacts off. Its three translations are found ignorable; the structured fit is as close
+    # to MuJoCo's own derivatives as the generic one, with 3 of 18 directions fewer per step.
+    from d2c.identify import plan_perturbations
+    from d2c.system import MujocoSystem
+
+    model = mujoco.MjModel.from_xml_string(FREE_FLYER)
+    system = MujocoSystem(model, 1)
+    assert system.ignorable_coordinates == (0, 1, 2)
+    T, box = 50, np.ones(2)
+    u = 0.8 * np.tanh(np.random.default_rng(0).standard_normal((T, 2)))
+    full = system.rollout_full(system.full_state(np.concatenate([model.qpos0, np.zeros(model.nv)])[None]), u).full[0]
+    x = system.state_of(full)
+    for structure in (False, True):
+        plan = plan_perturbations(system, full, u, rng=np.random.default_rng(5), sigma_x=1e-7, sigma_u=1e-7,
+                                  control_low=-box, control_high=box, central=False, structure=structure)
+        A, B = identify_ltv(*plan.finish(system, system.step(plan.starts, plan.controls)), ignorable=plan.ignorable)
+        assert plan.rollouts <= (19 if not structure else 16) * T
+        for t in (0, 10, 25, 49):
+            Aref, Bref = _control_step_jacobians(model, 1, x[t], u[t])
+            assert np.abs(A[t] - Aref).max() < 5e-6 * (1 + np.abs(Aref).max()), (structure, t)
+            assert np.abs(B[t] - Bref).max() < 2e-5 * np.abs(Bref).max(), (structure, t)
