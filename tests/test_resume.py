@@ -169,3 +169,29 @@ def test_checkpoints_are_throttled_and_flushed(tmp_path: Path) -> None:
     assert np.array_equal(decode(tmp_path / "run" / CHECKPOINT_FILE)[1]["u"], np.full(3, 3.0))
     ckpt.flush()  # nothing pending: no rewrite
     assert ckpt.writes == 2
+
+
+def test_a_checkpoint_of_a_d2c_with_other_optimiser_defaults_is_refused(tmp_path: Path) -> None:
+    """A new default that changes a run's path (iLQR's momentum, the structured identification) would
+    resume an old checkpoint into another run; the checkpoint records them and a mismatch is refused."""
+    from d2c import tasks
+    from d2c.checkpoint import FORMAT, encode
+    from d2c.fileio import write_npz
+    from d2c.train import TrainError, _resume_state
+
+    task = tasks.load("pendulum")
+    config = TrainConfig(task="pendulum", starts=1, warm_start="none", max_iterations=3)
+    states: list[dict] = []
+    train(task, config, checkpoint=states.append)
+    meta = checkpoint_meta(task, config)
+    assert meta["defaults"] == {"momentum": [2.0], "id_structure": True}
+    path = tmp_path / CHECKPOINT_FILE
+    write_npz(path, encode({"format": FORMAT, **meta}, states[1]))
+    assert _resume_state(path, task, config, tmp_path)["iteration"] == states[1]["iteration"]
+    write_npz(path, encode({"format": FORMAT, **meta, "defaults": {"momentum": [], "id_structure": False}},
+                           states[1]))
+    with pytest.raises(TrainError, match=r"optimiser defaults were .*'id_structure': False.*start over with --overwrite"):
+        _resume_state(path, task, config, tmp_path)
+    old = {k: v for k, v in meta.items() if k != "defaults"}  # written before the record existed
+    write_npz(path, encode({"format": FORMAT, **old}, states[1]))
+    assert _resume_state(path, task, config, tmp_path) is not None

@@ -331,11 +331,23 @@ def _comparable(config: TrainConfig) -> dict[str, Any]:
     return {k: v for k, v in asdict(config).items() if k not in _FREE_OPTIONS}
 
 
+# The optimiser's own defaults that change the path of a run; a d2c whose defaults differ would resume a
+# checkpoint into another run than the one it continues (e.g. iLQR's momentum and structured identification,
+# both new defaults of 2026-12-22).
+_PATH_DEFAULTS = ("momentum", "id_structure")
+
+
+def _path_defaults(config: TrainConfig) -> dict[str, Any]:
+    opts = method_options(config)[1]
+    return {k: (list(v) if isinstance(v, tuple) else v) for k in _PATH_DEFAULTS if hasattr(opts, k)
+            for v in [getattr(opts, k)]}
+
+
 def checkpoint_meta(task: Task, config: TrainConfig) -> dict[str, Any]:
     """What a checkpoint stores besides the optimiser state: enough to refuse a resume
     that would not continue the same run."""
     return {"method": config.method, "config": _comparable(config), "fingerprint": rundir.task_fingerprint(task),
-            "task": task.name}
+            "task": task.name, "defaults": _path_defaults(config)}
 
 
 def resume_command(config: TrainConfig, out: Path) -> str:
@@ -366,6 +378,13 @@ def _resume_state(path: Path, task: Task, config: TrainConfig, out: Path) -> dic
                 f"{path} was written with {flag} {saved.get(k)}, not {now.get(k)}; resume with the same options "
                 f"({resume_command(same, out)}) or start over with --overwrite"
             )
+    # (Checkpoints of a d2c from before this record have none; they resume as before.)
+    if "defaults" in meta and meta["defaults"] != _path_defaults(config):
+        raise TrainError(
+            f"{path} was written by a d2c whose optimiser defaults were {meta['defaults']}, this one's are "
+            f"{_path_defaults(config)}: resuming would not continue the same run; start over with --overwrite "
+            "(or resume with the d2c that wrote it)"
+        )
     # The cap only says when to stop: any cap the checkpoint has not passed continues the same run.
     cap, at = method_options(config)[1].max_iterations, _stage_iterations(state)
     # In the unwrapped stage, which has its own cap (not the sampled race after a plateau: one stage).
