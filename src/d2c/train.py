@@ -331,16 +331,19 @@ def _comparable(config: TrainConfig) -> dict[str, Any]:
     return {k: v for k, v in asdict(config).items() if k not in _FREE_OPTIONS}
 
 
-# The optimiser's own defaults that change the path of a run; a d2c whose defaults differ would resume a
-# checkpoint into another run than the one it continues (e.g. iLQR's momentum and structured identification,
-# both new defaults of 2026-12-22).
+# Optimiser options whose library default changes the path of a run: a d2c with other defaults would resume
+# a checkpoint into another run than the one it continues.
 _PATH_DEFAULTS = ("momentum", "id_structure")
 
 
 def _path_defaults(config: TrainConfig) -> dict[str, Any]:
-    opts = method_options(config)[1]
-    return {k: (list(v) if isinstance(v, tuple) else v) for k in _PATH_DEFAULTS if hasattr(opts, k)
-            for v in [getattr(opts, k)]}
+    """The resolved values of _PATH_DEFAULTS for ``config`` (tuples as lists, as the checkpoint stores them)."""
+    opts, out = method_options(config)[1], {}
+    for k in _PATH_DEFAULTS:
+        if hasattr(opts, k):
+            v = getattr(opts, k)
+            out[k] = list(v) if isinstance(v, tuple) else v
+    return out
 
 
 def checkpoint_meta(task: Task, config: TrainConfig) -> dict[str, Any]:
