@@ -21,7 +21,8 @@ built-in uses, or uses differently, and were not used to choose any default:
   initial controls never touch the spinner, a plateau for a local method;
 - ``reacher``: the suite's two-link reacher, fingertip from the stretched-out
   arm to a point on the other side of the shoulder in 60 x 0.02 s (its wrist is
-  limited, so the identification cannot reuse the nominal's steps);
+  limited, so the identification reuses the nominal's steps only where no limit
+  is active);
 - ``point_mass``: the suite's point mass driven through its two tendons, from
   near one corner of its box to the middle in 150 x 0.02 s (joint limits at
   the walls; its +-0.1 N against a damping of 1 N s/m make it slow).
