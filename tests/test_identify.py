@@ -210,6 +210,15 @@ def test_ignorable_coordinates_are_found_only_where_nothing_can_see_the_position
     assert found(off, joints='<joint type="slide" axis="1 0 0" range="-1 1"/>') == ()  # its own limit
     assert found(off, joints='<joint type="slide" axis="1 0 0" stiffness="1"/>') == ()  # a spring to a position
     assert found(off, joints='<freejoint/>') == (0, 1, 2)  # a free joint's translation
+    # contacts on, but nothing it could touch: no floor to collide with is the same as no contacts
+    assert MujocoSystem(mujoco.MjModel.from_xml_string(FLOATING.format(option="", joints=SLIDES, elbow="").replace(
+        '<geom name="floor" type="plane" size="5 5 0.1"/>', ''))).ignorable_coordinates == (0, 1)
+    # a motor on the slide: its force does not depend on where the body is; a position servo's does
+    motor = FLOATING.format(option=off, joints=SLIDES, elbow="").replace(
+        "</actuator>", '<motor joint="x" ctrlrange="-1 1"/></actuator>')
+    assert MujocoSystem(mujoco.MjModel.from_xml_string(motor)).ignorable_coordinates == (0, 1)
+    servo = motor.replace('<motor joint="x" ctrlrange="-1 1"/>', '<position joint="x" kp="10" ctrlrange="-1 1"/>')
+    assert MujocoSystem(mujoco.MjModel.from_xml_string(servo)).ignorable_coordinates == (1,)
     assert tasks.load("swimmer3").system(1).ignorable_coordinates == (0, 1)
     for name in ("pendulum", "cartpole", "acrobot", "fish"):  # fixed bases, the cart's rail, the fish's contacts
         assert tasks.load(name).system(1).ignorable_coordinates == (), name

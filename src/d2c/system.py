@@ -210,29 +210,56 @@ class MujocoSystem:
         return inside
 
     @functools.cached_property
+    def _may_touch(self) -> bool:
+        """Whether any contact can happen: contacts enabled, and an explicit pair, or two geoms whose contype /
+        conaffinity match on different rigid bodies that MuJoCo does not filter (a body and its parent, unless
+        the parent is the world or parent filtering is off). Conservative: exclusions are not read."""
+        m = self.model
+        flags = int(m.opt.disableflags)
+        if flags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT):
+            return False
+        if m.npair > 0:
+            return True
+        match = (m.geom_contype[:, None] & m.geom_conaffinity[None, :]) | (m.geom_conaffinity[:, None] & m.geom_contype[None, :])
+        weld = m.body_weldid[m.geom_bodyid]
+        parent = m.body_weldid[m.body_parentid[weld]]
+        filtered = weld[:, None] == weld[None, :]
+        if not flags & int(mujoco.mjtDisableBit.mjDSBL_FILTERPARENT):
+            family = (weld[:, None] == parent[None, :]) | (parent[:, None] == weld[None, :])
+            filtered |= family & (weld[:, None] != 0) & (weld[None, :] != 0)
+        return bool(np.any(match.astype(bool) & ~filtered))
+
+    @functools.cached_property
     def ignorable_coordinates(self) -> tuple[int, ...]:
         """Tangent indices of position coordinates the dynamics provably do not depend on (cyclic coordinates):
         the translations of a free-floating base in a uniform world, i.e. slide joints of a body attached to
         the world and preceded on it only by slides, and a free joint's translation, when nothing can see
         where the body is: no contacts (disabled, or no geom pair can collide), no equality constraints,
         flex, spatial tendons, plugins or site / body / slider-crank transmissions, and the joint itself
-        unlimited, without stiffness or friction loss, not in a tendon and not driven by an actuator.
+        unlimited, without stiffness or friction loss, not in a tendon and driven by no actuator whose force
+        depends on its length (motors may drive it).
         Gravity, wind and the fluid model are the same everywhere. Perturbing such a coordinate by d shifts
         the next state by d in that coordinate only, so its column of A_t is the unit vector up to rounding
         (docs/design-ilqr.md): identification need not perturb it. A conservative test of the model alone;
         () when in doubt."""
         m, flags = self.model, int(self.model.opt.disableflags)
-        collide = (m.geom_contype[:, None] & m.geom_conaffinity[None, :]) | (m.geom_conaffinity[:, None] & m.geom_contype[None, :])
-        contacts = not (flags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT)) and (m.npair > 0 or bool(np.any(collide)))
         site_like = [int(mujoco.mjtTrn.mjTRN_SITE), int(mujoco.mjtTrn.mjTRN_BODY), int(mujoco.mjtTrn.mjTRN_SLIDERCRANK)]
         spatial = bool(np.any(m.wrap_type[:m.nwrap] != int(mujoco.mjtWrap.mjWRAP_JOINT))) if m.nwrap else False
-        if (contacts or m.neq or getattr(m, "nflex", 0) or getattr(m, "nplugin", 0) or spatial
+        if (self._may_touch or m.neq or getattr(m, "nflex", 0) or getattr(m, "nplugin", 0) or spatial
                 or np.any(np.isin(m.actuator_trntype, site_like))):
             return ()
+        # A joint actuator sees the joint's position only through its length, i.e. if its gain or bias has a
+        # length term (a position servo, a muscle); a motor's force does not depend on where the body is.
+        fixed, affine = int(mujoco.mjtGain.mjGAIN_FIXED), int(mujoco.mjtGain.mjGAIN_AFFINE)
+        no_bias, affine_bias = int(mujoco.mjtBias.mjBIAS_NONE), int(mujoco.mjtBias.mjBIAS_AFFINE)
         driven = set()
         for a in range(m.nu):
             if m.actuator_trntype[a] in (int(mujoco.mjtTrn.mjTRN_JOINT), int(mujoco.mjtTrn.mjTRN_JOINTINPARENT)):
-                driven.add(int(m.actuator_trnid[a, 0]))
+                gain, bias = int(m.actuator_gaintype[a]), int(m.actuator_biastype[a])
+                gain_ok = gain == fixed or (gain == affine and m.actuator_gainprm[a, 1] == 0)
+                bias_ok = bias == no_bias or (bias == affine_bias and m.actuator_biasprm[a, 1] == 0)
+                if not (gain_ok and bias_ok):
+                    driven.add(int(m.actuator_trnid[a, 0]))
         in_tendon = {int(m.wrap_objid[w]) for w in range(m.nwrap)}  # every wrap is a joint here
         out = []
         for j in range(m.njnt):
