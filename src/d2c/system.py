@@ -175,7 +175,7 @@ class MujocoSystem:
         """Whether joint limits of hinge and slide joints are the only constraints that can ever be active,
         and one physics step per control step: then which constraints a control step has is fixed by its
         start state (see :meth:`restarts_exactly_at`)."""
-        m, flags = self.model, int(self.model.opt.disableflags)
+        m = self.model
         sleep = getattr(mujoco.mjtEnableBit, "mjENBL_SLEEP", None)
         if self.substeps != 1 or (sleep is not None and int(m.opt.enableflags) & int(sleep)):
             return False
@@ -183,7 +183,7 @@ class MujocoSystem:
         return bool(
             m.neq == 0 and getattr(m, "nflex", 0) == 0 and not np.any(m.tendon_limited)
             and not np.any(m.dof_frictionloss) and not np.any(m.tendon_frictionloss)
-            and flags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT) and np.all(hinge_slide[m.jnt_limited.astype(bool)])
+            and not self._may_touch and np.all(hinge_slide[m.jnt_limited.astype(bool)])
         )
 
     def restarts_exactly_at(self, x: np.ndarray) -> np.ndarray:
@@ -242,7 +242,7 @@ class MujocoSystem:
         the next state by d in that coordinate only, so its column of A_t is the unit vector up to rounding
         (docs/design-ilqr.md): identification need not perturb it. A conservative test of the model alone;
         () when in doubt."""
-        m, flags = self.model, int(self.model.opt.disableflags)
+        m = self.model
         site_like = [int(mujoco.mjtTrn.mjTRN_SITE), int(mujoco.mjtTrn.mjTRN_BODY), int(mujoco.mjtTrn.mjTRN_SLIDERCRANK)]
         spatial = bool(np.any(m.wrap_type[:m.nwrap] != int(mujoco.mjtWrap.mjWRAP_JOINT))) if m.nwrap else False
         if (self._may_touch or m.neq or getattr(m, "nflex", 0) or getattr(m, "nplugin", 0) or spatial
