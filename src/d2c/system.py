@@ -159,16 +159,26 @@ class MujocoSystem:
         friction loss, flex or contacts) or the solver's warmstart is off: the warmstart is the one thing
         a step reads that a full physics state does not hold. A conservative test of the model alone."""
         m, flags = self.model, int(self.model.opt.disableflags)
-        sleep = getattr(mujoco.mjtEnableBit, "mjENBL_SLEEP", None)
-        if sleep is not None and int(m.opt.enableflags) & int(sleep):
-            return False  # which trees sleep, and since when, is not part of a full physics state either
+        if self._sleeps:
+            return False
         if flags & int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT) or flags & int(mujoco.mjtDisableBit.mjDSBL_WARMSTART):
             return True
-        return bool(
-            m.neq == 0 and getattr(m, "nflex", 0) == 0 and not np.any(m.jnt_limited) and not np.any(m.tendon_limited)
-            and not np.any(m.dof_frictionloss) and not np.any(m.tendon_frictionloss)
-            and flags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
-        )
+        return bool(self._only_limits_and_contacts and not np.any(m.jnt_limited)
+                    and flags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT))
+
+    @functools.cached_property
+    def _sleeps(self) -> bool:
+        """Whether trees may sleep: which trees sleep, and since when, is not part of a full physics state."""
+        sleep = getattr(mujoco.mjtEnableBit, "mjENBL_SLEEP", None)
+        return sleep is not None and bool(int(self.model.opt.enableflags) & int(sleep))
+
+    @functools.cached_property
+    def _only_limits_and_contacts(self) -> bool:
+        """Whether joint limits and contacts are the only constraints the model can have (no equality, flex,
+        tendon limit or friction loss)."""
+        m = self.model
+        return bool(m.neq == 0 and getattr(m, "nflex", 0) == 0 and not np.any(m.tendon_limited)
+                    and not np.any(m.dof_frictionloss) and not np.any(m.tendon_frictionloss))
 
     @functools.cached_property
     def _limit_only(self) -> bool:
@@ -176,15 +186,11 @@ class MujocoSystem:
         and one physics step per control step: then which constraints a control step has is fixed by its
         start state (see :meth:`restarts_exactly_at`)."""
         m = self.model
-        sleep = getattr(mujoco.mjtEnableBit, "mjENBL_SLEEP", None)
-        if self.substeps != 1 or (sleep is not None and int(m.opt.enableflags) & int(sleep)):
+        if self.substeps != 1 or self._sleeps:
             return False
         hinge_slide = np.isin(m.jnt_type, [int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)])
-        return bool(
-            m.neq == 0 and getattr(m, "nflex", 0) == 0 and not np.any(m.tendon_limited)
-            and not np.any(m.dof_frictionloss) and not np.any(m.tendon_frictionloss)
-            and not self._may_touch and np.all(hinge_slide[m.jnt_limited.astype(bool)])
-        )
+        return bool(self._only_limits_and_contacts and not self._may_touch
+                    and np.all(hinge_slide[m.jnt_limited.astype(bool)]))
 
     def restarts_exactly_at(self, x: np.ndarray) -> np.ndarray:
         """(N,) bool for states x (N, nq+nv): whether one control step restarted from x (a full physics state
@@ -199,8 +205,7 @@ class MujocoSystem:
         if not self._limit_only:
             return np.zeros(x.shape[0], bool)
         m = self.model
-        if int(m.opt.disableflags) & int(mujoco.mjtDisableBit.mjDSBL_LIMIT) or int(m.opt.disableflags) & int(
-                mujoco.mjtDisableBit.mjDSBL_CONSTRAINT):
+        if int(m.opt.disableflags) & int(mujoco.mjtDisableBit.mjDSBL_LIMIT):  # (constraints off: restarts_exactly)
             return np.ones(x.shape[0], bool)
         inside = np.ones(x.shape[0], bool)
         for j in np.flatnonzero(m.jnt_limited):

@@ -382,10 +382,11 @@ def _resume_state(path: Path, task: Task, config: TrainConfig, out: Path) -> dic
                 f"({resume_command(same, out)}) or start over with --overwrite"
             )
     # (Checkpoints of a d2c from before this record have none; they resume as before.)
-    if "defaults" in meta and meta["defaults"] != _path_defaults(config):
+    defaults = _path_defaults(config)
+    if "defaults" in meta and meta["defaults"] != defaults:
         raise TrainError(
             f"{path} was written by a d2c whose optimiser defaults were {meta['defaults']}, this one's are "
-            f"{_path_defaults(config)}: resuming would not continue the same run; start over with --overwrite "
+            f"{defaults}: resuming would not continue the same run; start over with --overwrite "
             "(or resume with the d2c that wrote it)"
         )
     # The cap only says when to stop: any cap the checkpoint has not passed continues the same run.
