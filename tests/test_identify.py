@@ -184,6 +184,103 @@ def test_known_columns_of_ignorable_coordinates_are_not_fitted():
         identify_ltv(dX, dU, dXn, ignorable=(5,))
 
 
+def test_a_known_direction_gives_its_column_from_the_others():
+    # Pure math: A_t W_t = Y_t is known with W_t = e_2 + (entries on coordinates 3 and 4), so data that never
+    # perturb coordinate 2 (nor the ignorable 0) determine A_t, B_t exactly with nx + nu - 2 samples.
+    rng = np.random.default_rng(8)
+    N, T, nx, nu = 5, 6, 5, 2
+    A = rng.standard_normal((T, nx, nx))
+    A[:, :, 0] = np.eye(nx)[:, 0]
+    B = rng.standard_normal((T, nx, nu))
+    W = np.zeros((T, nx))
+    W[:, 2] = 1.0
+    W[:, 3:] = rng.standard_normal((T, 2))
+    Y = np.einsum("tij,tj->ti", A, W)
+    dX = rng.standard_normal((N, T, nx))
+    dX[..., [0, 2]] = 0.0
+    dU = rng.standard_normal((N, T, nu))
+    dXn = np.einsum("tij,ntj->nti", A, dX) + np.einsum("tij,ntj->nti", B, dU)
+    Ah, Bh = identify_ltv(dX, dU, dXn, ignorable=(0,), known_direction=(2, W, Y))
+    np.testing.assert_allclose(Ah, A, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(Bh, B, rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="at least 6"):
+        identify_ltv(dX, dU, dXn, ignorable=(0,))  # without the direction, column 2 is one more unknown
+    bad = dX.copy()
+    bad[0, 0, 2] = 1e-3
+    with pytest.raises(ValueError, match="perturb coordinate 2"):
+        identify_ltv(bad, dU, dXn, ignorable=(0,), known_direction=(2, W, Y))
+    with pytest.raises(ValueError, match=r"W\[:, 2\] == 1"):
+        identify_ltv(dX, dU, dXn, ignorable=(0,), known_direction=(2, 2 * W, Y))
+    with pytest.raises(ValueError, match="not ignorable"):
+        identify_ltv(dX, dU, dXn, ignorable=(0,), known_direction=(0, W, Y))
+
+
+PLANAR = """
+<mujoco><option timestep="0.005" density="1000" {option}><flag contact="disable"/></option><worldbody>
+  <body name="base" pos="0.3 -0.2 0.5" {quat}>
+    <joint name="s1" type="slide" axis="{a1}" {slide}/><joint name="s2" type="slide" axis="{a2}"/>
+    <joint name="turn" type="hinge" axis="{n}" pos="0.05 0.1 0" {hinge}/>
+    <geom type="box" size="0.2 0.06 0.03" mass="1"/>
+    <body pos="0.2 0 0"><joint name="a" axis="{n}" range="-1 1"/><geom type="capsule" fromto="0 0 0 0.25 0 0" size="0.03"/>
+      <body pos="0.25 0 0"><joint name="b" axis="{n}"/><geom type="capsule" fromto="0 0 0 0.2 0 0" size="0.02"/></body>
+    </body>
+  </body>
+</worldbody><actuator><motor joint="a" ctrlrange="-1 1"/><motor joint="b" ctrlrange="-1 1"/>{actuator}</actuator></mujoco>"""
+
+
+def _planar(option="", quat="", a1="1 1 0", a2="-1 1 0", n="0 0 1", slide="", hinge="", actuator=""):
+    from d2c.system import MujocoSystem
+
+    return MujocoSystem(mujoco.MjModel.from_xml_string(PLANAR.format(
+        option=option, quat=quat, a1=a1, a2=a2, n=n, slide=slide, hinge=hinge, actuator=actuator)), 1)
+
+
+def test_a_planar_bases_rotation_is_found_only_where_it_is_a_symmetry():
+    assert _planar().planar_rotation is not None  # slides along the diagonals, hinge off the body's origin
+    rot = _planar(a1="-1 1 0", a2="1 1 0").planar_rotation  # the other handedness: the generator's sign
+    np.testing.assert_allclose(rot.generator, [[0, 1], [-1, 0]], atol=1e-12)
+    # turned in a plane that contains gravity: a symmetry only without gravity
+    vertical = dict(a1="1 0 0", a2="0 0 1", n="0 1 0")
+    assert _planar(**vertical).planar_rotation is None
+    assert _planar(option='gravity="0 0 0"', **vertical).planar_rotation is not None
+    assert _planar(quat='euler="90 0 0"', option='gravity="0 0 0"').planar_rotation is not None
+    assert _planar(option='wind="0.5 0 0"').planar_rotation is None  # a wind in the plane
+    assert _planar(option='wind="0 0 0.5"').planar_rotation is not None  # along the axis
+    assert _planar(slide='damping="0.1"').planar_rotation is None  # anisotropic base
+    assert _planar(hinge='range="-1 1"').planar_rotation is None
+    assert _planar(hinge='stiffness="1"').planar_rotation is None
+    assert _planar(actuator='<motor joint="s1" ctrlrange="-1 1"/>').planar_rotation is None  # a world-axis force
+    assert _planar(actuator='<motor joint="turn" ctrlrange="-1 1"/>').planar_rotation is not None  # a torque turns
+    assert _planar(a2="0 1 0").planar_rotation is None  # slides not orthogonal
+    assert _planar(n="0 1 1").planar_rotation is None  # hinge not normal to them
+    for name in ("pendulum", "cartpole", "acrobot", "fish"):
+        assert tasks.load(name).system(1).planar_rotation is None, name
+
+
+def test_a_planar_bases_rotation_gives_the_hinges_column():
+    # The structured fit (the hinge unperturbed, its column from the turn) against MuJoCo's own derivatives,
+    # on a random nominal of the planar arm above and with the other handedness.
+    from d2c.identify import plan_perturbations
+
+    for kw in ({}, dict(a1="-1 1 0", a2="1 1 0")):
+        system = _planar(**kw)
+        model, T, box = system.model, 40, np.ones(2)
+        assert system.ignorable_coordinates == (0, 1) and system.planar_rotation.hinge == 2
+        u = 0.8 * np.tanh(np.random.default_rng(3).standard_normal((T, 2)))
+        x0 = np.concatenate([[0.1, -0.2, 0.7, 0.3, -0.4], [0.3, -0.5, 1.1, 0.2, -0.3]])
+        full = system.rollout_full(system.full_state(x0[None]), u).full[0]
+        x = system.state_of(full)
+        plan = plan_perturbations(system, full, u, rng=np.random.default_rng(5), sigma_x=1e-7, sigma_u=1e-7,
+                                  control_low=-box, control_high=box, central=False, structure=True)
+        assert not np.any(plan.dX[..., :3])  # neither the slides nor the hinge are perturbed
+        A, B = plan.identify(system, system.step(plan.starts, plan.controls))
+        for t in (0, 13, 27, 39):
+            Aref, Bref = _control_step_jacobians(model, 1, x[t], u[t])
+            assert np.abs(A[t, :, 2] - Aref[:, 2]).max() < 5e-6 * (1 + np.abs(Aref).max()), t
+            assert np.abs(A[t] - Aref).max() < 5e-6 * (1 + np.abs(Aref).max()), t
+            assert np.abs(B[t] - Bref).max() < 2e-5 * np.abs(Bref).max(), t
+
+
 FLOATING = """
 <mujoco><option {option}/><worldbody>
   <geom name="floor" type="plane" size="5 5 0.1"/>
@@ -249,12 +346,12 @@ def test_structured_identification_matches_the_generic_one_with_fewer_rollouts(n
             plan = plan_perturbations(system, full, u, rng=np.random.default_rng(5), sigma_x=1e-7,
                                       sigma_u=1e-7 * half, control_low=task.control_low,
                                       control_high=task.control_high, central=False, structure=structure)
-            fits.append(identify_ltv(*plan.finish(system, system.step(plan.starts, plan.controls)),
-                                     ignorable=plan.ignorable))
+            fits.append(plan.identify(system, system.step(plan.starts, plan.controls)))
             sizes.append(plan.rollouts)
     (A0, B0), (A1, B1) = fits
     e = np.eye(system.nx)[:, :2]
     assert np.array_equal(A1[:, :, :2], np.broadcast_to(e, A1[:, :, :2].shape))
+    assert system.planar_rotation is not None and system.planar_rotation.hinge == 2  # the root's turn
     # Both as close to MuJoCo's own derivatives as the identification test above asks.
     x = system.state_of(full)
     for t in np.linspace(0, task.horizon - 1, 7).astype(int):
@@ -263,7 +360,7 @@ def test_structured_identification_matches_the_generic_one_with_fewer_rollouts(n
             assert np.abs(A[t] - Aref).max() < 5e-5 * (1 + np.abs(Aref).max()), t
             assert np.abs(B[t] - Bref).max() < 2e-5 * np.abs(Bref).max(), t
     n = system.nx + task.nu
-    assert sizes == [(n + 1) * task.horizon, (n - 2) * task.horizon + int((~exact).sum())]
+    assert sizes == [(n + 1) * task.horizon, (n - 3) * task.horizon + int((~exact).sum())]
 
 
 FREE_FLYER = """
@@ -293,7 +390,7 @@ def test_a_free_joints_translation_is_ignorable_and_identified_as_exactly_as_the
     for structure in (False, True):
         plan = plan_perturbations(system, full, u, rng=np.random.default_rng(5), sigma_x=1e-7, sigma_u=1e-7,
                                   control_low=-box, control_high=box, central=False, structure=structure)
-        A, B = identify_ltv(*plan.finish(system, system.step(plan.starts, plan.controls)), ignorable=plan.ignorable)
+        A, B = plan.identify(system, system.step(plan.starts, plan.controls))
         assert plan.rollouts <= (19 if not structure else 16) * T
         for t in (0, 10, 25, 49):
             Aref, Bref = _control_step_jacobians(model, 1, x[t], u[t])

@@ -177,6 +177,7 @@ def test_a_checkpoint_of_a_d2c_with_other_optimiser_defaults_is_refused(tmp_path
     from d2c import tasks
     from d2c.checkpoint import FORMAT, encode
     from d2c.fileio import write_npz
+    from d2c.identify import STRUCTURE_KINDS
     from d2c.train import TrainError, _resume_state
 
     task = tasks.load("pendulum")
@@ -184,13 +185,18 @@ def test_a_checkpoint_of_a_d2c_with_other_optimiser_defaults_is_refused(tmp_path
     states: list[dict] = []
     train(task, config, checkpoint=states.append)
     meta = checkpoint_meta(task, config)
-    assert meta["defaults"] == {"momentum": [2.0], "id_structure": True}
+    assert meta["defaults"] == {"momentum": [2.0], "id_structure": list(STRUCTURE_KINDS)}
     path = tmp_path / CHECKPOINT_FILE
     write_npz(path, encode({"format": FORMAT, **meta}, states[1]))
     assert _resume_state(path, task, config, tmp_path)["iteration"] == states[1]["iteration"]
     write_npz(path, encode({"format": FORMAT, **meta, "defaults": {"momentum": [], "id_structure": False}},
                            states[1]))
     with pytest.raises(TrainError, match=r"optimiser defaults were .*'id_structure': False.*start over with --overwrite"):
+        _resume_state(path, task, config, tmp_path)
+    # a d2c whose structured identification knew less of the model (before the planar rotation)
+    write_npz(path, encode({"format": FORMAT, **meta, "defaults": {"momentum": [2.0], "id_structure": True}},
+                           states[1]))
+    with pytest.raises(TrainError, match=r"optimiser defaults were .*'id_structure': True"):
         _resume_state(path, task, config, tmp_path)
     old = {k: v for k, v in meta.items() if k != "defaults"}  # written before the record existed
     write_npz(path, encode({"format": FORMAT, **old}, states[1]))

@@ -19,11 +19,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from d2c.system import MujocoSystem
+from d2c.system import MujocoSystem, PlanarRotation
 
 
-def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray,
-                 ignorable: tuple[int, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
+# What plan_perturbations(structure=True) reads off the model; a checkpoint records it, since a d2c that
+# knows more of it identifies, and so optimises, along another path.
+STRUCTURE_KINDS = ("ignorable translations", "planar rotation", "per-step restart")
+
+
+def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray, ignorable: tuple[int, ...] = (),
+                 known_direction: tuple[int, np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares [A_t | B_t] = argmin sum_n ||dx_{t+1}^n - A_t dx_t^n - B_t du_t^n||^2.
 
     Solves every t at once with a batched QR factorisation of the (column-scaled)
@@ -40,6 +45,10 @@ def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray,
             ``MujocoSystem.ignorable_coordinates``): A_t e_j = e_j is known, so those
             columns are not fitted and the data need not perturb them (N >= nx + nu
             - len(ignorable) samples suffice).
+        known_direction: (j, W, Y) with W, Y (T, nx): A_t W_t = Y_t is known for every t (a symmetry of the
+            dynamics, e.g. ``MujocoSystem.planar_rotation``), W_t[j] = 1 and W_t's other entries on fitted or
+            ignorable coordinates. Column j is then not fitted (the data must not perturb coordinate j) but
+            follows from the others: A_t e_j = Y_t - A_t (W_t - e_j).
 
     Returns:
         A (T, nx, nx), B (T, nx, nu).
@@ -58,7 +67,17 @@ def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray,
     known = np.asarray(sorted(set(int(j) for j in ignorable)), dtype=int)
     if known.size and (known[0] < 0 or known[-1] >= nx):
         raise ValueError(f"ignorable state coordinates {known.tolist()} are not all in 0..{nx - 1}")
-    fitted = np.setdiff1d(np.arange(nx + nu), known)
+    unfitted = known
+    if known_direction is not None:
+        j, W, Y_known = int(known_direction[0]), np.asarray(known_direction[1], float), np.asarray(known_direction[2], float)
+        if not 0 <= j < nx or j in known:
+            raise ValueError(f"the known direction's coordinate {j} must be a state coordinate in 0..{nx - 1} and not ignorable")
+        if W.shape != (horizon, nx) or Y_known.shape != (horizon, nx) or not np.all(W[:, j] == 1.0):
+            raise ValueError(f"the known direction needs W, Y of shape ({horizon}, {nx}) with W[:, {j}] == 1")
+        if np.any(dX[:, :, j] != 0):
+            raise ValueError(f"the data perturb coordinate {j}, whose column the known direction gives; leave it unperturbed")
+        unfitted = np.union1d(known, [j])
+    fitted = np.setdiff1d(np.arange(nx + nu), unfitted)
     m = fitted.size
     if n < m:
         raise ValueError(f"{n} samples cannot determine A_t, B_t with {m} unknowns per row; use at least {m}")
@@ -81,13 +100,18 @@ def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray,
         raise ValueError("perturbation data are degenerate (regressors linearly dependent); use more or independent samples")
     pinv = np.linalg.solve(r, q.transpose(0, 2, 1)) / scale.transpose(0, 2, 1)  # (T or 1, m, N): R^-1 Q'
     theta = pinv @ Y  # (T, m, nx)
-    if not known.size:
+    if not unfitted.size:
         AB = theta.transpose(0, 2, 1)  # (T, nx, nx + nu)
         return AB[:, :, :nx].copy(), AB[:, :, nx:].copy()
     AB = np.zeros((horizon, nx, nx + nu))
     AB[:, :, fitted] = theta.transpose(0, 2, 1)
     AB[:, known, known] = 1.0
-    return AB[:, :, :nx].copy(), AB[:, :, nx:].copy()
+    A, B = AB[:, :, :nx].copy(), AB[:, :, nx:].copy()
+    if known_direction is not None:
+        rest = W.copy()
+        rest[:, j] = 0.0
+        A[:, :, j] = Y_known - np.einsum("tij,tj->ti", A, rest)  # column j of A is still zero here
+    return A, B
 
 
 def perturbation_directions(rng: np.random.Generator, n: int, dim: int, kind: str = "orthogonal") -> np.ndarray:
@@ -176,6 +200,10 @@ class PerturbationPlan:
     rerun: np.ndarray | None = None
     # state coordinates left unperturbed because A_t e_j = e_j is known (identify_ltv's ``ignorable``)
     ignorable: tuple[int, ...] = ()
+    # the model's rotation symmetry, whose hinge coordinate is left unperturbed too, and the nominal's
+    # states (T, nq+nv) it needs (identify_ltv's ``known_direction``)
+    rotation: PlanarRotation | None = None
+    x_nominal: np.ndarray | None = None
 
     @property
     def rollouts(self) -> int:
@@ -194,6 +222,23 @@ class PerturbationPlan:
             baseline[self.rerun] = x_end[:k]
             dX_next = system.diff(x_end[k:].reshape(n, horizon, -1), baseline[None])
         return self.dX, self.dU, dX_next
+
+    def identify(self, system: MujocoSystem, x_end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A (T, nx, nx), B (T, nx, nu) from the end states (M, nq+nv) of the planned rollouts, with what the
+        plan left unperturbed (:func:`identify_ltv`'s ``ignorable`` and ``known_direction``)."""
+        data = self.finish(system, x_end)
+        known = None
+        if self.rotation is not None:
+            assert self.x_nominal is not None
+            n, horizon = self.dX.shape[:2]
+            if self.central:  # the nominal's end states, to second order (only the slides' entries are read)
+                x_next = x_end.reshape(2, n, horizon, -1).mean(axis=(0, 1))
+            else:
+                assert self.baseline is not None and self.rerun is not None
+                x_next = self.baseline.copy()
+                x_next[self.rerun] = x_end[:self.rerun.size]
+            known = (self.rotation.hinge, *self.rotation.known_direction(self.x_nominal, x_next))
+        return identify_ltv(*data, ignorable=self.ignorable, known_direction=known)
 
 
 def _embed(Z: np.ndarray, columns: np.ndarray, width: int) -> np.ndarray:
@@ -233,7 +278,8 @@ def plan_perturbations(
     ``structure``: also use what the model says about its dynamics (docs/design-ilqr.md,
     "What the model says about its dynamics"): the coordinates of
     ``system.ignorable_coordinates`` are not perturbed (``plan.ignorable``, for
-    :func:`identify_ltv`; N defaults to nx + nu minus their number), and with forward
+    :func:`identify_ltv`; N defaults to nx + nu minus their number), nor the hinge of
+    ``system.planar_rotation`` (its column follows from the others, :meth:`PerturbationPlan.identify`), and with forward
     differences the nominal's own x_{t+1} is the baseline at every step whose state
     ``system.restarts_exactly_at`` (not only on models that always restart exactly).
     Without it the plan is the generic one, whatever the model.
@@ -241,7 +287,9 @@ def plan_perturbations(
     horizon, nu = u_nominal.shape
     nx = system.nx
     ignorable = tuple(system.ignorable_coordinates) if structure else ()
-    free = np.setdiff1d(np.arange(nx + nu), ignorable)
+    rotation = system.planar_rotation if structure else None
+    unperturbed = ignorable + ((rotation.hinge,) if rotation is not None else ())
+    free = np.setdiff1d(np.arange(nx + nu), unperturbed)
     n = samples or free.size
     sig = np.concatenate([np.broadcast_to(np.asarray(sigma_x, float), (nx,)), np.broadcast_to(np.asarray(sigma_u, float), (nu,))])
     if kind == "orthogonal":
@@ -250,12 +298,12 @@ def plan_perturbations(
         # factorised once by identify_ltv (a batched QR per t was 12 % of a
         # swimmer3 training).
         Z = perturbation_directions(rng, n, free.size, kind)
-        if ignorable:
+        if unperturbed:
             Z = _embed(Z, free, nx + nu)
         Z = np.broadcast_to(Z[:, None], (n, horizon, nx + nu))
     else:  # the paper's estimator: i.i.d. Gaussian samples at every t
         Z = perturbation_directions(rng, horizon * n, free.size, kind).reshape(horizon, n, free.size).transpose(1, 0, 2)
-        Z = np.clip(_embed(Z, free, nx + nu) if ignorable else Z, -4.0, 4.0)
+        Z = np.clip(_embed(Z, free, nx + nu) if unperturbed else Z, -4.0, 4.0)
     Z = Z * sig
     dX, dU = Z[..., :nx], Z[..., nx:]
     u_centre = np.asarray(u_nominal, float)
@@ -269,7 +317,8 @@ def plan_perturbations(
         starts = np.stack([system.with_x(full_nominal, system.add(x_nominal[None], s * dX)) for s in (1.0, -1.0)])
         controls = np.stack([u_centre[None] + s * dU for s in (1.0, -1.0)])  # (2, n, T, nu)
         return PerturbationPlan(dX=dX, dU=dU, starts=starts.reshape(-1, system.nstate),
-                                controls=controls.reshape(-1, nu), central=True, ignorable=ignorable)
+                                controls=controls.reshape(-1, nu), central=True, ignorable=ignorable,
+                                rotation=rotation, x_nominal=x_nominal)
     # Forward: the unperturbed step (the same for every sample: rolled out once, or the
     # nominal's own next state), then the perturbed ones.
     if reuse_nominal is None:  # the model's word, per step with ``structure``
@@ -285,4 +334,4 @@ def plan_perturbations(
                             .reshape(-1, system.nstate)])
     controls = np.concatenate([u_centre[rerun], (u_centre[None] + dU).reshape(-1, nu)])
     return PerturbationPlan(dX=dX, dU=dU, starts=starts, controls=controls, central=False, baseline=baseline,
-                            rerun=rerun, ignorable=ignorable)
+                            rerun=rerun, ignorable=ignorable, rotation=rotation, x_nominal=x_nominal)

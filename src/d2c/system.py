@@ -105,6 +105,47 @@ class Rollouts:
     diverged: np.ndarray
 
 
+@dataclass(frozen=True)
+class PlanarRotation:
+    """The rotation symmetry of a planar floating base (:attr:`MujocoSystem.planar_rotation`).
+
+    The base's first joints are two slides (tangent position indices ``slides``, velocities at ``nv + slides``,
+    qpos addresses ``slide_qpos``) and a hinge (tangent index ``hinge``) about the axis n normal to both.
+    Turning the whole system by d about n through the hinge's anchor at step t leaves the slides' positions
+    where they are, adds d to the hinge and turns the slides' velocity; turning the state at t + 1 about the
+    same line adds d to its hinge and turns its slide velocity and its slide displacement since t. The
+    dynamics commute with the turn, so for every t
+
+        A_t W_t = Y_t,   W_t = e_h + [G v_t on the slide velocities],
+                         Y_t = e_h + [G (s_{t+1} - s_t) on the slide positions] + [G v_{t+1} on the slide velocities],
+
+    with G (2, 2) the turn's generator in slide coordinates (``generator[i, k] = a_i . (n x a_k)``), s the
+    slides' positions and v their velocities. Since W_t - e_h lies on coordinates identified anyway, this gives
+    the hinge's column (:func:`d2c.identify.identify_ltv`'s ``known_direction``).
+    """
+
+    slides: tuple[int, int]
+    slide_qpos: tuple[int, int]
+    hinge: int
+    generator: np.ndarray
+    nq: int
+    nv: int
+
+    def known_direction(self, x: np.ndarray, x_next: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(W, Y), each (T, nx), from the nominal's states x (T, nq+nv) and x_next (T, nq+nv) (only the slides'
+        entries are read)."""
+        x, x_next = np.asarray(x, float), np.asarray(x_next, float)
+        qp, vel = list(self.slide_qpos), [self.nq + d for d in self.slides]
+        G = self.generator
+        W = np.zeros((x.shape[0], 2 * self.nv))
+        Y = np.zeros_like(W)
+        W[:, self.hinge] = Y[:, self.hinge] = 1.0
+        W[:, [self.nv + d for d in self.slides]] = x[:, vel] @ G.T
+        Y[:, list(self.slides)] = (x_next[:, qp] - x[:, qp]) @ G.T
+        Y[:, [self.nv + d for d in self.slides]] = x_next[:, vel] @ G.T
+        return W, Y
+
+
 class MujocoSystem:
     """A MuJoCo model stepped with a zero-order-hold control.
 
@@ -235,6 +276,47 @@ class MujocoSystem:
         return bool(np.any(match.astype(bool) & ~filtered))
 
     @functools.cached_property
+    def _uniform_world(self) -> bool:
+        """Whether nothing in the model can see where a floating base is or which way it faces, except through
+        its joints: no contact can happen, no equality, flex, plugin or spatial tendon, no site / body /
+        slider-crank transmission."""
+        m = self.model
+        site_like = [int(mujoco.mjtTrn.mjTRN_SITE), int(mujoco.mjtTrn.mjTRN_BODY), int(mujoco.mjtTrn.mjTRN_SLIDERCRANK)]
+        spatial = bool(np.any(m.wrap_type[:m.nwrap] != int(mujoco.mjtWrap.mjWRAP_JOINT))) if m.nwrap else False
+        return not (self._may_touch or m.neq or getattr(m, "nflex", 0) or getattr(m, "nplugin", 0) or spatial
+                    or np.any(np.isin(m.actuator_trntype, site_like)))
+
+    @functools.cached_property
+    def _actuated_joints(self) -> tuple[frozenset[int], frozenset[int]]:
+        """(joints some actuator drives, those of them driven by an actuator whose gain or bias has a length
+        term: a position servo, a muscle). A motor's force does not depend on where the joint is."""
+        m = self.model
+        fixed, affine = int(mujoco.mjtGain.mjGAIN_FIXED), int(mujoco.mjtGain.mjGAIN_AFFINE)
+        no_bias, affine_bias = int(mujoco.mjtBias.mjBIAS_NONE), int(mujoco.mjtBias.mjBIAS_AFFINE)
+        driven, by_length = set(), set()
+        for a in range(m.nu):
+            if m.actuator_trntype[a] in (int(mujoco.mjtTrn.mjTRN_JOINT), int(mujoco.mjtTrn.mjTRN_JOINTINPARENT)):
+                j = int(m.actuator_trnid[a, 0])
+                driven.add(j)
+                gain, bias = int(m.actuator_gaintype[a]), int(m.actuator_biastype[a])
+                gain_ok = gain == fixed or (gain == affine and m.actuator_gainprm[a, 1] == 0)
+                bias_ok = bias == no_bias or (bias == affine_bias and m.actuator_biasprm[a, 1] == 0)
+                if not (gain_ok and bias_ok):
+                    by_length.add(j)
+        return frozenset(driven), frozenset(by_length)
+
+    def _free_to_move(self, j: int) -> bool:
+        """Whether joint j is unlimited, without stiffness or friction loss, in no tendon and driven by no
+        actuator whose force depends on its length (in a uniform world, these are all that could tie the
+        dynamics to its position; a free joint's friction loss counts on its translation only)."""
+        m = self.model
+        dof = int(m.jnt_dofadr[j])
+        ndof = 3 if int(m.jnt_type[j]) in (int(mujoco.mjtJoint.mjJNT_FREE), int(mujoco.mjtJoint.mjJNT_BALL)) else 1
+        in_tendon = {int(m.wrap_objid[w]) for w in range(m.nwrap)}  # every wrap is a joint in a uniform world
+        return not (m.jnt_limited[j] or m.jnt_stiffness[j] != 0 or np.any(m.dof_frictionloss[dof:dof + ndof])
+                    or j in in_tendon or j in self._actuated_joints[1])
+
+    @functools.cached_property
     def ignorable_coordinates(self) -> tuple[int, ...]:
         """Tangent indices of position coordinates the dynamics provably do not depend on (cyclic coordinates):
         the translations of a free-floating base in a uniform world, i.e. slide joints of a body attached to
@@ -248,39 +330,64 @@ class MujocoSystem:
         (docs/design-ilqr.md): identification need not perturb it. A conservative test of the model alone;
         () when in doubt."""
         m = self.model
-        site_like = [int(mujoco.mjtTrn.mjTRN_SITE), int(mujoco.mjtTrn.mjTRN_BODY), int(mujoco.mjtTrn.mjTRN_SLIDERCRANK)]
-        spatial = bool(np.any(m.wrap_type[:m.nwrap] != int(mujoco.mjtWrap.mjWRAP_JOINT))) if m.nwrap else False
-        if (self._may_touch or m.neq or getattr(m, "nflex", 0) or getattr(m, "nplugin", 0) or spatial
-                or np.any(np.isin(m.actuator_trntype, site_like))):
+        if not self._uniform_world:
             return ()
-        # A joint actuator sees the joint's position only through its length, i.e. if its gain or bias has a
-        # length term (a position servo, a muscle); a motor's force does not depend on where the body is.
-        fixed, affine = int(mujoco.mjtGain.mjGAIN_FIXED), int(mujoco.mjtGain.mjGAIN_AFFINE)
-        no_bias, affine_bias = int(mujoco.mjtBias.mjBIAS_NONE), int(mujoco.mjtBias.mjBIAS_AFFINE)
-        driven = set()
-        for a in range(m.nu):
-            if m.actuator_trntype[a] in (int(mujoco.mjtTrn.mjTRN_JOINT), int(mujoco.mjtTrn.mjTRN_JOINTINPARENT)):
-                gain, bias = int(m.actuator_gaintype[a]), int(m.actuator_biastype[a])
-                gain_ok = gain == fixed or (gain == affine and m.actuator_gainprm[a, 1] == 0)
-                bias_ok = bias == no_bias or (bias == affine_bias and m.actuator_biasprm[a, 1] == 0)
-                if not (gain_ok and bias_ok):
-                    driven.add(int(m.actuator_trnid[a, 0]))
-        in_tendon = {int(m.wrap_objid[w]) for w in range(m.nwrap)}  # every wrap is a joint here
         out = []
         for j in range(m.njnt):
             body, kind = int(m.jnt_bodyid[j]), int(m.jnt_type[j])
-            if m.body_parentid[body] != 0 or j in driven or j in in_tendon:
+            if m.body_parentid[body] != 0 or not self._free_to_move(j):
                 continue
             if any(int(m.jnt_type[k]) != int(mujoco.mjtJoint.mjJNT_SLIDE) for k in range(m.body_jntadr[body], j)):
                 continue
-            if m.jnt_limited[j] or m.jnt_stiffness[j] != 0:
-                continue
             dof = int(m.jnt_dofadr[j])
-            if kind == int(mujoco.mjtJoint.mjJNT_SLIDE) and m.dof_frictionloss[dof] == 0:
+            if kind == int(mujoco.mjtJoint.mjJNT_SLIDE):
                 out.append(dof)
-            elif kind == int(mujoco.mjtJoint.mjJNT_FREE) and not np.any(m.dof_frictionloss[dof:dof + 3]):
+            elif kind == int(mujoco.mjtJoint.mjJNT_FREE):
                 out.extend(range(dof, dof + 3))
         return tuple(out)
+
+    @functools.cached_property
+    def planar_rotation(self) -> "PlanarRotation | None":
+        """The rotation symmetry of a planar floating base, if the model provably has one: a body attached to
+        the world whose first joints are two ignorable slides along orthogonal axes and a hinge about the axis
+        normal to both, free to move (as the slides), with every joint of the model in that body's subtree,
+        gravity and wind along the hinge axis (or zero), no actuator on the slides and the same damping and
+        armature on both (an isotropic base). Then turning the whole system about the hinge axis turns its
+        motion with it, which gives the hinge's column of A_t from the others (:class:`PlanarRotation`).
+        None when in doubt."""
+        m = self.model
+        ignorable = set(self.ignorable_coordinates)
+        slide, hinge = int(mujoco.mjtJoint.mjJNT_SLIDE), int(mujoco.mjtJoint.mjJNT_HINGE)
+        for body in range(1, m.nbody):
+            first, count = int(m.body_jntadr[body]), int(m.body_jntnum[body])
+            if m.body_parentid[body] != 0 or count < 3:
+                continue
+            s1, s2, h = first, first + 1, first + 2
+            if [int(m.jnt_type[j]) for j in (s1, s2, h)] != [slide, slide, hinge]:
+                continue
+            d1, d2, dh = (int(m.jnt_dofadr[j]) for j in (s1, s2, h))
+            if not {d1, d2} <= ignorable or not self._free_to_move(h):
+                continue
+            if not np.all(m.body_rootid[m.jnt_bodyid] == body):
+                continue  # a joint outside the base's subtree would not turn with it
+            if {s1, s2} & self._actuated_joints[0]:
+                continue  # a force along a world axis does not turn with the base
+            if m.dof_damping[d1] != m.dof_damping[d2] or m.dof_armature[d1] != m.dof_armature[d2]:
+                continue
+            rot = np.empty(9)
+            mujoco.mju_quat2Mat(rot, m.body_quat[body])
+            rot = rot.reshape(3, 3)
+            a1, a2, n = (rot @ (m.jnt_axis[j] / np.linalg.norm(m.jnt_axis[j])) for j in (s1, s2, h))
+            if max(abs(a1 @ a2), abs(n @ a1), abs(n @ a2)) > 1e-9:
+                continue
+            if any(np.linalg.norm(np.cross(v, n)) > 1e-9 * max(1.0, float(np.linalg.norm(v)))
+                   for v in (m.opt.gravity, m.opt.wind)):
+                continue
+            axes = (a1, a2)
+            generator = np.array([[axes[i] @ np.cross(n, axes[k]) for k in range(2)] for i in range(2)])
+            return PlanarRotation(slides=(d1, d2), slide_qpos=(int(m.jnt_qposadr[s1]), int(m.jnt_qposadr[s2])),
+                                  hinge=dh, generator=generator, nq=m.nq, nv=m.nv)
+        return None
 
     # ------------------------------------------------------------ lifecycle
     def close(self) -> None:

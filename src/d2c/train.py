@@ -38,7 +38,7 @@ import numpy as np
 from d2c import _jit, checkpoint, fileio, resources, rundir, runlock, starts
 from d2c import feedback_rollout  # noqa: F401 (registers the closed-loop kernel with d2c._jit before the first run)
 from d2c.mjwarnings import MujocoWarnings
-from d2c.identify import collect_perturbations, identify_ltv
+from d2c.identify import STRUCTURE_KINDS, collect_perturbations, identify_ltv
 from d2c.lqr import tvlqr
 from threadpoolctl import threadpool_limits
 
@@ -236,6 +236,7 @@ def train(
         u_nominal=result.u, x_nominal=result.x, K=K, A=A, B=B,
         control_low=task.control_low, control_high=task.control_high, substeps=task.substeps, model=task.model,
     )
+    structured = getattr(opts, "id_structure", False) and opts.derivatives == "rollouts"
     summary = {
         "task": task.name,
         "method": config.method,
@@ -262,9 +263,11 @@ def train(
         "warm_start": warm,
         # the multiples the final stage used (config.momentum None is the library default, which can change)
         "momentum": list(opts.momentum) if config.method != "gd" else None,
-        # state coordinates the model-free identification did not perturb (their columns of A_t are known)
-        "ignorable_coordinates": (list(system.ignorable_coordinates)
-                                  if getattr(opts, "id_structure", False) and opts.derivatives == "rollouts" else []),
+        # state coordinates the model-free identification did not perturb (their columns of A_t are known),
+        # and the hinge whose column the base's rotation symmetry gives
+        "ignorable_coordinates": list(system.ignorable_coordinates) if structured else [],
+        "rotation_coordinate": (system.planar_rotation.hinge
+                                if structured and system.planar_rotation is not None else None),
         "plateau_fallback": plateau is not None,
         "plateau_cost": None if plateau is None else plateau["cost"],
         "race": race,
@@ -342,6 +345,8 @@ def _path_defaults(config: TrainConfig) -> dict[str, Any]:
     for k in _PATH_DEFAULTS:
         if hasattr(opts, k):
             v = getattr(opts, k)
+            if k == "id_structure" and v:  # which structure: each kind added changes the path
+                v = list(STRUCTURE_KINDS)
             out[k] = list(v) if isinstance(v, tuple) else v
     return out
 

@@ -45,7 +45,7 @@ from typing import Any, Generator
 
 import numpy as np
 
-from d2c.identify import identify_ltv, plan_perturbations
+from d2c.identify import plan_perturbations
 from d2c.lqr import BackwardPass, ilqr_backward
 from d2c.model_derivatives import transition_jacobians
 from d2c.optimize.line_search import Candidate, search
@@ -75,8 +75,8 @@ class ILQROptions:
     id_central: central (True) or forward differences.
     id_structure: let the identification use what the model says about its dynamics
         (:func:`d2c.identify.plan_perturbations`' ``structure``): coordinates the dynamics cannot
-        depend on are not perturbed, and steps that provably restart exactly reuse the nominal's end
-        state. False: the generic plan on every model (docs/design-ilqr.md).
+        depend on are not perturbed, a planar base's rotation gives its hinge's column from the others,
+        and steps that provably restart exactly reuse the nominal's end state. False: the generic plan on every model (docs/design-ilqr.md).
     mu_init, mu_min, mu_max, mu_factor: the regularisation schedule.
     alphas: candidate step sizes, largest first.
     regularization: ``state`` (Vxx + mu I) or ``control`` (Quu + mu I).
@@ -197,7 +197,7 @@ def linearise(problem: Problem, full: np.ndarray, u: np.ndarray, options: ILQROp
         counts.diverged += answer.diverged
         return None
     counts.add(plan.rollouts, 1, system.substeps, sensors=False)
-    return identify_ltv(*plan.finish(system, answer.x_end), ignorable=plan.ignorable)
+    return plan.identify(system, answer.x_end)
 
 
 # ---------------------------------------------------------------- init/step
