@@ -61,7 +61,7 @@ def profile(name: str, seed: int) -> dict:
     seconds = dict.fromkeys(keys, 0.0)
     patches = [
         (MujocoSystem, "step_flagged"), (ilqr, "plan_perturbations"), (identify.PerturbationPlan, "finish"),
-        (ilqr, "identify_ltv"), (MujocoSystem, "closed_loop"), (ilqr, "ilqr_backward"), (cost.Cost, "derivatives"),
+        (identify, "identify_ltv"), (MujocoSystem, "closed_loop"), (ilqr, "ilqr_backward"), (cost.Cost, "derivatives"),
     ]
     originals = [getattr(owner, attr) for owner, attr in patches]
     for (owner, attr), key, fn in zip(patches, keys, originals):

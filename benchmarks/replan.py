@@ -82,7 +82,7 @@ def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, ite
         row = {"noise": e["noise"], "lqr": e["closed_loop"]["mean"], "open_loop": e["open_loop"]["mean"],
                "replanning": e["replanning"]["mean"], "replanning_std": e["replanning"]["std"],
                "replans_per_run": e["replanning"]["replans_per_run"], "kept_per_run": e["replanning"]["kept_per_run"],
-               "diverged": e["replanning"]["diverged"],
+               "diverged": e["replanning"]["diverged"], "gains": e["replanning"].get("gains"),
                "rl": {a: rl["curves"][a].get(lv) for a in algos}}
         known = [v for v in row["rl"].values() if v is not None]
         row["best_rl"] = min(known) if known else None
@@ -131,11 +131,11 @@ def markdown(records: list[dict], meta: dict) -> str:
         out += [f"## {r['task']} ({r['runs']} runs per level, u_max {r['u_max']:.4g}; RL u_max "
                 f"{fmt(r['rl_u_max'])}; {steps})", "",
                 "| noise | LQR | open loop | replanning | " + " | ".join(a.upper() for a in algos)
-                + " | replans (kept) per run |", "|---" * (5 + len(algos)) + "|"]
+                + " | replans (kept) per run | replans' gains |", "|---" * (6 + len(algos)) + "|"]
         for row in r["levels"]:
             out.append(f"| {100 * row['noise']:g} % | {fmt(row['lqr'])} | {fmt(row['open_loop'])} | "
                        f"**{fmt(row['replanning'])}** | " + "".join(f"{fmt(row['rl'][a])} | " for a in algos)
-                       + f"{row['replans_per_run']:.1f} ({row['kept_per_run']:.1f}) |")
+                       + f"{row['replans_per_run']:.1f} ({row['kept_per_run']:.1f}) | {row.get('gains') or '–'} |")
         a = r["replan_seconds_always"]
         wins = "; ".join(f"<= {k.upper()} at every level: {v}" for k, v in r["wins_vs_rl"].items())
         out += ["", f"Evaluation wall time {r['evaluation_seconds']:.1f} s; one replan (mode always, batched): median "

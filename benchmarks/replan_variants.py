@@ -51,7 +51,8 @@ def main() -> None:
             ev = evaluate(system, policy, task.cost, task.x0, levels, args.runs, seed=0,
                           replan=(task, parse_variant(variant)))
             lqr = " / ".join(f"{e['closed_loop']['mean']:.3g}" for e in ev["levels"])
-            rp = " / ".join(f"{e['replanning']['mean']:.3g}" for e in ev["levels"])
+            rp = " / ".join(f"{e['replanning']['mean']:.3g}" + ("" if e["replanning"]["gains"] == "feedback" else " (cost)")
+                            for e in ev["levels"])
             print(f"{variant:40s} LQR {lqr}   replanning {rp}   {time.perf_counter() - start:.0f} s",
                   flush=True)
 

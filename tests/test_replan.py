@@ -130,7 +130,8 @@ def test_a_replan_is_kept_only_if_its_sampled_cost_is_lower(trained, seed, kept)
     u_max = float(np.max(np.abs(policy.u_nominal)))
     t = 10
     with task.system(1) as system:
-        opts = ReplanOptions(mode="always", noise_std=0.5 * u_max, select_samples=8, select_stop_z=None)
+        # the feedback gains: the drifted states were picked for one outcome each under them
+        opts = ReplanOptions(mode="always", noise_std=0.5 * u_max, select_samples=8, select_stop_z=None, gains="feedback")
         rp = Replanner(task, policy, opts, system=system, seed=seed)
         full = drifted_full(system, policy, t, seed, 0.3)
         chosen = serve(system, rp.replan_steps(rp.initial_plan, t, full.copy()))
@@ -180,6 +181,40 @@ def test_a_replanned_plan_runs_the_gains_asked_for(trained, gains):
     np.testing.assert_allclose(twin.K, otherwise, rtol=1e-9, atol=1e-12)
     # the cost's gains are the stiffer ones on the cart-pole (its control weight 0.005 against the feedback's R = 2)
     assert np.abs(K_cost).max() > 3 * np.abs(K_fb).max()
+
+
+def test_auto_gains_are_the_ones_whose_sampled_closed_loop_costs_less(trained):
+    """gains="auto" chooses, per noise level, the gains (feedback or cost) under which the trained plan's LQR closed
+    loop has the lower mean task cost over the known noise: on the cart-pole the soft feedback gains at 10 % noise
+    and the cost's stiffer ones at 60 %, each the choice a far larger sample of other draws makes too; the feedback
+    gains without noise. The replans then run the chosen gains."""
+    from d2c.optimize.problem import serve
+    from d2c.replan import cost_gains
+
+    task, policy = trained["cartpole"]
+    u_max = float(np.max(np.abs(policy.u_nominal)))
+    with task.system(1) as system:
+        assert Replanner(task, policy, ReplanOptions(gains="auto"), system=system).gains == "feedback"
+        full = system.full_state(task.x0)
+        for level, expect in ((0.1, "feedback"), (0.6, "cost")):
+            std = level * u_max
+            rp = Replanner(task, policy, ReplanOptions(mode="always", gains="auto", noise_std=std, select_samples=0),
+                           system=system)
+            assert rp.gains == expect, level
+            plan = rp.initial_plan
+            sens = system.rollout(task.x0[None], plan.u[None]).sensordata[0]
+            stiff = cost_gains(task.cost, plan.A, plan.B, plan.x, plan.u, sens)
+            w = np.random.default_rng(99).standard_normal((512,) + plan.u.shape) * std
+            J_feedback = serve(system, rp.noisy_costs_steps(plan, 0, full, w)).mean()
+            J_cost = serve(system, rp.noisy_costs_steps(dataclasses.replace(plan, K=stiff), 0, full, w)).mean()
+            assert (J_cost < J_feedback) == (expect == "cost"), (level, J_cost, J_feedback)
+            # a replan runs the chosen gains
+            t = 5
+            at = system.full_state(plan.x[t] + 0.05)
+            new = serve(system, rp.replan_steps(plan, t, at))
+            fixed = Replanner(task, policy, ReplanOptions(mode="always", gains=expect, noise_std=std, select_samples=0),
+                              system=system)
+            np.testing.assert_array_equal(new.K, serve(system, fixed.replan_steps(plan, t, at)).K)
 
 
 def test_clear_difference_is_a_paired_z_test():
@@ -234,12 +269,12 @@ def test_evaluate_with_replanning_writes_the_schema(run_dir):
     assert r.returncode == 0, r.stderr
     res = json.loads((run_dir / "evaluation.json").read_text())
     for e in res["levels"]:
-        assert set(e["replanning"]) == {"mean", "std", "median", "diverged", "replans_per_run", "kept_per_run"}
+        assert set(e["replanning"]) == {"mean", "std", "median", "diverged", "replans_per_run", "kept_per_run", "gains"}
         assert e["replanning"]["kept_per_run"] <= e["replanning"]["replans_per_run"]
     assert res["levels"][0]["replanning"]["replans_per_run"] == 0.0
     assert set(res["replanning_seconds_per_step"]) == {"median", "p95"}
     assert "replanning mean" in r.stdout and (run_dir / "noise.png").is_file()
-    assert res["replanning_options"]["gains"] == "feedback"
+    assert res["replanning_options"]["gains"] == "auto"
 
 
 def test_evaluate_shows_the_replanning_progress_unless_quiet_and_it_changes_nothing(run_dir):
@@ -268,7 +303,7 @@ def test_evaluate_with_the_costs_gains_records_them_and_replans_differently(run_
     """--replan-gains cost reaches the replanner: the options record it, and the same draws give another curve
     where replans happen (the pendulum at 50 % noise)."""
     runs = ["--noise", "0.5", "--runs", "6", "--replan", "always"]
-    assert d2c("evaluate", str(run_dir), *runs).returncode == 0
+    assert d2c("evaluate", str(run_dir), *runs, "--replan-gains", "feedback").returncode == 0
     soft = json.loads((run_dir / "evaluation.json").read_text())
     r = d2c("evaluate", str(run_dir), *runs, "--replan-gains", "cost")
     assert r.returncode == 0, r.stderr
@@ -277,6 +312,16 @@ def test_evaluate_with_the_costs_gains_records_them_and_replans_differently(run_
     assert stiff["levels"][0]["closed_loop"] == soft["levels"][0]["closed_loop"]  # the same draws
     assert stiff["levels"][0]["replanning"]["replans_per_run"] > 0
     assert stiff["levels"][0]["replanning"]["mean"] != soft["levels"][0]["replanning"]["mean"]
+
+
+def test_evaluate_with_auto_gains_records_each_levels_choice(run_dir):
+    """--replan-gains auto: each level's entry says which gains its replans ran (none without noise: feedback;
+    the pendulum at 50 %: the cost's, whose closed loop of the trained plan costs less there)."""
+    r = d2c("evaluate", str(run_dir), "--noise", "0,0.5", "--runs", "4", "--replan", "threshold")  # auto: the default
+    assert r.returncode == 0, r.stderr
+    res = json.loads((run_dir / "evaluation.json").read_text())
+    assert res["replanning_options"]["gains"] == "auto"
+    assert [e["replanning"]["gains"] for e in res["levels"]] == ["feedback", "cost"]
 
 
 @pytest.mark.parametrize("args, needle", [

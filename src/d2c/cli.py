@@ -251,7 +251,7 @@ def evaluate_cmd(
     replan_min_interval: int = typer.Option(1, help="Control steps at least between two replans of a run."),
     replan_select_samples: int = typer.Option(16, help="Keep a replan only if its mean cost over this many sampled noise sequences is below the current plan's (0: keep every replan)."),
     replan_select_stop_z: str = typer.Option("2", help="Judge a replan on the first half of those sequences when their paired cost difference is this many standard errors from zero, else on all ('off': always all)."),
-    replan_gains: str = typer.Option("feedback", help="Feedback of a replanned plan: feedback (the LQR of the task's feedback weights, as the trained policy's) or cost (of the task cost's own expansion around it: stiffer)."),
+    replan_gains: str = typer.Option("auto", help="Feedback of a replanned plan: auto (per noise level, whichever of the two others gives the trained plan's closed loop the lower mean cost under the known noise), feedback (the LQR of the task's feedback weights, as the trained policy's) or cost (of the task cost's own expansion around it: stiffer)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar (shown while replanning runs)."),
 ) -> None:
     """Terminal error vs process noise, closed loop, open loop (and replanning); writes DIR/evaluation.json."""

@@ -43,7 +43,9 @@ from d2c.policy import Policy
 from d2c.system import MujocoSystem
 
 MODES = ("threshold", "always")
-GAINS = ("cost", "feedback")
+GAINS = ("cost", "feedback", "auto")
+# Noise draws of the ``auto`` gains' choice (paired: the same draws for both gains).
+GAIN_SAMPLES = 64
 # The sequential judgement splits the draws in halves only from this many per half on.
 _MIN_FIRST = 4
 
@@ -85,7 +87,11 @@ class ReplanOptions:
         cost's own quadratic expansion around the new nominal (the gains of iLQR's
         backward pass there, without the control limits), stiffer where the cost's
         control weight is small (when it pays: docs/replanning.md, "The cost's own
-        gains"). The trained plan keeps its own gains until the first replan.
+        gains"); ``auto``: whichever of the two gives the trained plan's LQR closed
+        loop the lower mean task cost over GAIN_SAMPLES noise sequences of the known
+        noise model (the replanner's own draws, once per replanner, i.e. per noise
+        level; ``feedback`` without noise; the default: docs/replanning.md, "Gains chosen
+        per noise level"). The trained plan keeps its own gains until the first replan.
     """
 
     mode: str = "threshold"
@@ -97,7 +103,7 @@ class ReplanOptions:
     min_interval: int = 1
     select_samples: int = 16
     select_stop_z: float | None = 2.0
-    gains: str = "feedback"
+    gains: str = "auto"
 
     def check(self) -> None:
         if self.mode not in MODES:
@@ -187,7 +193,24 @@ class Replanner:
         self.ilqr_options = dataclasses.replace(ilqr_options or ilqr.ILQROptions(momentum=()),
                                                 max_iterations=self.options.iterations)
         self.initial_plan = policy_plan(policy, task.feedback)
+        self.gains = self.options.gains if self.options.gains != "auto" else self._choose_gains()
         self.reset()
+
+    def _choose_gains(self) -> str:
+        """``auto``: the gains (feedback or cost) whose closed loop of the trained plan has the lower mean task
+        cost under the known noise model (the same GAIN_SAMPLES draws for both)."""
+        if self.options.noise_std == 0:
+            return "feedback"
+        plan, task = self.initial_plan, self.task
+        sensordata = self.system.rollout(task.x0[None], plan.u[None], check=False).sensordata[0]
+        stiff = cost_gains(task.cost, plan.A, plan.B, plan.x, plan.u, sensordata)
+        if stiff is None:
+            return "feedback"
+        w = np.random.default_rng([self.seed, 2]).standard_normal((GAIN_SAMPLES,) + plan.u.shape) * self.options.noise_std
+        full = self.system.full_state(task.x0)
+        J_feedback = serve(self.system, self.noisy_costs_steps(plan, 0, full, w))
+        J_cost = serve(self.system, self.noisy_costs_steps(dataclasses.replace(plan, K=stiff), 0, full, w))
+        return "cost" if np.mean(J_cost) < np.mean(J_feedback) else "feedback"
 
     def reset(self) -> None:
         """Start a new episode from the trained plan."""
@@ -252,7 +275,7 @@ class Replanner:
         fb = self.task.feedback
         # P (the deviation a threshold is measured in) is the feedback design's in either case, as the trained plan's.
         K, P = tvlqr(state.A, state.B, fb.Q, fb.R, fb.QT)
-        if self.options.gains == "cost":
+        if self.gains == "cost":
             # The re-solved nominal is (nearly) optimal for the task's cost, so that cost's own second-order
             # expansion says how to correct a drift from it; the feedback weights (cart-pole R = 2 against the
             # cost's 0.005) correct far more softly. Not the default: on swimmer3 these gains quadruple the
@@ -309,7 +332,7 @@ class Replanner:
 class Episodes:
     """Outcome of :func:`run_episodes`: x (N, T+1, nq+nv), the controls applied u (N, T, nu), sensordata at x_T (N, nsensordata),
     diverged (N,), replans (N,) re-solves per run, kept (N,) of them those that replaced the plan, replan_seconds: wall time per replan, one entry per batch of replans
-    (the batch's time divided by its size)."""
+    (the batch's time divided by its size), gains: the replans' gains (:attr:`Replanner.gains`)."""
 
     x: np.ndarray
     u: np.ndarray
@@ -318,6 +341,7 @@ class Episodes:
     replans: np.ndarray
     kept: np.ndarray
     replan_seconds: list[float]
+    gains: str = "feedback"
 
 
 class _Simulations:
@@ -418,4 +442,4 @@ def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None 
             on_step()
     sens = sims.sensors(us[:, -1]) if horizon else np.empty((n, system.nsensordata))
     return Episodes(x=xs, u=us, sensordata=sens, diverged=sims.stopped.copy(), replans=replans,
-                    kept=kept, replan_seconds=seconds)
+                    kept=kept, replan_seconds=seconds, gains=rp.gains)
