@@ -278,8 +278,8 @@ class Replanner:
         if self.gains == "cost":
             # The re-solved nominal is (nearly) optimal for the task's cost, so that cost's own second-order
             # expansion says how to correct a drift from it; the feedback weights (cart-pole R = 2 against the
-            # cost's 0.005) correct far more softly. Not the default: on swimmer3 these gains quadruple the
-            # error (docs/replanning.md, "The cost's own gains").
+            # cost's 0.005) correct far more softly. Not always better: on swimmer3 these gains quadruple the
+            # error, which is why ``auto`` judges them per noise level (docs/replanning.md).
             stiff = cost_gains(problem.cost, state.A, state.B, state.x, state.u, state.sensordata)
             K = K if stiff is None else stiff
         new = Plan(start=t, u=state.u, x=state.x, K=K, P=P, A=state.A, B=state.B)

@@ -76,7 +76,8 @@ class ILQROptions:
     id_structure: let the identification use what the model says about its dynamics
         (:func:`d2c.identify.plan_perturbations`' ``structure``): coordinates the dynamics cannot
         depend on are not perturbed, a planar base's rotation gives its hinge's column from the others,
-        and steps that provably restart exactly reuse the nominal's end state. False: the generic plan on every model (docs/design-ilqr.md).
+        and steps that provably restart exactly reuse the nominal's end state. False: the generic plan
+        on every model (docs/design-ilqr.md).
     mu_init, mu_min, mu_max, mu_factor: the regularisation schedule.
     alphas: candidate step sizes, largest first.
     regularization: ``state`` (Vxx + mu I) or ``control`` (Quu + mu I).
