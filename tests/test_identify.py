@@ -200,19 +200,49 @@ def test_a_known_direction_gives_its_column_from_the_others():
     dX[..., [0, 2]] = 0.0
     dU = rng.standard_normal((N, T, nu))
     dXn = np.einsum("tij,ntj->nti", A, dX) + np.einsum("tij,ntj->nti", B, dU)
-    Ah, Bh = identify_ltv(dX, dU, dXn, ignorable=(0,), known_direction=(2, W, Y))
+    Ah, Bh = identify_ltv(dX, dU, dXn, ignorable=(0,), known_directions=(2, W, Y))
     np.testing.assert_allclose(Ah, A, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(Bh, B, rtol=1e-9, atol=1e-9)
     with pytest.raises(ValueError, match="at least 6"):
         identify_ltv(dX, dU, dXn, ignorable=(0,))  # without the direction, column 2 is one more unknown
     bad = dX.copy()
     bad[0, 0, 2] = 1e-3
-    with pytest.raises(ValueError, match="perturb coordinate 2"):
-        identify_ltv(bad, dU, dXn, ignorable=(0,), known_direction=(2, W, Y))
-    with pytest.raises(ValueError, match=r"W\[:, 2\] == 1"):
-        identify_ltv(dX, dU, dXn, ignorable=(0,), known_direction=(2, 2 * W, Y))
+    with pytest.raises(ValueError, match=r"perturb coordinates \[2\]"):
+        identify_ltv(bad, dU, dXn, ignorable=(0,), known_directions=(2, W, Y))
+    with pytest.raises(ValueError, match=r"W\[:, \[2\]\] the identity"):
+        identify_ltv(dX, dU, dXn, ignorable=(0,), known_directions=(2, 2 * W, Y))
     with pytest.raises(ValueError, match="not ignorable"):
-        identify_ltv(dX, dU, dXn, ignorable=(0,), known_direction=(0, W, Y))
+        identify_ltv(dX, dU, dXn, ignorable=(0,), known_directions=(0, W, Y))
+
+
+def test_several_known_directions_give_their_columns_from_the_others():
+    # Pure math: A_t W_t = Y_t known for three directions whose rows 2..4 are the identity and whose other
+    # entries lie on coordinates 5 and 6 (as a free base's three turns), the ignorable 0 too: data that
+    # never perturb 0, 2, 3, 4 determine A_t, B_t exactly with nx + nu - 4 samples.
+    rng = np.random.default_rng(9)
+    T, nx, nu = 6, 7, 2
+    A = rng.standard_normal((T, nx, nx))
+    A[:, :, 0] = np.eye(nx)[:, 0]
+    B = rng.standard_normal((T, nx, nu))
+    J = (2, 3, 4)
+    W = np.zeros((T, nx, 3))
+    W[:, J, :] = np.eye(3)
+    W[:, 5:, :] = rng.standard_normal((T, 2, 3))
+    Y = A @ W
+    N = nx + nu - 4
+    dX = rng.standard_normal((N, T, nx))
+    dX[..., [0, *J]] = 0.0
+    dU = rng.standard_normal((N, T, nu))
+    dXn = np.einsum("tij,ntj->nti", A, dX) + np.einsum("tij,ntj->nti", B, dU)
+    Ah, Bh = identify_ltv(dX, dU, dXn, ignorable=(0,), known_directions=(J, W, Y))
+    np.testing.assert_allclose(Ah, A, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(Bh, B, rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="the identity"):
+        identify_ltv(dX, dU, dXn, ignorable=(0,), known_directions=(J, W[:, :, ::-1], Y))
+    with pytest.raises(ValueError, match="distinct"):
+        identify_ltv(dX, dU, dXn, ignorable=(0,), known_directions=((2, 2, 4), W, Y))
+    with pytest.raises(ValueError, match="shape"):
+        identify_ltv(dX, dU, dXn, ignorable=(0,), known_directions=(J, W[:, :, :2], Y[:, :, :2]))
 
 
 PLANAR = """
@@ -255,6 +285,7 @@ def test_a_planar_bases_rotation_is_found_only_where_it_is_a_symmetry():
     assert _planar(n="0 1 1").planar_rotation is None  # hinge not normal to them
     for name in ("pendulum", "cartpole", "acrobot", "fish"):
         assert tasks.load(name).system(1).planar_rotation is None, name
+    assert tasks.load("swimmer3").system(1).rotation_symmetry.coordinates == (2,)
 
 
 def test_a_planar_bases_rotation_gives_the_hinges_column():
@@ -316,8 +347,11 @@ def test_ignorable_coordinates_are_found_only_where_nothing_can_see_the_position
     assert MujocoSystem(mujoco.MjModel.from_xml_string(motor)).ignorable_coordinates == (0, 1)
     servo = motor.replace('<motor joint="x" ctrlrange="-1 1"/>', '<position joint="x" kp="10" ctrlrange="-1 1"/>')
     assert MujocoSystem(mujoco.MjModel.from_xml_string(servo)).ignorable_coordinates == (1,)
+    # the constraint solver off: a floor it could touch exerts no force
+    assert found('timestep="0.01"><flag constraint="disable"/></option><option') == (0, 1)
     assert tasks.load("swimmer3").system(1).ignorable_coordinates == (0, 1)
-    for name in ("pendulum", "cartpole", "acrobot", "fish"):  # fixed bases, the cart's rail, the fish's contacts
+    assert tasks.load("fish").system(1).ignorable_coordinates == (0, 1, 2)  # its model has no constraints at all
+    for name in ("pendulum", "cartpole", "acrobot"):  # fixed bases, the cart's rail
         assert tasks.load(name).system(1).ignorable_coordinates == (), name
 
 
@@ -364,35 +398,100 @@ def test_structured_identification_matches_the_generic_one_with_fewer_rollouts(n
 
 
 FREE_FLYER = """
-<mujoco><option timestep="0.01" gravity="0 0 -1" density="1000"><flag contact="disable"/></option><worldbody>
-  <body name="base" pos="0 0 1"><freejoint/><geom type="box" size="0.1 0.05 0.03" mass="1"/>
+<mujoco><option timestep="0.01" gravity="{gravity}" density="1000" {option}><flag contact="disable"/></option><worldbody>
+  <body name="base" pos="0 0 1"><joint name="root" type="free" {root}/><geom type="box" size="0.1 0.05 0.03" mass="1"/>
     <body pos="0.1 0 0"><joint name="a" axis="0 0 1" range="-1 1"/><geom type="capsule" fromto="0 0 0 0.2 0 0" size="0.02"/>
       <body pos="0.2 0 0"><joint name="b" axis="0 1 0"/><geom type="capsule" fromto="0 0 0 0.2 0 0" size="0.02"/></body>
     </body>
   </body>
-</worldbody><actuator><motor joint="a" ctrlrange="-1 1"/><motor joint="b" ctrlrange="-1 1"/></actuator></mujoco>"""
+{bodies}</worldbody><actuator><motor joint="a" ctrlrange="-1 1"/><motor joint="b" ctrlrange="-1 1"/>{actuator}</actuator>
+</mujoco>"""
 
 
-def test_a_free_joints_translation_is_ignorable_and_identified_as_exactly_as_the_rest():
-    # A model no built-in resembles: a two-link arm on a free-floating base (quaternion state) in a fluid
-    # under gravity, contacts off. Its three translations are found ignorable; the structured fit is as close
-    # to MuJoCo's own derivatives as the generic one, with 3 of 18 directions fewer per step.
+def _free_flyer(gravity="0 0 -1", option="", root="", bodies="", actuator=""):
+    return FREE_FLYER.format(gravity=gravity, option=option, root=root, bodies=bodies, actuator=actuator)
+
+
+@pytest.mark.parametrize("gravity", ["0 0 -1", "0 0 0"])
+def test_a_free_base_is_identified_as_exactly_as_the_rest_with_fewer_directions(gravity):
+    # A model no built-in resembles: a two-link arm on a free-floating base (quaternion state) in a fluid,
+    # contacts off, turned and moving at the start. Its three translations are found ignorable; without
+    # gravity its three turns are symmetries too. The structured fit is as close to MuJoCo's own derivatives
+    # as the generic one, with 3 (under gravity) or 6 (without) of 18 directions fewer per step.
     from d2c.identify import plan_perturbations
     from d2c.system import MujocoSystem
 
-    model = mujoco.MjModel.from_xml_string(FREE_FLYER)
+    model = mujoco.MjModel.from_xml_string(_free_flyer(gravity))
     system = MujocoSystem(model, 1)
     assert system.ignorable_coordinates == (0, 1, 2)
+    assert (system.rotation_symmetry is None) == (gravity != "0 0 0")
     T, box = 50, np.ones(2)
     u = 0.8 * np.tanh(np.random.default_rng(0).standard_normal((T, 2)))
-    full = system.rollout_full(system.full_state(np.concatenate([model.qpos0, np.zeros(model.nv)])[None]), u).full[0]
+    qpos = model.qpos0.copy()
+    qpos[3:7] = np.array([0.8, 0.3, -0.4, 0.2]) / np.linalg.norm([0.8, 0.3, -0.4, 0.2])
+    qvel = 0.5 * np.random.default_rng(1).standard_normal(model.nv)
+    full = system.rollout_full(system.full_state(np.concatenate([qpos, qvel])[None]), u).full[0]
     x = system.state_of(full)
+    unperturbed = 3 if gravity != "0 0 0" else 6
     for structure in (False, True):
         plan = plan_perturbations(system, full, u, rng=np.random.default_rng(5), sigma_x=1e-7, sigma_u=1e-7,
                                   control_low=-box, control_high=box, central=False, structure=structure)
         A, B = plan.identify(system, system.step(plan.starts, plan.controls))
-        assert plan.rollouts <= (19 if not structure else 16) * T
+        assert plan.rollouts <= (19 if not structure else 19 - unperturbed) * T
+        if structure:
+            assert not np.any(plan.dX[..., :unperturbed])
         for t in (0, 10, 25, 49):
             Aref, Bref = _control_step_jacobians(model, 1, x[t], u[t])
             assert np.abs(A[t] - Aref).max() < 5e-6 * (1 + np.abs(Aref).max()), (structure, t)
+            assert np.abs(A[t, :, 3:6] - Aref[:, 3:6]).max() < 5e-6 * (1 + np.abs(Aref).max()), (structure, t)
             assert np.abs(B[t] - Bref).max() < 2e-5 * np.abs(Bref).max(), (structure, t)
+
+
+def test_a_free_bases_turns_are_found_only_in_empty_space():
+    from d2c.system import MujocoSystem
+
+    def rotation(**kw):
+        return MujocoSystem(mujoco.MjModel.from_xml_string(_free_flyer(**kw)), 1).free_rotation
+
+    assert rotation(gravity="0 0 0") is not None
+    assert rotation(gravity="0 0 -1", option="><flag gravity=\"disable\"/></option><option") is not None
+    assert rotation() is None  # gravity: only the turn about it is a symmetry
+    assert rotation(gravity="0 0 0", option='wind="0.3 0 0"') is None
+    assert rotation(gravity="0 0 0", root='damping="0.1"') is not None  # the same on all three translations
+    assert rotation(gravity="0 0 0", root='armature="0.1"') is not None
+    # a motor on the free joint pushes along a world axis, which does not turn with the base
+    assert rotation(gravity="0 0 0", actuator='<motor joint="root" gear="1 0 0 0 0 0" ctrlrange="-1 1"/>') is None
+    # a second free body: a joint outside the base's subtree, which the turn about the base would move
+    other = '<body pos="2 0 0"><freejoint/><geom type="sphere" size="0.1"/></body>'
+    assert rotation(gravity="0 0 0", bodies=other) is None
+    assert tasks.load("fish").system(1).free_rotation.coordinates == (3, 4, 5)  # gravity disabled in its model
+    for name in ("pendulum", "cartpole", "acrobot", "swimmer3", "swimmer6"):
+        assert tasks.load(name).system(1).free_rotation is None, name
+
+
+def test_the_fishs_structured_identification_matches_mujocos_derivatives():
+    # The fish (free base, gravity off, no constraints): translations and turns unperturbed, 25 of 31
+    # directions per step, as close to MuJoCo's own derivatives as the generic plan.
+    from d2c.identify import plan_perturbations
+
+    task = tasks.load("fish")
+    with task.system(2) as system:
+        u = task.clip(0.5 * task.control_high * np.random.default_rng(6).standard_normal((task.horizon, task.nu)))
+        full = system.rollout_full(system.full_state(task.x0), u).full[0]
+        x = system.state_of(full)
+        half = 0.5 * (task.control_high - task.control_low)
+        fits, sizes = [], []
+        for structure in (False, True):
+            plan = plan_perturbations(system, full, u, rng=np.random.default_rng(5), sigma_x=1e-7,
+                                      sigma_u=1e-7 * half, control_low=task.control_low,
+                                      control_high=task.control_high, central=False, structure=structure)
+            fits.append(plan.identify(system, system.step(plan.starts, plan.controls)))
+            sizes.append(plan.rollouts)
+    at_limit = int(np.any((u >= task.control_high) | (u <= task.control_low), axis=1).sum())
+    n = system.nx + task.nu
+    assert sizes == [n * task.horizon + at_limit, (n - 6) * task.horizon + at_limit]
+    for t in (0, 150, 420, 599):
+        Aref, Bref = _control_step_jacobians(task.model, task.substeps, x[t], u[t])
+        for A, B in fits:
+            assert np.abs(A[t] - Aref).max() < 1e-5 * (1 + np.abs(Aref).max()), t
+            assert np.abs(B[t] - Bref).max() < 1e-5 * np.abs(Bref).max(), t

@@ -198,6 +198,11 @@ def test_a_checkpoint_of_a_d2c_with_other_optimiser_defaults_is_refused(tmp_path
                            states[1]))
     with pytest.raises(TrainError, match=r"optimiser defaults were .*'id_structure': True"):
         _resume_state(path, task, config, tmp_path)
+    before = [k for k in STRUCTURE_KINDS if k != "free rotation"]  # before the free base's turns
+    write_npz(path, encode({"format": FORMAT, **meta, "defaults": {"momentum": [2.0], "id_structure": before}},
+                           states[1]))
+    with pytest.raises(TrainError, match=r"optimiser defaults were .*'planar rotation', 'per-step restart'"):
+        _resume_state(path, task, config, tmp_path)
     old = {k: v for k, v in meta.items() if k != "defaults"}  # written before the record existed
     write_npz(path, encode({"format": FORMAT, **old}, states[1]))
     assert _resume_state(path, task, config, tmp_path) is not None

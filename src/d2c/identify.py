@@ -19,16 +19,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from d2c.system import MujocoSystem, PlanarRotation
+from d2c.system import FreeRotation, MujocoSystem, PlanarRotation
 
 
 # What plan_perturbations(structure=True) reads off the model; a checkpoint records it, since a d2c that
-# knows more of it identifies, and so optimises, along another path.
-STRUCTURE_KINDS = ("ignorable translations", "planar rotation", "per-step restart")
+# knows more of it identifies, and so optimises, along another path. ("ignorable translations" counts a
+# model whose constraint solver is off as one where nothing can touch, since 2026-12-22, with "free rotation".)
+STRUCTURE_KINDS = ("ignorable translations", "planar rotation", "free rotation", "per-step restart")
 
 
 def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray, ignorable: tuple[int, ...] = (),
-                 known_direction: tuple[int, np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 known_directions: tuple[int | tuple[int, ...], np.ndarray, np.ndarray] | None = None,
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares [A_t | B_t] = argmin sum_n ||dx_{t+1}^n - A_t dx_t^n - B_t du_t^n||^2.
 
     Solves every t at once with a batched QR factorisation of the (column-scaled)
@@ -45,10 +47,11 @@ def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray, ignorable:
             ``MujocoSystem.ignorable_coordinates``): A_t e_j = e_j is known, so those
             columns are not fitted and the data need not perturb them (N >= nx + nu
             - len(ignorable) samples suffice).
-        known_direction: (j, W, Y) with W, Y (T, nx): A_t W_t = Y_t is known for every t (a symmetry of the
-            dynamics, e.g. ``MujocoSystem.planar_rotation``), W_t[j] = 1 and W_t's other entries on fitted or
-            ignorable coordinates. Column j is then not fitted (the data must not perturb coordinate j) but
-            follows from the others: A_t e_j = Y_t - A_t (W_t - e_j).
+        known_directions: (J, W, Y) with J k state coordinates and W, Y (T, nx, k): A_t W_t = Y_t is known
+            for every t (a symmetry of the dynamics, ``MujocoSystem.rotation_symmetry``), W_t's rows J are
+            the identity and its other entries lie on fitted or ignorable coordinates. The columns J are then
+            not fitted (the data must not perturb those coordinates) but follow from the others:
+            A_t E_J = Y_t - A_t (W_t - E_J). A single coordinate j with W, Y (T, nx) is the case k = 1.
 
     Returns:
         A (T, nx, nx), B (T, nx, nu).
@@ -68,15 +71,25 @@ def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray, ignorable:
     if known.size and (known[0] < 0 or known[-1] >= nx):
         raise ValueError(f"ignorable state coordinates {known.tolist()} are not all in 0..{nx - 1}")
     unfitted = known
-    if known_direction is not None:
-        j, W, Y_known = int(known_direction[0]), np.asarray(known_direction[1], float), np.asarray(known_direction[2], float)
-        if not 0 <= j < nx or j in known:
-            raise ValueError(f"the known direction's coordinate {j} must be a state coordinate in 0..{nx - 1} and not ignorable")
-        if W.shape != (horizon, nx) or Y_known.shape != (horizon, nx) or not np.all(W[:, j] == 1.0):
-            raise ValueError(f"the known direction needs W, Y of shape ({horizon}, {nx}) with W[:, {j}] == 1")
-        if np.any(dX[:, :, j] != 0):
-            raise ValueError(f"the data perturb coordinate {j}, whose column the known direction gives; leave it unperturbed")
-        unfitted = np.union1d(known, [j])
+    if known_directions is not None:
+        cols, W, Y_known = known_directions
+        J = np.atleast_1d(np.asarray(cols, dtype=int))
+        W, Y_known = np.asarray(W, float), np.asarray(Y_known, float)
+        if J.size == 1 and W.ndim == 2:
+            W = W[:, :, None]
+        if J.size == 1 and Y_known.ndim == 2:
+            Y_known = Y_known[:, :, None]
+        k = J.size
+        if np.unique(J).size != k or np.any(J < 0) or np.any(J >= nx) or np.intersect1d(J, known).size:
+            raise ValueError(f"the known directions' coordinates {J.tolist()} must be distinct state coordinates in "
+                             f"0..{nx - 1} and not ignorable")
+        if W.shape != (horizon, nx, k) or Y_known.shape != (horizon, nx, k) or not np.all(W[:, J, :] == np.eye(k)):
+            raise ValueError(f"the known directions need W, Y of shape ({horizon}, {nx}, {k}) with W[:, {J.tolist()}] "
+                             "the identity")
+        if np.any(dX[:, :, J] != 0):
+            raise ValueError(f"the data perturb coordinates {J.tolist()}, whose columns the known directions give; "
+                             "leave them unperturbed")
+        unfitted = np.union1d(known, J)
     fitted = np.setdiff1d(np.arange(nx + nu), unfitted)
     m = fitted.size
     if n < m:
@@ -107,10 +120,10 @@ def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray, ignorable:
     AB[:, :, fitted] = theta.transpose(0, 2, 1)
     AB[:, known, known] = 1.0
     A, B = AB[:, :, :nx].copy(), AB[:, :, nx:].copy()
-    if known_direction is not None:
+    if known_directions is not None:
         rest = W.copy()
-        rest[:, j] = 0.0
-        A[:, :, j] = Y_known - np.einsum("tij,tj->ti", A, rest)  # column j of A is still zero here
+        rest[:, J, :] = 0.0
+        A[:, :, J] = Y_known - A @ rest  # the columns J of A are still zero here
     return A, B
 
 
@@ -200,9 +213,9 @@ class PerturbationPlan:
     rerun: np.ndarray | None = None
     # state coordinates left unperturbed because A_t e_j = e_j is known (identify_ltv's ``ignorable``)
     ignorable: tuple[int, ...] = ()
-    # the model's rotation symmetry, whose hinge coordinate is left unperturbed too, and the nominal's
-    # states (T, nq+nv) it needs (identify_ltv's ``known_direction``)
-    rotation: PlanarRotation | None = None
+    # the model's rotation symmetry, whose coordinates are left unperturbed too, and the nominal's
+    # states (T, nq+nv) it needs (identify_ltv's ``known_directions``)
+    rotation: PlanarRotation | FreeRotation | None = None
     x_nominal: np.ndarray | None = None
 
     @property
@@ -225,20 +238,20 @@ class PerturbationPlan:
 
     def identify(self, system: MujocoSystem, x_end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A (T, nx, nx), B (T, nx, nu) from the end states (M, nq+nv) of the planned rollouts, with what the
-        plan left unperturbed (:func:`identify_ltv`'s ``ignorable`` and ``known_direction``)."""
+        plan left unperturbed (:func:`identify_ltv`'s ``ignorable`` and ``known_directions``)."""
         data = self.finish(system, x_end)
         known = None
         if self.rotation is not None:
             assert self.x_nominal is not None
             n, horizon = self.dX.shape[:2]
-            if self.central:  # the nominal's end states, to second order (only the slides' entries are read)
+            if self.central:  # the nominal's end states, to second order (only the base's entries are read)
                 x_next = x_end.reshape(2, n, horizon, -1).mean(axis=(0, 1))
             else:
                 assert self.baseline is not None and self.rerun is not None
                 x_next = self.baseline.copy()
                 x_next[self.rerun] = x_end[:self.rerun.size]
-            known = (self.rotation.hinge, *self.rotation.known_direction(self.x_nominal, x_next))
-        return identify_ltv(*data, ignorable=self.ignorable, known_direction=known)
+            known = (self.rotation.coordinates, *self.rotation.known_directions(self.x_nominal, x_next))
+        return identify_ltv(*data, ignorable=self.ignorable, known_directions=known)
 
 
 def _embed(Z: np.ndarray, columns: np.ndarray, width: int) -> np.ndarray:
@@ -278,8 +291,9 @@ def plan_perturbations(
     ``structure``: also use what the model says about its dynamics (docs/design-ilqr.md,
     "What the model says about its dynamics"): the coordinates of
     ``system.ignorable_coordinates`` are not perturbed (``plan.ignorable``, for
-    :func:`identify_ltv`; N defaults to nx + nu minus their number), nor the hinge of
-    ``system.planar_rotation`` (its column follows from the others, :meth:`PerturbationPlan.identify`), and with forward
+    :func:`identify_ltv`; N defaults to nx + nu minus their number), nor the coordinates of
+    ``system.rotation_symmetry`` (a planar base's hinge, a free base's rotation: their columns follow from the
+    others, :meth:`PerturbationPlan.identify`), and with forward
     differences the nominal's own x_{t+1} is the baseline at every step whose state
     ``system.restarts_exactly_at`` (not only on models that always restart exactly).
     Without it the plan is the generic one, whatever the model.
@@ -287,8 +301,8 @@ def plan_perturbations(
     horizon, nu = u_nominal.shape
     nx = system.nx
     ignorable = tuple(system.ignorable_coordinates) if structure else ()
-    rotation = system.planar_rotation if structure else None
-    unperturbed = ignorable + ((rotation.hinge,) if rotation is not None else ())
+    rotation = system.rotation_symmetry if structure else None
+    unperturbed = ignorable + (rotation.coordinates if rotation is not None else ())
     free = np.setdiff1d(np.arange(nx + nu), unperturbed)
     n = samples or free.size
     sig = np.concatenate([np.broadcast_to(np.asarray(sigma_x, float), (nx,)), np.broadcast_to(np.asarray(sigma_u, float), (nu,))])

@@ -121,7 +121,7 @@ class PlanarRotation:
 
     with G (2, 2) the turn's generator in slide coordinates (``generator[i, k] = a_i . (n x a_k)``), s the
     slides' positions and v their velocities. Since W_t - e_h lies on coordinates identified anyway, this gives
-    the hinge's column (:func:`d2c.identify.identify_ltv`'s ``known_direction``).
+    the hinge's column (:func:`d2c.identify.identify_ltv`'s ``known_directions``).
     """
 
     slides: tuple[int, int]
@@ -131,9 +131,14 @@ class PlanarRotation:
     nq: int
     nv: int
 
-    def known_direction(self, x: np.ndarray, x_next: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(W, Y), each (T, nx), from the nominal's states x (T, nq+nv) and x_next (T, nq+nv) (only the slides'
-        entries are read)."""
+    @property
+    def coordinates(self) -> tuple[int, ...]:
+        """The tangent coordinates whose columns of A_t the symmetry gives (left unperturbed)."""
+        return (self.hinge,)
+
+    def known_directions(self, x: np.ndarray, x_next: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(W, Y), each (T, nx, 1), from the nominal's states x (T, nq+nv) and x_next (T, nq+nv) (only the
+        slides' entries are read)."""
         x, x_next = np.asarray(x, float), np.asarray(x_next, float)
         qp, vel = list(self.slide_qpos), [self.nq + d for d in self.slides]
         G = self.generator
@@ -143,6 +148,65 @@ class PlanarRotation:
         W[:, [self.nv + d for d in self.slides]] = x[:, vel] @ G.T
         Y[:, list(self.slides)] = (x_next[:, qp] - x[:, qp]) @ G.T
         Y[:, [self.nv + d for d in self.slides]] = x_next[:, vel] @ G.T
+        return W[:, :, None], Y[:, :, None]
+
+
+def _quat_to_mat(q: np.ndarray) -> np.ndarray:
+    """(T, 3, 3) rotation matrices of unit quaternions q (T, 4), (w, x, y, z) as MuJoCo stores them."""
+    w, x, y, z = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
+    ], axis=1)
+
+
+@dataclass(frozen=True)
+class FreeRotation:
+    """The rotation symmetry of a free-floating base in empty space (:attr:`MujocoSystem.free_rotation`).
+
+    The base's free joint has its translation at tangent indices ``dof..dof+2`` (world frame; velocities at
+    ``nv + dof..``) and its rotation at ``dof+3..dof+5`` (body frame, MuJoCo's convention: q' = q exp(d)),
+    qpos address ``qpos`` (position, then the quaternion). Turning the whole system by a small angle about a
+    world axis w through the base's position p_t, at step t, leaves p_t where it is, adds R_t' w to the
+    rotation coordinates (R_t: the base's orientation) and w x v_t to the translation's velocity v_t; at
+    t + 1 the same turn moves the position by w x (p_{t+1} - p_t), adds R_{t+1}' w to the rotation and
+    w x v_{t+1} to the velocity, and leaves every joint below the base as it is (their coordinates are
+    relative). With w = R_t e_k, k = 0, 1, 2 (the base's own axes), the dynamics' commuting with the turn
+    gives for every t
+
+        A_t W_t^k = Y_t^k,   W_t^k = e_{dof+3+k} + [w x v_t on the translation's velocities],
+
+    so the three rotation columns follow from the others (:func:`d2c.identify.identify_ltv`'s
+    ``known_directions``).
+    """
+
+    dof: int
+    qpos: int
+    nq: int
+    nv: int
+
+    @property
+    def coordinates(self) -> tuple[int, ...]:
+        """The tangent coordinates whose columns of A_t the symmetry gives (left unperturbed)."""
+        return tuple(range(self.dof + 3, self.dof + 6))
+
+    def known_directions(self, x: np.ndarray, x_next: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(W, Y), each (T, nx, 3), from the nominal's states x (T, nq+nv) and x_next (T, nq+nv) (only the
+        free joint's entries are read)."""
+        x, x_next = np.asarray(x, float), np.asarray(x_next, float)
+        p, quat = slice(self.qpos, self.qpos + 3), slice(self.qpos + 3, self.qpos + 7)
+        v = slice(self.nq + self.dof, self.nq + self.dof + 3)
+        R, R_next = _quat_to_mat(x[:, quat]), _quat_to_mat(x_next[:, quat])
+        axes = R.transpose(0, 2, 1)  # axes[t, k] = R_t e_k, the turn's world axis w for direction k
+        T, nv, d = x.shape[0], self.nv, self.dof
+        W = np.zeros((T, 2 * nv, 3))
+        Y = np.zeros_like(W)
+        W[:, d + 3:d + 6, :] = np.eye(3)
+        W[:, nv + d:nv + d + 3, :] = np.cross(axes, x[:, None, v]).transpose(0, 2, 1)
+        Y[:, d:d + 3, :] = np.cross(axes, (x_next[:, p] - x[:, p])[:, None]).transpose(0, 2, 1)
+        Y[:, d + 3:d + 6, :] = R_next.transpose(0, 2, 1) @ R  # R_{t+1}' w_k, as columns k
+        Y[:, nv + d:nv + d + 3, :] = np.cross(axes, x_next[:, None, v]).transpose(0, 2, 1)
         return W, Y
 
 
@@ -262,8 +326,8 @@ class MujocoSystem:
         the parent is the world or parent filtering is off). Conservative: exclusions are not read."""
         m = self.model
         flags = int(m.opt.disableflags)
-        if flags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT):
-            return False
+        if flags & (int(mujoco.mjtDisableBit.mjDSBL_CONTACT) | int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)):
+            return False  # (without the constraint solver a contact exerts no force)
         if m.npair > 0:
             return True
         match = (m.geom_contype[:, None] & m.geom_conaffinity[None, :]) | (m.geom_conaffinity[:, None] & m.geom_contype[None, :])
@@ -381,13 +445,51 @@ class MujocoSystem:
             if max(abs(a1 @ a2), abs(n @ a1), abs(n @ a2)) > 1e-9:
                 continue
             if any(np.linalg.norm(np.cross(v, n)) > 1e-9 * max(1.0, float(np.linalg.norm(v)))
-                   for v in (m.opt.gravity, m.opt.wind)):
+                   for v in (self._gravity, m.opt.wind)):
                 continue
             axes = (a1, a2)
             generator = np.array([[axes[i] @ np.cross(n, axes[k]) for k in range(2)] for i in range(2)])
             return PlanarRotation(slides=(d1, d2), slide_qpos=(int(m.jnt_qposadr[s1]), int(m.jnt_qposadr[s2])),
                                   hinge=dh, generator=generator, nq=m.nq, nv=m.nv)
         return None
+
+    @functools.cached_property
+    def _gravity(self) -> np.ndarray:
+        """The gravity the simulation applies (zero when the model disables it)."""
+        if int(self.model.opt.disableflags) & int(mujoco.mjtDisableBit.mjDSBL_GRAVITY):
+            return np.zeros(3)
+        return np.array(self.model.opt.gravity, dtype=float)
+
+    @functools.cached_property
+    def free_rotation(self) -> "FreeRotation | None":
+        """The rotation symmetry of a free-floating base in empty space, if the model provably has one: a body
+        attached to the world by a free joint whose translation is ignorable, with every joint of the model in
+        that body's subtree, no gravity and no wind, no actuator on the free joint (its forces act along world
+        axes) and the same damping and armature on its three translations. Then turning the whole system
+        about any axis turns its motion with it, which gives the three rotation columns of A_t from the
+        others (:class:`FreeRotation`). None when in doubt."""
+        m = self.model
+        ignorable = set(self.ignorable_coordinates)
+        if np.any(self._gravity != 0) or np.any(m.opt.wind != 0):
+            return None
+        for j in range(m.njnt):
+            body, dof = int(m.jnt_bodyid[j]), int(m.jnt_dofadr[j])
+            if int(m.jnt_type[j]) != int(mujoco.mjtJoint.mjJNT_FREE) or m.body_parentid[body] != 0:
+                continue
+            if not set(range(dof, dof + 3)) <= ignorable or int(m.body_jntnum[body]) != 1:
+                continue
+            if not np.all(m.body_rootid[m.jnt_bodyid] == body) or j in self._actuated_joints[0]:
+                continue
+            if np.ptp(m.dof_damping[dof:dof + 3]) != 0 or np.ptp(m.dof_armature[dof:dof + 3]) != 0:
+                continue
+            return FreeRotation(dof=dof, qpos=int(m.jnt_qposadr[j]), nq=m.nq, nv=m.nv)
+        return None
+
+    @property
+    def rotation_symmetry(self) -> "PlanarRotation | FreeRotation | None":
+        """The model's rotation symmetry that the identification uses: a planar base's turn, or a free base's
+        three turns in empty space; None if it has neither."""
+        return self.planar_rotation or self.free_rotation
 
     # ------------------------------------------------------------ lifecycle
     def close(self) -> None:

@@ -264,10 +264,10 @@ def train(
         # the multiples the final stage used (config.momentum None is the library default, which can change)
         "momentum": list(opts.momentum) if config.method != "gd" else None,
         # state coordinates the model-free identification did not perturb (their columns of A_t are known),
-        # and the hinge whose column the base's rotation symmetry gives
+        # and those whose columns the base's rotation symmetry gives (a planar base's hinge, a free base's turns)
         "ignorable_coordinates": list(system.ignorable_coordinates) if structured else [],
-        "rotation_coordinate": (system.planar_rotation.hinge
-                                if structured and system.planar_rotation is not None else None),
+        "rotation_coordinates": (list(system.rotation_symmetry.coordinates)
+                                 if structured and system.rotation_symmetry is not None else []),
         "plateau_fallback": plateau is not None,
         "plateau_cost": None if plateau is None else plateau["cost"],
         "race": race,
