@@ -123,7 +123,8 @@ def identify_ltv(dX: np.ndarray, dU: np.ndarray, dX_next: np.ndarray, ignorable:
     if known_directions is not None:
         rest = W.copy()
         rest[:, J, :] = 0.0
-        A[:, :, J] = Y_known - A @ rest  # the columns J of A are still zero here
+        for c, j in enumerate(J):  # (the columns J of A are still zero here; rest is zero on them)
+            A[:, :, j] = Y_known[:, :, c] - np.einsum("tij,tj->ti", A, rest[:, :, c])
     return A, B
 
 

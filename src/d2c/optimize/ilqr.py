@@ -75,7 +75,8 @@ class ILQROptions:
     id_central: central (True) or forward differences.
     id_structure: let the identification use what the model says about its dynamics
         (:func:`d2c.identify.plan_perturbations`' ``structure``): coordinates the dynamics cannot
-        depend on are not perturbed, a planar base's rotation gives its hinge's column from the others,
+        depend on are not perturbed, a base's rotation symmetry (a planar base's heading, a free base's
+        turns in empty space) gives those columns from the others,
         and steps that provably restart exactly reuse the nominal's end state. False: the generic plan
         on every model (docs/design-ilqr.md).
     mu_init, mu_min, mu_max, mu_factor: the regularisation schedule.
