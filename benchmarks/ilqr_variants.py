@@ -3,7 +3,8 @@
 Each variant is a JSON object of :class:`d2c.optimize.ilqr.ILQROptions` fields ("{}" for the
 defaults); each run is one start from the task's own initial controls (as a single-start
 ``d2c train --starts 1 --seed S``), on one thread. Iterations, costs and physics steps are
-deterministic, so they can be compared across loaded machines; the seconds cannot.
+deterministic, so they can be compared across loaded machines; the seconds cannot. With ``--train`` the
+terminal error is the trained open loop's (summary.json's ``terminal_error``).
 
 ``--train`` runs the default command instead (``d2c train TASK --seed S``: the default starts, warm
 start and threads, the variant's options in every iLQR of it), the variants interleaved per task and
@@ -40,8 +41,8 @@ def run(name: str, seed: int, changes: dict) -> dict:
     final = result.history[-1]
     within = next(i for i, c in enumerate(result.history) if c <= 1.01 * final)
     return {"task": name, "seed": seed, "variant": changes, "iterations": result.iterations, "cost": result.cost,
-            "physics_steps": result.physics_steps, "within_1pc_iteration": within, "seconds": seconds,
-            "stop": result.message}
+            "physics_steps": result.physics_steps, "within_1pc_iteration": within, "terminal_error": None,
+            "seconds": seconds, "stop": result.message}
 
 
 def run_train(name: str, seed: int, changes: dict) -> dict:
@@ -59,8 +60,8 @@ def run_train(name: str, seed: int, changes: dict) -> dict:
         train_module.method_options = method_options
     s = result.summary
     return {"task": name, "seed": seed, "variant": changes, "iterations": s["iterations"], "cost": s["final_cost"],
-            "physics_steps": s["physics_steps"], "within_1pc_iteration": "-", "seconds": s["open_loop_seconds"],
-            "stop": s["stop_reason"]}
+            "physics_steps": s["physics_steps"], "within_1pc_iteration": "-", "terminal_error": s["terminal_error"],
+            "seconds": s["open_loop_seconds"], "stop": s["stop_reason"]}
 
 
 def main() -> None:
@@ -70,14 +71,15 @@ def main() -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--train", action="store_true", help="the default command, variants interleaved")
     args = parser.parse_intermixed_args()
-    print("| variant | task | seed | iterations | physics steps | final cost | iteration within 1 % | s |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| variant | task | seed | iterations | physics steps | final cost | iteration within 1 % | terminal error | s |")
+    print("|---|---|---|---|---|---|---|---|---|")
     order = ([(v, n, s) for n in args.tasks for s in args.seeds for v in args.variants] if args.train else
              [(v, n, s) for v in args.variants for n in args.tasks for s in args.seeds])
     for variant, name, seed in order:
         r = (run_train if args.train else run)(name, seed, json.loads(variant))
+        error = "-" if r["terminal_error"] is None else f"{r['terminal_error']:.3g}"
         print(f"| `{variant}` | {name} | {seed} | {r['iterations']} | {r['physics_steps']:,} | "
-              f"{r['cost']:.6g} | {r['within_1pc_iteration']} | {r['seconds']:.2f} |", flush=True)
+              f"{r['cost']:.6g} | {r['within_1pc_iteration']} | {error} | {r['seconds']:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

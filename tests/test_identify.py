@@ -469,12 +469,17 @@ def test_a_free_bases_turns_are_found_only_in_empty_space():
         assert tasks.load(name).system(1).free_rotation is None, name
 
 
-def test_the_fishs_structured_identification_matches_mujocos_derivatives():
-    # The fish (free base, gravity off, no constraints): translations and turns unperturbed, 25 of 31
-    # directions per step, as close to MuJoCo's own derivatives as the generic plan.
+@pytest.mark.parametrize("name", ["fish", "eel"])
+def test_a_free_swimmers_structured_identification_matches_mujocos_derivatives(name):
+    # The fish (free base, gravity off, no constraints) and the example eel (free base, gravity and contacts
+    # off, joint limits that become active): translations and turns unperturbed, 6 directions per step fewer,
+    # as close to MuJoCo's own derivatives as the generic plan.
+    from conftest import EXAMPLES
+
+    from d2c import taskfile
     from d2c.identify import plan_perturbations
 
-    task = tasks.load("fish")
+    task = tasks.load("fish") if name == "fish" else taskfile.load_task(str(EXAMPLES / "eel.toml"))
     with task.system(2) as system:
         u = task.clip(0.5 * task.control_high * np.random.default_rng(6).standard_normal((task.horizon, task.nu)))
         full = system.rollout_full(system.full_state(task.x0), u).full[0]
@@ -487,10 +492,19 @@ def test_the_fishs_structured_identification_matches_mujocos_derivatives():
                                       control_high=task.control_high, central=False, structure=structure)
             fits.append(plan.identify(system, system.step(plan.starts, plan.controls)))
             sizes.append(plan.rollouts)
-    at_limit = int(np.any((u >= task.control_high) | (u <= task.control_low), axis=1).sum())
-    n = system.nx + task.nu
-    assert sizes == [n * task.horizon + at_limit, (n - 6) * task.horizon + at_limit]
-    for t in (0, 150, 420, 599):
+    assert system.rotation_symmetry.coordinates == (3, 4, 5) and system.ignorable_coordinates == (0, 1, 2)
+    assert sizes[0] - sizes[1] == 6 * task.horizon
+    # steps clear of the joint limits over the whole control step (at an active limit both fits, like any
+    # forward difference across the constraint solver, are off by 1e-4)
+    model = task.model
+    clear = np.ones(task.horizon, bool)
+    for j in np.flatnonzero(model.jnt_limited):
+        q = x[:, model.jnt_qposadr[j]]
+        low, high = model.jnt_range[j] + np.array([0.05, -0.05])
+        clear &= ((q > low) & (q < high))[:-1] & ((q > low) & (q < high))[1:]
+    steps = np.flatnonzero(clear)
+    assert steps.size > task.horizon // 2
+    for t in steps[np.linspace(0, steps.size - 1, 4).astype(int)]:
         Aref, Bref = _control_step_jacobians(task.model, task.substeps, x[t], u[t])
         for A, B in fits:
             assert np.abs(A[t] - Aref).max() < 1e-5 * (1 + np.abs(Aref).max()), t
