@@ -23,8 +23,7 @@ from d2c.system import FreeRotation, MujocoSystem, PlanarRotation
 
 
 # What plan_perturbations(structure=True) reads off the model; a checkpoint records it, since a d2c that
-# knows more of it identifies, and so optimises, along another path. ("ignorable translations" counts a
-# model whose constraint solver is off as one where nothing can touch, since 2026-12-22, with "free rotation".)
+# knows more of it identifies, and so optimises, along another path.
 STRUCTURE_KINDS = ("ignorable translations", "planar rotation", "free rotation", "per-step restart")
 
 
