@@ -133,6 +133,36 @@ def test_restarts_exactly_is_conservative():
     assert not tasks.load("cartpole").system(1).restarts_exactly  # its rail limit
 
 
+def test_a_model_whose_geoms_cannot_collide_restarts_exactly():
+    # Contacts on, but no pair of geoms that MuJoCo would test (the shipped free-floating box, alone in its
+    # world): no constraint can arise, so a restarted step ends bit for bit where the recording did, and the
+    # identification reuses the nominal's end states (one rollout per step fewer, the same data).
+    from conftest import EXAMPLES
+
+    from d2c import taskfile
+    from d2c.identify import plan_perturbations
+
+    task = taskfile.load_task(str(EXAMPLES / "free_body.toml"))
+    assert not int(task.model.opt.disableflags) & int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    with task.system(1) as system:
+        assert system.restarts_exactly
+        u = task.clip(0.5 * task.control_high * np.random.default_rng(2).standard_normal((task.horizon, task.nu)))
+        full = system.rollout_full(system.full_state(task.x0), u).full[0]
+        np.testing.assert_array_equal(system.step(full[:-1], u), system.state_of(full[1:]))
+        half = 0.5 * (task.control_high - task.control_low)
+        data, sizes = [], []
+        for reuse in (False, True):
+            plan = plan_perturbations(system, full, u, rng=np.random.default_rng(5), sigma_x=1e-7,
+                                      sigma_u=1e-7 * half, control_low=task.control_low,
+                                      control_high=task.control_high, central=False, reuse_nominal=reuse)
+            data.append(plan.finish(system, system.step(plan.starts, plan.controls)))
+            sizes.append(plan.rollouts)
+    for a, b in zip(*data):
+        np.testing.assert_array_equal(a, b)
+    at_limit = int(np.any((u >= task.control_high) | (u <= task.control_low), axis=1).sum())
+    assert sizes[0] - sizes[1] == task.horizon - at_limit
+
+
 @pytest.mark.parametrize("name", ["pendulum", "acrobot"])
 def test_reusing_the_nominal_gives_the_same_data_with_fewer_rollouts(name):
     from d2c.identify import plan_perturbations

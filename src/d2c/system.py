@@ -261,15 +261,15 @@ class MujocoSystem:
     def restarts_exactly(self) -> bool:
         """Whether a rollout restarted from a recorded full state continues the recorded simulation bit
         for bit, because no constraint can ever be active (constraints disabled, or no limits, equality,
-        friction loss, flex or contacts) or the solver's warmstart is off: the warmstart is the one thing
-        a step reads that a full physics state does not hold. A conservative test of the model alone."""
+        friction loss, flex, and no contact possible: contacts off, or no two geoms that could collide) or
+        the solver's warmstart is off: the warmstart is the one thing a step reads that a full physics state
+        does not hold. A conservative test of the model alone."""
         m, flags = self.model, int(self.model.opt.disableflags)
         if self._sleeps:
             return False
         if flags & int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT) or flags & int(mujoco.mjtDisableBit.mjDSBL_WARMSTART):
             return True
-        return bool(self._only_limits_and_contacts and not np.any(m.jnt_limited)
-                    and flags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT))
+        return bool(self._only_limits_and_contacts and not np.any(m.jnt_limited) and not self._may_touch)
 
     @functools.cached_property
     def _sleeps(self) -> bool:
