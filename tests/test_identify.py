@@ -104,6 +104,23 @@ LIMITS_AND_CONTACTS = """
 """
 
 
+def _plans_both_ways(system, task, full, u, option, finish=False):
+    """The forward-difference plan around the nominal (full, u) with ``option`` (a keyword of
+    plan_perturbations) False and True, rolled out: ([identified (A, B), or the data with ``finish``], [rollouts])."""
+    from d2c.identify import plan_perturbations
+
+    half = 0.5 * (task.control_high - task.control_low)
+    out, sizes = [], []
+    for value in (False, True):
+        plan = plan_perturbations(system, full, u, rng=np.random.default_rng(5), sigma_x=1e-7, sigma_u=1e-7 * half,
+                                  control_low=task.control_low, control_high=task.control_high, central=False,
+                                  **{option: value})
+        ends = system.step(plan.starts, plan.controls)
+        out.append(plan.finish(system, ends) if finish else plan.identify(system, ends))
+        sizes.append(plan.rollouts)
+    return out, sizes
+
+
 @pytest.mark.parametrize("name", tasks.names())
 def test_a_model_that_restarts_exactly_reproduces_its_recorded_nominal(name):
     # The assumption behind reuse_nominal, on every registered task that claims it: one control step
@@ -140,7 +157,6 @@ def test_a_model_whose_geoms_cannot_collide_restarts_exactly():
     from conftest import EXAMPLES
 
     from d2c import taskfile
-    from d2c.identify import plan_perturbations
 
     task = taskfile.load_task(str(EXAMPLES / "free_body.toml"))
     assert not int(task.model.opt.disableflags) & int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
@@ -149,14 +165,7 @@ def test_a_model_whose_geoms_cannot_collide_restarts_exactly():
         u = task.clip(0.5 * task.control_high * np.random.default_rng(2).standard_normal((task.horizon, task.nu)))
         full = system.rollout_full(system.full_state(task.x0), u).full[0]
         np.testing.assert_array_equal(system.step(full[:-1], u), system.state_of(full[1:]))
-        half = 0.5 * (task.control_high - task.control_low)
-        data, sizes = [], []
-        for reuse in (False, True):
-            plan = plan_perturbations(system, full, u, rng=np.random.default_rng(5), sigma_x=1e-7,
-                                      sigma_u=1e-7 * half, control_low=task.control_low,
-                                      control_high=task.control_high, central=False, reuse_nominal=reuse)
-            data.append(plan.finish(system, system.step(plan.starts, plan.controls)))
-            sizes.append(plan.rollouts)
+        data, sizes = _plans_both_ways(system, task, full, u, "reuse_nominal", finish=True)
     for a, b in zip(*data):
         np.testing.assert_array_equal(a, b)
     at_limit = int(np.any((u >= task.control_high) | (u <= task.control_low), axis=1).sum())
@@ -389,8 +398,6 @@ def test_ignorable_coordinates_are_found_only_where_nothing_can_see_the_position
 def test_structured_identification_matches_the_generic_one_with_fewer_rollouts(name):
     # The swimmers: the root's translation is ignorable, and a step whose joints are all inside their
     # limits restarts exactly (recorded end state reused); both checked against the generic plan.
-    from d2c.identify import plan_perturbations
-
     task = tasks.load(name)
     with task.system(2) as system:
         # strong but inside the box (a control at its limit is rolled out anyway, see above)
@@ -404,14 +411,7 @@ def test_structured_identification_matches_the_generic_one_with_fewer_rollouts(n
                                           task.control_high)
         cl, ok = out.full[0], system.restarts_exactly_at(out.x[0, :-1])
         np.testing.assert_array_equal(system.step(cl[:-1][ok], applied[0][ok]), out.x[0, 1:][ok])
-        half = 0.5 * (task.control_high - task.control_low)
-        fits, sizes = [], []
-        for structure in (False, True):
-            plan = plan_perturbations(system, full, u, rng=np.random.default_rng(5), sigma_x=1e-7,
-                                      sigma_u=1e-7 * half, control_low=task.control_low,
-                                      control_high=task.control_high, central=False, structure=structure)
-            fits.append(plan.identify(system, system.step(plan.starts, plan.controls)))
-            sizes.append(plan.rollouts)
+        fits, sizes = _plans_both_ways(system, task, full, u, "structure")
     (A0, B0), (A1, B1) = fits
     e = np.eye(system.nx)[:, :2]
     assert np.array_equal(A1[:, :, :2], np.broadcast_to(e, A1[:, :, :2].shape))
@@ -507,21 +507,13 @@ def test_a_free_swimmers_structured_identification_matches_mujocos_derivatives(n
     from conftest import EXAMPLES
 
     from d2c import taskfile
-    from d2c.identify import plan_perturbations
 
     task = tasks.load("fish") if name == "fish" else taskfile.load_task(str(EXAMPLES / "eel.toml"))
     with task.system(2) as system:
         u = task.clip(0.5 * task.control_high * np.random.default_rng(6).standard_normal((task.horizon, task.nu)))
         full = system.rollout_full(system.full_state(task.x0), u).full[0]
         x = system.state_of(full)
-        half = 0.5 * (task.control_high - task.control_low)
-        fits, sizes = [], []
-        for structure in (False, True):
-            plan = plan_perturbations(system, full, u, rng=np.random.default_rng(5), sigma_x=1e-7,
-                                      sigma_u=1e-7 * half, control_low=task.control_low,
-                                      control_high=task.control_high, central=False, structure=structure)
-            fits.append(plan.identify(system, system.step(plan.starts, plan.controls)))
-            sizes.append(plan.rollouts)
+        fits, sizes = _plans_both_ways(system, task, full, u, "structure")
     assert system.rotation_symmetry.coordinates == (3, 4, 5) and system.ignorable_coordinates == (0, 1, 2)
     assert sizes[0] - sizes[1] == 6 * task.horizon
     # steps clear of the joint limits over the whole control step (at an active limit both fits, like any
