@@ -229,12 +229,16 @@ class PerturbationPlan:
             x_end = x_end.reshape(2, n, horizon, -1)
             dX_next = 0.5 * system.diff(x_end[0], x_end[1])
         else:
-            assert self.baseline is not None and self.rerun is not None
-            k = self.rerun.size
-            baseline = self.baseline.copy()
-            baseline[self.rerun] = x_end[:k]
-            dX_next = system.diff(x_end[k:].reshape(n, horizon, -1), baseline[None])
+            dX_next = system.diff(x_end[self.rerun.size:].reshape(n, horizon, -1), self._baseline(x_end)[None])
         return self.dX, self.dU, dX_next
+
+    def _baseline(self, x_end: np.ndarray) -> np.ndarray:
+        """Forward differences: the unperturbed end state of every step (T, nq+nv), the rolled-out ones
+        (the first rows of ``x_end``) in place of the nominal's own."""
+        assert self.baseline is not None and self.rerun is not None
+        baseline = self.baseline.copy()
+        baseline[self.rerun] = x_end[:self.rerun.size]
+        return baseline
 
     def identify(self, system: MujocoSystem, x_end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A (T, nx, nx), B (T, nx, nu) from the end states (M, nq+nv) of the planned rollouts, with what the
@@ -247,9 +251,7 @@ class PerturbationPlan:
             if self.central:  # the nominal's end states, to second order (only the base's entries are read)
                 x_next = x_end.reshape(2, n, horizon, -1).mean(axis=(0, 1))
             else:
-                assert self.baseline is not None and self.rerun is not None
-                x_next = self.baseline.copy()
-                x_next[self.rerun] = x_end[:self.rerun.size]
+                x_next = self._baseline(x_end)
             known = (self.rotation.coordinates, *self.rotation.known_directions(self.x_nominal, x_next))
         return identify_ltv(*data, ignorable=self.ignorable, known_directions=known)
 
