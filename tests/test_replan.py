@@ -357,6 +357,123 @@ def test_render_with_replan_runs_the_replanner(trained, tmp_path, run_dir):
     assert (tmp_path / "rp.gif").stat().st_size > 0
 
 
+def _wrapped_angle_error(task, x):
+    return np.abs(np.angle(np.exp(1j * (x[..., 0] - task.cost.joints[0].target))))
+
+
+def test_a_receding_window_holds_the_pendulum_up_past_its_deadline(trained):
+    """Past T (three times the task's horizon) only the window's re-solves plan; their states from T on carry the
+    terminal weights, so the pendulum, whose running weights are zero, is held up instead of let fall."""
+    task, policy = trained["pendulum"]
+    T, steps = task.horizon, 3 * task.horizon
+    u_max = float(np.max(np.abs(policy.u_nominal)))
+    with task.system(2) as system:
+        quiet = run_episodes(Replanner(task, policy, ReplanOptions(mode="threshold", window=10, steps=steps),
+                                       system=system), np.zeros((2, steps, task.nu)))
+        w = np.random.default_rng(3).standard_normal((8, steps, task.nu)) * 0.1 * u_max
+        noisy = run_episodes(Replanner(task, policy, ReplanOptions(mode="threshold", window=10, steps=steps,
+                                                                   noise_std=0.1 * u_max), system=system), w)
+    assert quiet.x.shape == (2, steps + 1, 2) and not quiet.diverged.any() and not noisy.diverged.any()
+    assert _wrapped_angle_error(task, quiet.x[:, T:]).max() < 1e-3 and np.abs(quiet.x[:, T:, 1]).max() < 1e-2
+    assert np.all(quiet.replans >= (steps - T) // 10)  # a plan that ran out is replaced whatever the mode
+    held = _wrapped_angle_error(task, noisy.x[:, T:])
+    assert np.median(held) < 0.1 and held.max() < 0.6, held.max(axis=1)  # never fallen over (pi away)
+    # with the noise known, re-solves are judged against the current plan continued past its end: some lose
+    assert np.all(noisy.kept <= noisy.replans) and noisy.kept.sum() < noisy.replans.sum()
+
+
+def test_past_the_plans_end_the_re_solve_starts_from_its_feedback_not_its_held_control(trained, monkeypatch):
+    """The extension's warm start: with the last control held open loop instead, the pendulum falls off the top
+    during the window after T and three iterations do not bring it back."""
+    task, policy = trained["pendulum"]
+    T, steps = task.horizon, 3 * task.horizon
+
+    def run():
+        with task.system(2) as system:
+            ep = run_episodes(Replanner(task, policy, ReplanOptions(mode="threshold", window=30, steps=steps),
+                                        system=system), np.zeros((1, steps, task.nu)))
+        return _wrapped_angle_error(task, ep.x[0, T:]).max()
+
+    assert run() < 1e-3
+
+    def held(self, plan, t, full, horizon, held):
+        return held
+        yield  # a generator, as the method it replaces
+
+    monkeypatch.setattr(Replanner, "_extended_warm_start", held)
+    assert run() > 1.0
+
+
+@pytest.mark.parametrize("name", ["cartpole", "swimmer3"])  # joint terms; a position term
+def test_the_held_cost_scores_the_states_from_its_step_on_as_terminal_ones(name):
+    task = tasks.load(name)
+    cost, T = task.cost, 30
+    u = np.random.default_rng(0).uniform(0.5 * task.control_low, 0.5 * task.control_high, (T, task.nu))
+    with task.system(1) as system:
+        out = system.rollout(task.x0[None], u[None])
+    x, sens = out.x[0], out.sensordata[0]
+    h = 20
+    held, plain = cost.held_from(h).stage_costs(x, u, sens), cost.stage_costs(x, u, sens)
+    np.testing.assert_allclose(held[:h], plain[:h], rtol=1e-14)  # (summed in another order)
+    control = np.einsum("ti,ij,tj->t", u, cost.R, u)
+
+    def as_terminal(t):  # a one-step trajectory ending at x_t: its last entries are x_t's terminal terms
+        return np.stack([x[t], x[t]]), u[t:t + 1], np.stack([sens[t], sens[t]])
+
+    lx, lxx, lu, luu = cost.held_from(h).derivatives(x, u, sens)
+    plx, plxx, plu, pluu = cost.derivatives(x, u, sens)
+    for t in range(h, T):
+        xt, ut, st = as_terminal(t)
+        assert held[t] == pytest.approx(cost.stage_costs(xt, ut, st)[-1] + control[t], rel=1e-12)
+        tlx, tlxx, _, _ = cost.derivatives(xt, ut, st)
+        np.testing.assert_allclose(lx[t], tlx[-1], rtol=1e-12)
+        np.testing.assert_allclose(lxx[t], tlxx[-1], rtol=1e-12)
+    np.testing.assert_array_equal(lx[:h], plx[:h])
+    np.testing.assert_array_equal(lxx[:h], plxx[:h])
+    np.testing.assert_array_equal(lu, plu)
+    np.testing.assert_array_equal(luu, pluu)
+
+
+def test_episodes_past_the_horizon_need_a_window_and_noise_of_their_length(trained):
+    task, policy = trained["pendulum"]
+    with task.system(1) as system:
+        with pytest.raises(ValueError, match="past the task's horizon of 30 steps.*--replan-window"):
+            Replanner(task, policy, ReplanOptions(steps=90), system=system)
+        rp = Replanner(task, policy, ReplanOptions(window=10, steps=40), system=system)
+        with pytest.raises(ValueError, match="the noise covers 30 control steps, the replanner's episodes 40"):
+            run_episodes(rp, np.zeros((1, 30, task.nu)))
+        with pytest.raises(ValueError, match="step 40 is outside the episode's 40 control steps"):
+            rp.act(40, policy.x_nominal[-1])
+    with pytest.raises(ValueError, match="--steps must be a whole number >= 1"):
+        ReplanOptions(steps=0).check()
+
+
+def test_render_past_the_horizon_with_a_window_and_its_one_line_errors(run_dir, tmp_path):
+    r = d2c("render", str(run_dir), "--out", str(tmp_path / "held.gif"), "--noise", "0.1", "--replan", "threshold",
+            "--replan-window", "10", "--steps", "60", "--width", "64", "--height", "48")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("151 frames") and (tmp_path / "held.gif").stat().st_size > 0  # 60 x 5 steps / 2 + 1
+    for args, needle in [(["--steps", "60"], "--steps needs --replan MODE"),
+                         (["--replan", "always", "--steps", "60"], "needs a receding window"),
+                         (["--replan", "always", "--replan-window", "0"], "--replan-window must be")]:
+        r = d2c("render", str(run_dir), "--out", str(tmp_path / "bad.gif"), *args)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and needle in lines[0], r.stderr
+        assert not (tmp_path / "bad.gif").exists()
+
+
+def test_evaluate_with_a_window_records_it_and_replans_over_it(run_dir):
+    r = d2c("evaluate", str(run_dir), "--noise", "0.3", "--runs", "3", "--replan", "always", "--replan-window", "8")
+    assert r.returncode == 0, r.stderr
+    res = json.loads((run_dir / "evaluation.json").read_text())
+    assert res["replanning_options"]["window"] == 8 and res["replanning_options"]["steps"] is None
+    assert res["levels"][0]["replanning"]["replans_per_run"] == task_horizon_minus_one(res)
+
+
+def task_horizon_minus_one(res):
+    return 29.0  # mode always replans at every step but the first of the pendulum's 30
+
+
 def test_without_replans_the_episodes_are_the_lqr_closed_loop(trained):
     # A threshold never reached: the replanner is the policy's LQR, stepped as one continuous
     # simulation per run like the compiled evaluation (cart-pole's nominal touches its rail limit,

@@ -252,6 +252,7 @@ def evaluate_cmd(
     replan_select_samples: int = typer.Option(16, help="Keep a replan only if its mean cost over this many sampled noise sequences is below the current plan's (0: keep every replan)."),
     replan_select_stop_z: str = typer.Option("2", help="Judge a replan on the first half of those sequences when their paired cost difference is this many standard errors from zero, else on all ('off': always all)."),
     replan_gains: str = typer.Option("auto", help="Feedback of a replanned plan: auto (per noise level, whichever of the two others gives the trained plan's closed loop the lower mean cost under the known noise), feedback (the LQR of the task's feedback weights, as the trained policy's) or cost (of the task cost's own expansion around it: stiffer)."),
+    replan_window: Optional[int] = typer.Option(None, metavar="W", help="Re-solve over the next W steps (a receding window, the task's terminal cost at its end) instead of the rest of the horizon."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar (shown while replanning runs)."),
 ) -> None:
     """Terminal error vs process noise, closed loop, open loop (and replanning); writes DIR/evaluation.json."""
@@ -266,7 +267,7 @@ def evaluate_cmd(
         levels = parse_levels(noise)
         options = _replan(replan, threshold=replan_threshold, iterations=replan_iterations,
                           min_interval=replan_min_interval, select_samples=replan_select_samples,
-                          select_stop_z=_stop_z(replan_select_stop_z), gains=replan_gains)
+                          select_stop_z=_stop_z(replan_select_stop_z), gains=replan_gains, window=replan_window)
         policy, task, _ = rundir.load(run_dir)
         from tqdm import tqdm
 
@@ -360,6 +361,8 @@ def render_cmd(
     height: int = typer.Option(360, help="Frame height in pixels."),
     nominal: Optional[bool] = typer.Option(None, "--nominal/--no-nominal", help="Draw the nominal trajectory as a ghost (default: when noise > 0)."),
     replan: Optional[str] = typer.Option(None, "--replan", metavar="MODE", help="Run the replanning controller (threshold or always), as in 'd2c evaluate --replan'."),
+    replan_window: Optional[int] = typer.Option(None, metavar="W", help="With --replan: re-solve over the next W steps (a receding window), as in 'd2c evaluate'."),
+    steps: Optional[int] = typer.Option(None, metavar="N", help="Control steps to run (default: the task's horizon); past it needs --replan with --replan-window, whose plans then hold the task's goal."),
 ) -> None:
     """Render the policy's closed-loop rollout headless (MUJOCO_GL=egl) to a GIF or MP4."""
 
@@ -373,7 +376,10 @@ def render_cmd(
         src = run_dir
         if not rundir.is_finished(run_dir) and rundir.is_finished(run_dir / D2C_RUN):
             src = run_dir / D2C_RUN  # a 'd2c compare' directory
-        options = _replan(replan)
+        if replan is None and (replan_window is not None or steps is not None):
+            raise ValueError(f"{'--replan-window' if replan_window is not None else '--steps'} needs --replan MODE "
+                             "(the trained policy covers the task's horizon only)")
+        options = _replan(replan, window=replan_window, steps=steps)
         policy, t, _ = rundir.load(src)
         res = render_run(t, policy, out, noise=noise, seed=seed, camera=camera, width=width, height=height,
                          nominal=nominal, replan=options)

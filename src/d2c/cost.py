@@ -12,6 +12,11 @@ the error of one of its axes against a world direction (read from ``framepos`` /
 ``framequat`` sensors the task adds to the model, so it comes out of batched
 rollouts for free).
 
+A task's deadline T can pass inside a plan that runs on (a receding window of
+:mod:`d2c.replan` past T): :meth:`Cost.held_from` scores the states from step h of
+a trajectory on with the terminal weights, as the task's goal to stay at, the
+controls as before.
+
 The cost is known to the user, so its derivatives may be analytic: positions use
 MuJoCo's kinematic Jacobians. The *dynamics* are never differentiated here.
 Derivatives are with respect to the tangent-space state difference (``2 nv``
@@ -114,12 +119,15 @@ class Cost:
         R: (nu, nu) control weight.
         joints: joint terms.
         positions: position terms.
+        hold: None, or the step h from which on every state of a trajectory is
+            scored with the terminal weights (see :meth:`held_from`).
     """
 
     model: mujoco.MjModel
     R: np.ndarray
     joints: list[JointTerm] = field(default_factory=list)
     positions: list[PositionTerm] = field(default_factory=list)
+    hold: int | None = None
 
     def __post_init__(self) -> None:
         self.R = np.asarray(self.R, dtype=float)
@@ -138,8 +146,22 @@ class Cost:
         return obj_id
 
     # --------------------------------------------------------------- values
+    def held_from(self, h: int | None) -> "Cost":
+        """This cost with the states x_h, x_{h+1}, ... of a trajectory scored with the terminal weights (the
+        running ones before h; the controls' weight R everywhere; h <= 0: every state). None: as the task."""
+        return dataclasses.replace(self, hold=None if h is None else int(h))
+
+    def _terminal_at(self, steps: int) -> np.ndarray:
+        """(steps,) bool: which of a trajectory's states x_0..x_{steps-1} get the terminal weights."""
+        at = np.zeros(steps, dtype=bool)
+        at[-1] = True
+        if self.hold is not None:
+            at[max(self.hold, 0):] = True
+        return at
+
     def stage_costs(self, x: np.ndarray, u: np.ndarray, sensordata: np.ndarray) -> np.ndarray:
-        """Per-step costs (..., T+1): entries 0..T-1 running, entry T terminal.
+        """Per-step costs (..., T+1): entries 0..T-1 running, entry T terminal (with :attr:`hold`, the
+        entries from it on terminal too).
 
         Args:
             x: (..., T+1, nq+nv) states.
@@ -148,6 +170,8 @@ class Cost:
         """
         c = np.zeros(x.shape[:-1])
         c[..., :-1] += np.einsum("...i,ij,...j->...", u, self.R, u)
+        if self.hold is not None:
+            return c + self._state_costs(x, sensordata, self._terminal_at(x.shape[-2]))
         for j in self.joints:
             e = j.position_error(x) ** 2
             v = x[..., self.model.nq + j.dof_adr] ** 2
@@ -157,6 +181,17 @@ class Cost:
             e = np.sum(p.error(sensordata) ** 2, axis=-1)
             c[..., :-1] += p.running * e[..., :-1]
             c[..., -1] += p.terminal * e[..., -1]
+        return c
+
+    def _state_costs(self, x: np.ndarray, sensordata: np.ndarray, terminal: np.ndarray) -> np.ndarray:
+        """The state part of :meth:`stage_costs` (..., T+1), ``terminal`` (T+1,) marking the terminal-weighted states."""
+        c = np.zeros(x.shape[:-1])
+        for j in self.joints:
+            e = j.position_error(x) ** 2
+            v = x[..., self.model.nq + j.dof_adr] ** 2
+            c += np.where(terminal, j.terminal, j.running) * e + np.where(terminal, j.velocity_terminal, j.velocity_running) * v
+        for p in self.positions:
+            c += np.where(terminal, p.terminal, p.running) * np.sum(p.error(sensordata) ** 2, axis=-1)
         return c
 
     def total(self, x: np.ndarray, u: np.ndarray, sensordata: np.ndarray) -> np.ndarray:
@@ -214,7 +249,7 @@ class Cost:
         """
         joints = [dataclasses.replace(j, wrap=False, target=targets[j.name]) if j.name in targets else j
                   for j in self.joints]
-        return Cost(model=self.model, R=self.R, joints=joints, positions=list(self.positions))
+        return Cost(model=self.model, R=self.R, joints=joints, positions=list(self.positions), hold=self.hold)
 
     # ---------------------------------------------------------- derivatives
     def derivatives(
@@ -236,7 +271,7 @@ class Cost:
         lxx = np.zeros((horizon + 1, 2 * nv, 2 * nv))
         lu = 2.0 * u @ self.R.T
         luu = np.broadcast_to(2.0 * self.R, (horizon, m.nu, m.nu)).copy()
-        last = np.arange(horizon + 1) == horizon
+        last = self._terminal_at(horizon + 1)
         for j in self.joints:
             w = np.where(last, j.terminal, j.running)
             wv = np.where(last, j.velocity_terminal, j.velocity_running)
@@ -247,7 +282,7 @@ class Cost:
             lx[:, nv + j.dof_adr] += 2.0 * wv * v
             lxx[:, nv + j.dof_adr, nv + j.dof_adr] += 2.0 * wv
         if self.positions:
-            weights = np.array([[p.running] * horizon + [p.terminal] for p in self.positions])  # (P, T+1)
+            weights = np.array([np.where(last, p.terminal, p.running) for p in self.positions])  # (P, T+1)
             times = np.flatnonzero(np.any(weights != 0.0, axis=0))
             # MuJoCo's kinematic Jacobians at every such step, in one threaded
             # batch call per term (one simulation per time step; a Python loop

@@ -121,13 +121,15 @@ def _select_gl_backend() -> None:
 
 def rollout_controls(task: Task, policy: Policy, noise: float, seed: int,
                      replan: Any = None) -> tuple[np.ndarray, np.ndarray]:
-    """One run at noise level ``noise``: controls (T, nu) and control-step states (T+1, nq+nv).
+    """One run at noise level ``noise``: controls (N, nu) and control-step states (N+1, nq+nv), N the task's
+    horizon T or the replanner's ``steps``.
 
     replan: ReplanOptions to run the replanning controller (:mod:`d2c.replan`) instead of the policy's LQR.
     """
     rng = np.random.default_rng(seed)
     u_max = float(np.max(np.abs(policy.u_nominal)))
-    w = rng.standard_normal((1, policy.horizon, task.nu))
+    steps = policy.horizon if replan is None or replan.steps is None else replan.steps
+    w = rng.standard_normal((1, steps, task.nu))  # (its first T steps' draws are the same for any N)
     scaled = noise * u_max * w
     if replan is not None:
         import dataclasses
@@ -162,7 +164,8 @@ def render_frames(task: Task, policy: Policy, noise: float = 0.0, seed: int = 0,
     stride = max(1, int(np.ceil((1.0 / dt) / max_fps)))
     fps = 1.0 / (dt * stride)
     # Every frame is held until the video is encoded: RGB, and its palette image for a GIF.
-    n_frames = policy.horizon * task.substeps // stride + 2
+    steps = policy.horizon if replan is None or replan.steps is None else replan.steps
+    n_frames = steps * task.substeps // stride + 2
     resources.require(resources.Estimate({"frames": 4 * n_frames * width * height}),
                       f"rendering {n_frames} frames of {width}x{height}", "--width and --height")
     u, xs = rollout_controls(task, policy, noise, seed, replan)
@@ -204,12 +207,13 @@ def render_frames(task: Task, policy: Policy, noise: float = 0.0, seed: int = 0,
     try:
         k = 0
         draw(0.0)
-        for t in range(policy.horizon):
+        for t in range(u.shape[0]):
             d.ctrl[:] = u[t]
-            dn.ctrl[:] = policy.u_nominal[t]
             for _ in range(task.substeps):
                 mujoco.mj_step(m, d)
-                mujoco.mj_step(m, dn)
+                if t < policy.horizon:  # the nominal ends at the task's horizon; its ghost stays there
+                    dn.ctrl[:] = policy.u_nominal[t]
+                    mujoco.mj_step(m, dn)
                 k += 1
                 if k % stride == 0:
                     draw(k * dt)

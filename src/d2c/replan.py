@@ -16,9 +16,15 @@ it draws itself. Between replans the plan's LQR feedback runs. The replanner
 only ever sees x_t, never future noise.
 
 ``window`` (optional) replans over a fixed number of steps W instead of the
-shrinking rest of the horizon, for tasks that should keep running past T: the
-plan covers min(W, T_end - t) steps and its last state gets the task's terminal
-cost (the receding-horizon form; MuJoCo MPC does the same).
+shrinking rest of the episode: each re-solve covers min(W, steps - t) steps with
+the task's running cost on every one and its terminal cost on the plan's last
+state (the receding-horizon form; MuJoCo MPC does the same). With a window an
+episode may run past the task's horizon T (``steps``, e.g. holding a pendulum up
+after its swing-up): the trained plan covers steps 0..T-1, a run whose plan has
+run out replans whatever the mode, and a plan that runs past T scores its states
+from T on with the task's terminal weights (:meth:`d2c.cost.Cost.held_from`): the
+task's goal, to be stayed at, where its own running weights may not hold anything
+(the pendulum's are zero).
 
 :func:`run_episodes` runs many noisy episodes in lockstep: the controls of all
 runs at step t in one vector operation, one batched simulator call per step,
@@ -38,7 +44,7 @@ import numpy as np
 from d2c.lqr import riccati, tvlqr
 from d2c.optimize import Problem, ilqr
 from d2c.optimize.batch import serve_many
-from d2c.optimize.problem import ClosedLoop, serve
+from d2c.optimize.problem import ClosedLoop, OneStep, serve
 from d2c.policy import Policy
 from d2c.system import MujocoSystem
 
@@ -48,6 +54,8 @@ GAINS = ("cost", "feedback", "auto")
 GAIN_SAMPLES = 64
 # The sequential judgement splits the draws in halves only from this many per half on.
 _MIN_FIRST = 4
+# Steps of the constant linearisation whose LQR gain holds a plan's last state past its end (Replanner._holding_law).
+HOLD_STEPS = 100
 
 
 def clear_difference(d: np.ndarray, z: float) -> bool:
@@ -65,7 +73,9 @@ class ReplanOptions:
     mode: ``threshold`` (replan when sqrt(dx' P_t dx) > threshold) or ``always``.
     threshold: the deviation that triggers a replan (mode threshold), >= 0.
     iterations: model-free iLQR iterations per replan, >= 1.
-    window: plan length in steps (None: the rest of the horizon).
+    window: plan length in steps (None: the rest of the episode).
+    steps: the episode's length in control steps (None: the task's horizon T).
+        Longer than T only with a window (the trained plan covers T steps).
     noise_std: the known process noise, std of what is added to every control
         (0: none). With noise, replans keep their nominal controls ``margin``
         noise stds inside the limits: the feedback keeps room to act, and the
@@ -74,11 +84,13 @@ class ReplanOptions:
     margin: see noise_std.
     min_interval: control steps at least between two re-solves of a run, kept or
         not (the long-horizon swimmers: a replan costs about as much as a training).
-    select_samples: with noise (noise_std > 0) and the shrinking horizon, a
-        replan is kept only if its LQR closed loop has a lower mean cost than
-        carrying on with the current plan's, both over this many sampled noise
-        sequences of the known noise model (the same draws for both, from the
-        replanner's own stream: never the episode's noise). 0: always keep it.
+    select_samples: with noise (noise_std > 0), a replan is kept only if its
+        LQR closed loop has a lower mean cost than carrying on with the current
+        plan's, both over this many sampled noise sequences of the known noise
+        model (the same draws for both, from the replanner's own stream: never
+        the episode's noise), over the replan's steps (with a window the current
+        plan continued past its end by the law that holds its last state).
+        0: always keep it.
     select_stop_z: the judgement rolls out the first half of the draws, and the
         second half only if the mean paired cost difference of the first is within
         this many standard errors of zero (None: always all of them).
@@ -98,6 +110,7 @@ class ReplanOptions:
     threshold: float = 1.0
     iterations: int = 3
     window: int | None = None
+    steps: int | None = None
     noise_std: float = 0.0
     margin: float = 0.5
     min_interval: int = 1
@@ -125,13 +138,16 @@ class ReplanOptions:
             raise ValueError(f"--replan-select-stop-z must be a finite number >= 0 (or off), got {z}")
         if self.window is not None and not (isinstance(self.window, int) and self.window >= 1):
             raise ValueError(f"--replan-window must be a whole number >= 1, got {self.window}")
+        if self.steps is not None and not (isinstance(self.steps, int) and self.steps >= 1):
+            raise ValueError(f"--steps must be a whole number >= 1, got {self.steps}")
 
 
 @dataclass
 class Plan:
     """A nominal from step ``start`` on: u (L, nu), x (L+1, nq+nv), K (L, nu, nx), P (L+1, nx, nx),
     and its linearisation A (L, nx, nx), B (L, nx, nu). ``kept_at``: the last step at which a replan was judged
-    worse than carrying on with this plan (None: never)."""
+    worse than carrying on with this plan (None: never). ``hold``: the law (u, K) that continues it past its
+    end around its last state, once made (:meth:`Replanner.law_steps`)."""
 
     start: int
     u: np.ndarray
@@ -141,6 +157,7 @@ class Plan:
     A: np.ndarray
     B: np.ndarray
     kept_at: int | None = None
+    hold: tuple[np.ndarray, np.ndarray] | None = None
 
     def at(self, t: int) -> int:
         return t - self.start
@@ -192,6 +209,11 @@ class Replanner:
         # replanning ended worse at high noise (docs/replanning.md, measured 2026-12-22).
         self.ilqr_options = dataclasses.replace(ilqr_options or ilqr.ILQROptions(momentum=()),
                                                 max_iterations=self.options.iterations)
+        self.steps = task.horizon if self.options.steps is None else self.options.steps
+        self._held: dict[int, Any] = {}  # costs of plans past the deadline, by the step it falls on
+        if self.steps > task.horizon and self.options.window is None:
+            raise ValueError(f"--steps {self.steps} runs past the task's horizon of {task.horizon} steps: replanning "
+                             "there needs a receding window (--replan-window W), the trained plan ends at it")
         self.initial_plan = policy_plan(policy, task.feedback)
         self.gains = self.options.gains if self.options.gains != "auto" else self._choose_gains()
         self.reset()
@@ -227,7 +249,7 @@ class Replanner:
 
     def wants_replan(self, plan: Plan, t: int, x: np.ndarray) -> np.ndarray:
         """(...,) True where a replan at step t is due (never at t = 0: the trained plan starts there)."""
-        if t == 0 or t >= self.task.horizon:
+        if t == 0 or t >= self.steps:
             return np.zeros(np.shape(x)[:-1], dtype=bool)
         if not plan.covers(t):
             return np.ones(np.shape(x)[:-1], dtype=bool)
@@ -239,20 +261,35 @@ class Replanner:
         return self.deviation(plan, t, x) > self.options.threshold
 
     def control(self, plan: Plan, t: int, x: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
-        """u_t = clip(plan u + K (x (-) plan x) + noise)."""
+        """u_t = clip(plan u + K (x (-) plan x) + noise); past the plan's end (a windowed plan whose re-solve
+        failed) its last control, held without feedback."""
         k = plan.at(t)
-        u = plan.u[k] + np.einsum("ij,...j->...i", plan.K[k], self.system.diff(x, plan.x[k]))
+        if not plan.covers(t):
+            u = np.broadcast_to(plan.u[-1], np.shape(x)[:-1] + plan.u.shape[1:]).copy()
+        else:
+            u = plan.u[k] + np.einsum("ij,...j->...i", plan.K[k], self.system.diff(x, plan.x[k]))
         if noise is not None:
             u = u + noise
         return np.clip(u, self.task.control_low, self.task.control_high)
 
     # -------------------------------------------------------------- replans
     def _problem(self, t: int, full: np.ndarray) -> Problem:
-        end = self.task.horizon if self.options.window is None else min(self.task.horizon, t + self.options.window)
+        end = self.steps if self.options.window is None else min(self.steps, t + self.options.window)
         low, high = self.task.control_low, self.task.control_high
         m = np.minimum(self.options.margin * self.options.noise_std, 0.45 * (high - low))
-        return Problem(system=self.system, cost=self.task.cost, x0=full, horizon=end - t, control_low=low + m,
+        return Problem(system=self.system, cost=self._cost(t, end), x0=full, horizon=end - t, control_low=low + m,
                        control_high=high - m)
+
+    def _cost(self, t: int, end: int) -> Any:
+        """The cost of a plan over steps t..end: the task's, with the states from its deadline T on scored by
+        the terminal weights where the plan runs past it (the goal, to stay at)."""
+        T = self.task.horizon
+        if end <= T:
+            return self.task.cost
+        hold = max(T - t, 0)
+        if hold not in self._held:
+            self._held[hold] = self.task.cost.held_from(hold)
+        return self._held[hold]
 
     def _warm_start(self, plan: Plan, t: int, horizon: int) -> np.ndarray:
         """The plan's controls from t on, held at its last control where it ends before t + horizon."""
@@ -263,13 +300,62 @@ class Replanner:
         last = plan.u[-1] if tail.shape[0] == 0 else tail[-1]
         return np.concatenate([tail, np.broadcast_to(last, (horizon - tail.shape[0], plan.u.shape[1]))])
 
+    def law_steps(self, plan: Plan, t: int, horizon: int) -> Generator[Any, Any, tuple[np.ndarray, ...]]:
+        """(u_ff (horizon, nu), K (horizon, nu, nx), x_ref (horizon, nq+nv)): the plan's LQR law from step t on,
+        continued past its end (a window past a plan) by a law that holds its last state (:meth:`_holding_law`,
+        made once per plan)."""
+        k, L = plan.at(t), plan.u.shape[0]
+        if k + horizon <= L:
+            return plan.u[k:k + horizon], plan.K[k:k + horizon], plan.x[k:k + horizon]
+        if plan.hold is None:
+            plan.hold = yield from self._holding_law(plan)
+        u_hold, K_hold = plan.hold
+        steps = np.arange(k, k + horizon)
+        inside, idx = steps < L, np.minimum(steps, L - 1)
+        u_ff = np.where(inside[:, None], plan.u[idx], u_hold)
+        K = np.where(inside[:, None, None], plan.K[idx], K_hold)
+        return u_ff, K, plan.x[np.minimum(steps, L)]  # past the end: the plan's last state
+
+    def _extended_warm_start(self, plan: Plan, t: int, full: np.ndarray, horizon: int,
+                             held: np.ndarray) -> Generator[Any, Any, np.ndarray]:
+        """Controls (horizon, nu) for a re-solve that runs past the plan's end: the controls a closed-loop
+        rollout from ``full`` applies under :meth:`law_steps`. The plan's last control held open loop
+        (``held``) lets an unstable system fall during the extension, and the law of the plan's last step does
+        not hold it either (a finite-horizon gain at its end, with the control of a final push); a re-solve of
+        a few iterations does not undo a fall. ``held`` is kept if the rollout diverges."""
+        u_ff, K, x_ref = yield from self.law_steps(plan, t, horizon)
+        out, U = yield ClosedLoop(full, u_ff[None], K, x_ref, self.task.control_low, self.task.control_high)
+        return held if out.diverged[0] else U[0]
+
+    def _holding_law(self, plan: Plan) -> Generator[Any, Any, tuple[np.ndarray, np.ndarray]]:
+        """(u, K): a law u + K (x (-) x_L) that holds the plan's last state x_L. K: the LQR gain of the feedback
+        weights for the plan's last linearisation held constant (HOLD_STEPS steps of it: a horizon over which
+        the gain settles, and defined where an infinite-horizon LQR is not, e.g. a swimmer's position, which
+        no control moves at rest); u: the plan's last control corrected by least squares on that step's B so
+        that one step from x_L ends where it started (one one-step rollout), within the limits."""
+        fb, L = self.task.feedback, plan.u.shape[0]
+        A = np.broadcast_to(plan.A[-1], (HOLD_STEPS,) + plan.A.shape[1:])
+        B = np.broadcast_to(plan.B[-1], (HOLD_STEPS,) + plan.B.shape[1:])
+        K = tvlqr(A, B, fb.Q, fb.R, fb.QT)[0][0]
+        start = self.system.full_state(plan.x[-1])
+        start[0] = (plan.start + L) * self.system.control_dt
+        end = yield OneStep(start[None], plan.u[-1][None])
+        u = plan.u[-1]
+        if end.x_end is not None:
+            drift = self.system.diff(end.x_end[0], plan.x[-1])
+            u = u - np.linalg.lstsq(plan.B[-1], drift, rcond=None)[0]
+        return np.clip(u, self.task.control_low, self.task.control_high), K
+
     def replan_steps(self, plan: Plan, t: int, full: np.ndarray, run: int = 0) -> Generator[Any, Any, Plan]:
         """The generator of one replan from full state ``full`` at step t (a new plan)."""
         problem = self._problem(t, full)
         rng = np.random.default_rng([self.seed, run, t])
         # Identified afresh around the warm start: starting from the plan's own A_t, B_t (one identification
         # fewer) made the first step poor (cart-pole, 15 runs: 1.35 / 2.13 vs 0.94 / 1.17 at 10 / 25 % noise).
-        state = yield from ilqr.init_steps(problem, self._warm_start(plan, t, problem.horizon), self.ilqr_options, rng)
+        u0 = self._warm_start(plan, t, problem.horizon)
+        if plan.at(t) + problem.horizon > plan.u.shape[0]:  # a window past the plan's end
+            u0 = yield from self._extended_warm_start(plan, t, full, problem.horizon, u0)
+        state = yield from ilqr.init_steps(problem, u0, self.ilqr_options, rng)
         while not state.done:
             state = yield from ilqr.step_steps(problem, state, self.ilqr_options)
         fb = self.task.feedback
@@ -283,7 +369,7 @@ class Replanner:
             stiff = cost_gains(problem.cost, state.A, state.B, state.x, state.u, state.sensordata)
             K = K if stiff is None else stiff
         new = Plan(start=t, u=state.u, x=state.x, K=K, P=P, A=state.A, B=state.B)
-        if self.options.select_samples == 0 or self.options.noise_std == 0 or self.options.window is not None:
+        if self.options.select_samples == 0 or self.options.noise_std == 0:
             return new
         # The certainty-equivalent re-solve ignores the noise; judged under sampled noise it is often
         # worse than the plan it replaces (docs/replanning.md, "Keeping a replan only if it is better").
@@ -293,32 +379,35 @@ class Replanner:
         # Sequential: the first half of the draws decides when the paired difference is clear; only close
         # calls roll out the second half (then the decision is the one over all S, as without this rule).
         first = S // 2 if S >= 2 * _MIN_FIRST and self.options.select_stop_z is not None else S
-        J_new = yield from self.noisy_costs_steps(new, t, full, w[:first])
-        J_old = yield from self.noisy_costs_steps(plan, t, full, w[:first])
+        cost = problem.cost  # (with a window: the old plan, continued past its end, is judged over the new one's steps)
+        J_new = yield from self.noisy_costs_steps(new, t, full, w[:first], cost)
+        J_old = yield from self.noisy_costs_steps(plan, t, full, w[:first], cost)
         if first < S and not clear_difference(J_new - J_old, self.options.select_stop_z):
-            more_new = yield from self.noisy_costs_steps(new, t, full, w[first:])
-            more_old = yield from self.noisy_costs_steps(plan, t, full, w[first:])
+            more_new = yield from self.noisy_costs_steps(new, t, full, w[first:], cost)
+            more_old = yield from self.noisy_costs_steps(plan, t, full, w[first:], cost)
             J_new, J_old = np.concatenate([J_new, more_new]), np.concatenate([J_old, more_old])
         return new if np.mean(J_new) <= np.mean(J_old) else dataclasses.replace(plan, kept_at=t)
 
-    def noisy_costs_steps(self, plan: Plan, t: int, full: np.ndarray,
-                          noise: np.ndarray) -> Generator[Any, Any, np.ndarray]:
-        """Task costs (S,) from full state ``full`` at step t to the end of the plan under its LQR law and
-        the scaled noise (S, L, nu) added to every control before clipping (a diverged rollout: inf)."""
-        k, horizon = plan.at(t), noise.shape[1]
-        out, U = yield ClosedLoop(full, plan.u[k:k + horizon][None] + noise, plan.K[k:k + horizon],
-                                  plan.x[k:k + horizon], self.task.control_low, self.task.control_high)
-        J = np.asarray(self.task.cost.total(out.x, U, out.sensordata), dtype=float)
+    def noisy_costs_steps(self, plan: Plan, t: int, full: np.ndarray, noise: np.ndarray,
+                          cost: Any = None) -> Generator[Any, Any, np.ndarray]:
+        """Costs (S,) (``cost``, default the task's) of the L steps from full state ``full`` at step t under
+        the plan's LQR law (:meth:`law_steps`) with the scaled noise (S, L, nu) added to every control before
+        clipping (a diverged rollout: inf)."""
+        u_ff, K, x_ref = yield from self.law_steps(plan, t, noise.shape[1])
+        out, U = yield ClosedLoop(full, u_ff[None] + noise, K, x_ref, self.task.control_low, self.task.control_high)
+        J = np.asarray((self.task.cost if cost is None else cost).total(out.x, U, out.sensordata), dtype=float)
         return np.where(out.diverged, np.inf, J)
 
     def noisy_cost_steps(self, plan: Plan, t: int, full: np.ndarray, noise: np.ndarray) -> Generator[Any, Any, float]:
-        """The mean of :meth:`noisy_costs_steps` (inf if a rollout diverged)."""
+        """The mean of :meth:`noisy_costs_steps` under the task's cost (inf if a rollout diverged)."""
         J = yield from self.noisy_costs_steps(plan, t, full, noise)
         return float(np.mean(J))
 
     def act(self, t: int, x: np.ndarray) -> np.ndarray:
         """The control at step t for the measured state x (nq+nv,) of one episode (replans if due)."""
         x = np.asarray(x, dtype=float)
+        if not 0 <= t < self.steps:
+            raise ValueError(f"step {t} is outside the episode's {self.steps} control steps (ReplanOptions.steps)")
         if bool(self.wants_replan(self.plan, t, x)):
             full = self.system.full_state(x)
             full[0] = t * self.system.control_dt  # the simulation time of step t
@@ -403,7 +492,8 @@ def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None 
     step with :class:`Stopped` (another thread's way to interrupt them). ``on_step``: called
     after every control step of all runs (a progress display; it cannot change the episodes).
 
-    noise: (N, T, nu) already scaled, added to every control before clipping
+    noise: (N, steps, nu) already scaled (steps: the replanner's episode length, the task's horizon T
+    unless ``ReplanOptions.steps``), added to every control before clipping
     (as in :func:`d2c.evaluate.evaluate`, so the same draws give the LQR's and
     the replanner's curves common random numbers). Each run is one continuous
     simulation, as in the LQR's evaluation: with no replan the episode is the
@@ -411,6 +501,9 @@ def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None 
     """
     rp, system = replanner, replanner.system
     n, horizon, _ = noise.shape
+    if horizon != rp.steps:
+        raise ValueError(f"the noise covers {horizon} control steps, the replanner's episodes {rp.steps} "
+                         "(ReplanOptions.steps)")
     sims = _Simulations(system, system.full_state(rp.task.x0 if x0 is None else x0), n)
     xs = np.empty((n, horizon + 1, system.nq + system.nv))
     xs[:, 0] = system.state_of(sims.full)
