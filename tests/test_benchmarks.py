@@ -159,3 +159,15 @@ def test_replan_window_confines_the_noise_to_its_steps():
     last, = replan_window.run("pendulum", ["defaults"], "29:30", 0.3, 4, 0)
     assert quiet["replans"] == 0 and np.all(quiet["errors"] < 1e-3)
     assert last["replans"] == 0 and np.all(last["errors"] > quiet["errors"])
+
+
+def test_replan_hold_runs_past_the_horizon_and_writes_its_table(tmp_path):
+    # Without noise the yardstick and a window both hold the swung-up pendulum; the table names every row.
+    replan_hold = _load("replan_hold")
+    assert replan_hold.main(["--tasks", "pendulum", "--variants", "window=10", "--levels", "0", "--runs", "2",
+                             "--horizons", "2", "--out", str(tmp_path)]) == 0
+    rows = json.loads((tmp_path / "replan_hold.json").read_text())["rows"]
+    assert [r["variant"] for r in rows] == [replan_hold.HOLD, "window=10"]
+    assert all(r["steps"] == 60 and r["held_max"] < 1e-2 and r["above"] == 0 for r in rows)
+    assert rows[1]["replans_per_run"] >= 3  # a 10-step plan past T runs out every 10 steps
+    assert "| pendulum | 0 % | window=10 |" in (tmp_path / "replan_hold.md").read_text()
