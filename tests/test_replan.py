@@ -13,6 +13,7 @@ from conftest import d2c, d2c_foreground
 
 from d2c import tasks
 from d2c.evaluate import evaluate, replanning_lanes
+from d2c.optimize.problem import serve
 from d2c.replan import Replanner, ReplanOptions, run_episodes
 from d2c.train import TrainConfig, train
 
@@ -432,6 +433,26 @@ def test_the_held_cost_scores_the_states_from_its_step_on_as_terminal_ones(name)
     np.testing.assert_array_equal(lxx[:h], plxx[:h])
     np.testing.assert_array_equal(lu, plu)
     np.testing.assert_array_equal(luu, pluu)
+
+
+def test_past_a_plans_end_the_control_is_its_holding_law_once_made(trained):
+    # (a windowed run whose re-solve failed: the plan ran out and no new one replaced it)
+    task, policy = trained["pendulum"]
+    T = task.horizon
+    with task.system(1) as system:
+        rp = Replanner(task, policy, ReplanOptions(window=10, steps=2 * T), system=system)
+        plan = rp.initial_plan
+        x = policy.x_nominal[-1] + np.array([0.05, -0.1])
+        assert np.array_equal(rp.control(plan, T + 3, x), np.clip(policy.u_nominal[-1], task.control_low,
+                                                                  task.control_high))
+        u_ff, K, x_ref = serve(system, rp.law_steps(plan, T - 2, 5))  # makes the plan's holding law
+        assert plan.hold is not None and np.array_equal(x_ref[2:], np.repeat(policy.x_nominal[-1][None], 3, 0))
+        u_hold, K_hold = plan.hold
+        assert np.array_equal(u_ff[:2], policy.u_nominal[-2:]) and np.array_equal(K[2:], np.repeat(K_hold[None], 3, 0))
+        want = np.clip(u_hold + K_hold @ system.diff(x, policy.x_nominal[-1]), task.control_low, task.control_high)
+        np.testing.assert_allclose(rp.control(plan, T + 3, x), want, rtol=1e-12)
+        # the law holds the swung-up pendulum: its closed loop has every eigenvalue inside the unit circle
+        assert np.max(np.abs(np.linalg.eigvals(policy.A[-1] + policy.B[-1] @ K_hold))) < 1.0
 
 
 def test_episodes_past_the_horizon_need_a_window_and_noise_of_their_length(trained):

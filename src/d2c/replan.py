@@ -262,10 +262,11 @@ class Replanner:
 
     def control(self, plan: Plan, t: int, x: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
         """u_t = clip(plan u + K (x (-) plan x) + noise); past the plan's end (a windowed plan whose re-solve
-        failed) its last control, held without feedback."""
+        failed) the law that holds its last state if made (:meth:`law_steps`), else its last control."""
         k = plan.at(t)
         if not plan.covers(t):
-            u = np.broadcast_to(plan.u[-1], np.shape(x)[:-1] + plan.u.shape[1:]).copy()
+            u_hold, K_hold = plan.hold if plan.hold is not None else (plan.u[-1], np.zeros_like(plan.K[-1]))
+            u = u_hold + np.einsum("ij,...j->...i", K_hold, self.system.diff(x, plan.x[-1]))
         else:
             u = plan.u[k] + np.einsum("ij,...j->...i", plan.K[k], self.system.diff(x, plan.x[k]))
         if noise is not None:
