@@ -125,6 +125,8 @@ runner = CliRunner()
         (["compare", "pendulum", "--noise", "1:0:0.1", "--out", "{out}"], "--noise"),
         (["compare", "pendulum", "--max-iterations", "0", "--out", "{out}"], "--max-iterations"),
         (["compare", "{out}/nosuch.toml", "--out", "{out}"], "nosuch.toml"),
+        (["compare", "pendulum", "--replan-window", "5", "--out", "{out}"], "--replan-window needs --replan MODE"),
+        (["compare", "pendulum", "--replan", "always", "--replan-window", "0", "--out", "{out}"], "--replan-window must"),
     ],
 )
 def test_compare_bad_input_is_one_line_and_writes_nothing(tmp_path, args, message):

@@ -327,6 +327,8 @@ def test_evaluate_with_auto_gains_records_each_levels_choice(run_dir):
 
 @pytest.mark.parametrize("args, needle", [
     (["--replan", "sometimes"], "not a replanning mode"),
+    (["--replan-window", "10"], "--replan-window needs --replan MODE"),
+    (["--replan", "always", "--replan-window", "0"], "--replan-window must be"),
     (["--replan", "always", "--replan-iterations", "0"], "--replan-iterations"),
     (["--replan", "threshold", "--replan-threshold", "-0.5"], "--replan-threshold"),
     (["--replan", "threshold", "--replan-select-samples", "-1"], "--replan-select-samples"),
@@ -475,6 +477,7 @@ def test_render_past_the_horizon_with_a_window_and_its_one_line_errors(run_dir, 
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith("151 frames") and (tmp_path / "held.gif").stat().st_size > 0  # 60 x 5 steps / 2 + 1
     for args, needle in [(["--steps", "60"], "--steps needs --replan MODE"),
+                         (["--replan-window", "10"], "--replan-window needs --replan MODE"),
                          (["--replan", "always", "--steps", "60"], "needs a receding window"),
                          (["--replan", "always", "--replan-window", "0"], "--replan-window must be")]:
         r = d2c("render", str(run_dir), "--out", str(tmp_path / "bad.gif"), *args)

@@ -74,6 +74,10 @@ def _run(fn, *args, **kwargs):
 def _replan(mode: str | None, **options):
     """Checked ReplanOptions for ``--replan MODE`` (and its other options), or None without it."""
     if mode is None:
+        if options.get("window") is not None:
+            raise ValueError("--replan-window needs --replan MODE (it is a setting of the replanning controller)")
+        if options.get("steps") is not None:
+            raise ValueError("--steps needs --replan MODE (the trained policy covers the task's horizon only)")
         return None
     from d2c.replan import ReplanOptions
 
@@ -323,6 +327,7 @@ def compare_cmd(
     threads: Optional[int] = typer.Option(None, help="Rollout threads for D2C and its noise runs (default: all cores)."),
     max_iterations: Optional[int] = typer.Option(None, help="D2C open-loop iteration cap (default: the method's own)."),
     replan: Optional[str] = typer.Option(None, "--replan", metavar="MODE", help="Add D2C's replanning curve (threshold or always)."),
+    replan_window: Optional[int] = typer.Option(None, metavar="W", help="With --replan: re-solve over the next W steps (a receding window), as in 'd2c evaluate'."),
 ) -> None:
     """Train D2C and RL baselines on TASK; write comparison.json, Fig. 1 and 2 (PNG) and table.md to DIR."""
 
@@ -340,7 +345,7 @@ def compare_cmd(
                                rl_seconds=rl_seconds, rl_seeds=rl_seeds, rl_settings=dict(map(parse_setting, rl_set)),
                                rl_jobs=rl_jobs, retrain_rl=retrain_rl, retrain_d2c=retrain_d2c, levels=[float(v) for v in parse_levels(noise)],
                                noise_runs=noise_runs, seed=seed, threads=threads, d2c_max_iterations=max_iterations,
-                               replan=_replan(replan))
+                               replan=_replan(replan, window=replan_window))
         rec = compare(config, out, log=lambda m: typer.echo(m, err=True))
         d = rec["d2c"]
         typer.echo(f"{rec['task']}: D2C {d['train_seconds']:.3g} s, terminal error {d['terminal_error']:.3g}; "
@@ -376,9 +381,6 @@ def render_cmd(
         src = run_dir
         if not rundir.is_finished(run_dir) and rundir.is_finished(run_dir / D2C_RUN):
             src = run_dir / D2C_RUN  # a 'd2c compare' directory
-        if replan is None and (replan_window is not None or steps is not None):
-            raise ValueError(f"{'--replan-window' if replan_window is not None else '--steps'} needs --replan MODE "
-                             "(the trained policy covers the task's horizon only)")
         options = _replan(replan, window=replan_window, steps=steps)
         policy, t, _ = rundir.load(src)
         res = render_run(t, policy, out, noise=noise, seed=seed, camera=camera, width=width, height=height,
