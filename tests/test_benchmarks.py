@@ -151,12 +151,12 @@ def test_merge_variants_trains_with_the_tolerance_and_restores_the_default():
     assert tight["physics_steps"] > 1.2 * default["physics_steps"]
 
 
-def test_replan_window_confines_the_noise_to_its_steps():
+def test_replan_noise_steps_confines_the_noise_to_its_steps():
     # No noise inside the window's complement: the window 0:0 is the noiseless nominal (no re-solve, the
     # trained plan's terminal error); noise in the last step only cannot be corrected, so it shows.
-    replan_window = _load("replan_window")
-    quiet, = replan_window.run("pendulum", ["defaults"], "0:0", 0.3, 4, 0)
-    last, = replan_window.run("pendulum", ["defaults"], "29:30", 0.3, 4, 0)
+    noise_steps = _load("replan_noise_steps")
+    quiet, = noise_steps.run("pendulum", ["defaults"], "0:0", 0.3, 4, 0)
+    last, = noise_steps.run("pendulum", ["defaults"], "29:30", 0.3, 4, 0)
     assert quiet["replans"] == 0 and np.all(quiet["errors"] < 1e-3)
     assert last["replans"] == 0 and np.all(last["errors"] > quiet["errors"])
 

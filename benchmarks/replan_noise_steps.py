@@ -7,8 +7,8 @@ noise scaled to LEVEL x u_max and zeroed outside steps A:B (the replanner is tol
 noise std either way, as the evaluation does). Prints the mean, median and 90th percentile of
 the terminal error and the re-solves (kept) per run.
 
-    PYTHONPATH=src python benchmarks/replan_window.py cartpole --steps 0:10 --level 0.1 defaults iterations=10
-    PYTHONPATH=src python benchmarks/replan_window.py cartpole --steps 0:30 --level 0.3 defaults iterations=6
+    PYTHONPATH=src python benchmarks/replan_noise_steps.py cartpole --steps 0:10 --level 0.1 defaults iterations=10
+    PYTHONPATH=src python benchmarks/replan_noise_steps.py cartpole --steps 0:30 --level 0.3 defaults iterations=6
 
 (docs/replanning.md, "When the noise hurts, and more iterations per replan".)
 """
