@@ -170,22 +170,7 @@ class Cost:
         """
         c = np.zeros(x.shape[:-1])
         c[..., :-1] += np.einsum("...i,ij,...j->...", u, self.R, u)
-        if self.hold is not None:
-            return c + self._state_costs(x, sensordata, self._terminal_at(x.shape[-2]))
-        for j in self.joints:
-            e = j.position_error(x) ** 2
-            v = x[..., self.model.nq + j.dof_adr] ** 2
-            c[..., :-1] += j.running * e[..., :-1] + j.velocity_running * v[..., :-1]
-            c[..., -1] += j.terminal * e[..., -1] + j.velocity_terminal * v[..., -1]
-        for p in self.positions:
-            e = np.sum(p.error(sensordata) ** 2, axis=-1)
-            c[..., :-1] += p.running * e[..., :-1]
-            c[..., -1] += p.terminal * e[..., -1]
-        return c
-
-    def _state_costs(self, x: np.ndarray, sensordata: np.ndarray, terminal: np.ndarray) -> np.ndarray:
-        """The state part of :meth:`stage_costs` (..., T+1), ``terminal`` (T+1,) marking the terminal-weighted states."""
-        c = np.zeros(x.shape[:-1])
+        terminal = self._terminal_at(x.shape[-2])
         for j in self.joints:
             e = j.position_error(x) ** 2
             v = x[..., self.model.nq + j.dof_adr] ** 2

@@ -119,6 +119,11 @@ def _select_gl_backend() -> None:
             raise RenderError(f"cannot select the OpenGL back-end MUJOCO_GL={wanted!r} ({exc})") from None
 
 
+def _steps(policy: Policy, replan: Any) -> int:
+    """Control steps of a rendered run: the task's horizon, or the replanner's ``steps`` when it runs past it."""
+    return policy.horizon if replan is None or replan.steps is None else replan.steps
+
+
 def rollout_controls(task: Task, policy: Policy, noise: float, seed: int,
                      replan: Any = None) -> tuple[np.ndarray, np.ndarray]:
     """One run at noise level ``noise``: controls (N, nu) and control-step states (N+1, nq+nv), N the task's
@@ -128,8 +133,7 @@ def rollout_controls(task: Task, policy: Policy, noise: float, seed: int,
     """
     rng = np.random.default_rng(seed)
     u_max = float(np.max(np.abs(policy.u_nominal)))
-    steps = policy.horizon if replan is None or replan.steps is None else replan.steps
-    w = rng.standard_normal((1, steps, task.nu))  # (its first T steps' draws are the same for any N)
+    w = rng.standard_normal((1, _steps(policy, replan), task.nu))  # (its first T steps' draws are the same for any N)
     scaled = noise * u_max * w
     if replan is not None:
         import dataclasses
@@ -164,8 +168,7 @@ def render_frames(task: Task, policy: Policy, noise: float = 0.0, seed: int = 0,
     stride = max(1, int(np.ceil((1.0 / dt) / max_fps)))
     fps = 1.0 / (dt * stride)
     # Every frame is held until the video is encoded: RGB, and its palette image for a GIF.
-    steps = policy.horizon if replan is None or replan.steps is None else replan.steps
-    n_frames = steps * task.substeps // stride + 2
+    n_frames = _steps(policy, replan) * task.substeps // stride + 2
     resources.require(resources.Estimate({"frames": 4 * n_frames * width * height}),
                       f"rendering {n_frames} frames of {width}x{height}", "--width and --height")
     u, xs = rollout_controls(task, policy, noise, seed, replan)
