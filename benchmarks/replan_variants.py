@@ -29,7 +29,8 @@ def parse_variant(text: str) -> ReplanOptions:
     for item in filter(None, "" if text == "defaults" else text.split(",")):
         key, value = item.split("=", 1)
         kind = types[key]
-        kwargs[key] = (value.lower() in ("1", "true", "yes") if "bool" in str(kind) else int(value) if "int" in str(kind)
+        kwargs[key] = (value.lower() in ("1", "true", "yes") if "bool" in str(kind)
+                       else value if value == "auto" else int(value) if "int" in str(kind)
                        else float(value) if "float" in str(kind) else value)
     return ReplanOptions(**kwargs)
 
@@ -52,6 +53,7 @@ def main() -> None:
                           replan=(task, parse_variant(variant)))
             lqr = " / ".join(f"{e['closed_loop']['mean']:.3g}" for e in ev["levels"])
             rp = " / ".join(f"{e['replanning']['mean']:.3g}" + ("" if e["replanning"]["gains"] == "feedback" else " (cost)")
+                            + ("" if e["replanning"]["window"] is None else f" (w{e['replanning']['window']})")
                             for e in ev["levels"])
             print(f"{variant:40s} LQR {lqr}   replanning {rp}   {time.perf_counter() - start:.0f} s",
                   flush=True)

@@ -270,7 +270,8 @@ def test_evaluate_with_replanning_writes_the_schema(run_dir):
     assert r.returncode == 0, r.stderr
     res = json.loads((run_dir / "evaluation.json").read_text())
     for e in res["levels"]:
-        assert set(e["replanning"]) == {"mean", "std", "median", "diverged", "replans_per_run", "kept_per_run", "gains"}
+        assert set(e["replanning"]) == {"mean", "std", "median", "diverged", "replans_per_run", "kept_per_run", "gains",
+                                        "window"}
         assert e["replanning"]["kept_per_run"] <= e["replanning"]["replans_per_run"]
     assert res["levels"][0]["replanning"]["replans_per_run"] == 0.0
     assert set(res["replanning_seconds_per_step"]) == {"median", "p95"}
@@ -329,6 +330,7 @@ def test_evaluate_with_auto_gains_records_each_levels_choice(run_dir):
     (["--replan", "sometimes"], "not a replanning mode"),
     (["--replan-window", "10"], "--replan-window needs --replan MODE"),
     (["--replan", "always", "--replan-window", "0"], "--replan-window must be"),
+    (["--replan", "always", "--replan-window", "often"], "--replan-window must be a whole number >= 1 or auto"),
     (["--replan", "always", "--replan-iterations", "0"], "--replan-iterations"),
     (["--replan", "threshold", "--replan-threshold", "-0.5"], "--replan-threshold"),
     (["--replan", "threshold", "--replan-select-samples", "-1"], "--replan-select-samples"),
@@ -613,3 +615,33 @@ def test_ctrl_c_during_replanning_lanes_exits_at_once_with_one_line_and_no_file(
     assert proc.returncode == 130 and time.time() - sent < 20, err
     assert err.strip().splitlines()[-1] == "d2c: error: interrupted" and "Traceback" not in err
     assert not target.exists()
+
+
+def _episode_costs(task, system, ep) -> np.ndarray:
+    return task.cost.total(ep.x, ep.u, system.sensors(ep.x))
+
+
+def test_the_auto_window_is_the_replanner_whose_simulated_episodes_cost_less(trained):
+    """--replan-window auto at 10 % noise on the cart-pole: the receding window of half the horizon, re-solved every
+    step, whose own simulated episodes (the replanner's draws, not the evaluation's) cost less than the rest of the
+    horizon's; without noise the rest of the horizon, and the trained nominal bit for bit."""
+    from d2c.replan import WINDOW_SAMPLES, clear_difference
+
+    task, policy = trained["cartpole"]
+    std = 0.1 * float(np.max(np.abs(policy.u_nominal)))
+    with task.system(1) as system:
+        rp = Replanner(task, policy, ReplanOptions(window="auto", noise_std=std), system=system)
+        assert rp.window == task.horizon // 2 and rp.options.mode == "always"
+        w = np.random.default_rng([0, 3]).standard_normal((2 * WINDOW_SAMPLES, task.horizon, task.nu)) * std
+        J = [_episode_costs(task, system, run_episodes(Replanner(task, policy, ReplanOptions(
+            window=window, mode=mode, noise_std=std, gains=rp.gains), system=system), w))
+            for window, mode in ((None, "threshold"), (task.horizon // 2, "always"))]
+        first = clear_difference(J[1][:WINDOW_SAMPLES] - J[0][:WINDOW_SAMPLES], 2.0)
+        n = WINDOW_SAMPLES if first else 2 * WINDOW_SAMPLES
+        assert J[1][:n].mean() < J[0][:n].mean()
+        quiet = Replanner(task, policy, ReplanOptions(window="auto"), system=system)
+        assert quiet.window is None and quiet.options.mode == "threshold"
+        ep = run_episodes(quiet, np.zeros((2, task.horizon, task.nu)))
+    np.testing.assert_array_equal(ep.x[0], policy.x_nominal)
+    assert ep.replans.sum() == 0
+

@@ -81,6 +81,14 @@ def _replan(mode: str | None, **options):
         return None
     from d2c.replan import ReplanOptions
 
+    window = options.get("window")
+    if isinstance(window, str) and window.strip().lower() != "auto":
+        try:
+            options["window"] = int(window)
+        except ValueError:
+            raise ValueError(f"--replan-window must be a whole number >= 1 or auto, got {window!r}") from None
+    elif isinstance(window, str):
+        options["window"] = "auto"
     replan = ReplanOptions(mode=mode, **options)
     replan.check()
     return replan
@@ -256,7 +264,7 @@ def evaluate_cmd(
     replan_select_samples: int = typer.Option(16, help="Keep a replan only if its mean cost over this many sampled noise sequences is below the current plan's (0: keep every replan)."),
     replan_select_stop_z: str = typer.Option("2", help="Judge a replan on the first half of those sequences when their paired cost difference is this many standard errors from zero, else on all ('off': always all)."),
     replan_gains: str = typer.Option("auto", help="Feedback of a replanned plan: auto (per noise level, whichever of the two others gives the trained plan's closed loop the lower mean cost under the known noise), feedback (the LQR of the task's feedback weights, as the trained policy's) or cost (of the task cost's own expansion around it: stiffer)."),
-    replan_window: Optional[int] = typer.Option(None, metavar="W", help="Re-solve over the next W steps (a receding window, the task's terminal cost at its end) instead of the rest of the horizon."),
+    replan_window: Optional[str] = typer.Option(None, metavar="W|auto", help="Re-solve over the next W steps (a receding window, the task's terminal cost at its end) instead of the rest of the horizon; auto: per noise level, whichever of the rest of the horizon and a window of half of it re-solved every step does better in simulated noisy episodes."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar (shown while replanning runs)."),
 ) -> None:
     """Terminal error vs process noise, closed loop, open loop (and replanning); writes DIR/evaluation.json."""
@@ -327,7 +335,7 @@ def compare_cmd(
     threads: Optional[int] = typer.Option(None, help="Rollout threads for D2C and its noise runs (default: all cores)."),
     max_iterations: Optional[int] = typer.Option(None, help="D2C open-loop iteration cap (default: the method's own)."),
     replan: Optional[str] = typer.Option(None, "--replan", metavar="MODE", help="Add D2C's replanning curve (threshold or always)."),
-    replan_window: Optional[int] = typer.Option(None, metavar="W", help="With --replan: re-solve over the next W steps (a receding window), as in 'd2c evaluate'."),
+    replan_window: Optional[str] = typer.Option(None, metavar="W|auto", help="With --replan: re-solve over the next W steps (a receding window), or auto, as in 'd2c evaluate'."),
 ) -> None:
     """Train D2C and RL baselines on TASK; write comparison.json, Fig. 1 and 2 (PNG) and table.md to DIR."""
 
@@ -366,7 +374,7 @@ def render_cmd(
     height: int = typer.Option(360, help="Frame height in pixels."),
     nominal: Optional[bool] = typer.Option(None, "--nominal/--no-nominal", help="Draw the nominal trajectory as a ghost (default: when noise > 0)."),
     replan: Optional[str] = typer.Option(None, "--replan", metavar="MODE", help="Run the replanning controller (threshold or always), as in 'd2c evaluate --replan'."),
-    replan_window: Optional[int] = typer.Option(None, metavar="W", help="With --replan: re-solve over the next W steps (a receding window), as in 'd2c evaluate'."),
+    replan_window: Optional[str] = typer.Option(None, metavar="W|auto", help="With --replan: re-solve over the next W steps (a receding window), or auto, as in 'd2c evaluate'."),
     steps: Optional[int] = typer.Option(None, metavar="N", help="Control steps to run (default: the task's horizon); past it needs --replan with --replan-window, whose plans then hold the task's goal."),
 ) -> None:
     """Render the policy's closed-loop rollout headless (MUJOCO_GL=egl) to a GIF or MP4."""

@@ -54,6 +54,8 @@ GAINS = ("cost", "feedback", "auto")
 GAIN_SAMPLES = 64
 # The sequential judgement splits the draws in halves only from this many per half on.
 _MIN_FIRST = 4
+# Simulated episodes per candidate of the ``auto`` window's choice (paired: the same draws for both).
+WINDOW_SAMPLES = 16
 # Steps of the constant linearisation whose LQR gain holds a plan's last state past its end (Replanner._holding_law).
 HOLD_STEPS = 100
 
@@ -73,7 +75,14 @@ class ReplanOptions:
     mode: ``threshold`` (replan when sqrt(dx' P_t dx) > threshold) or ``always``.
     threshold: the deviation that triggers a replan (mode threshold), >= 0.
     iterations: model-free iLQR iterations per replan, >= 1.
-    window: plan length in steps (None: the rest of the episode).
+    window: plan length in steps (None: the rest of the episode). ``auto``: per
+        noise level, whichever of two replanners has the lower mean task cost over
+        WINDOW_SAMPLES simulated episodes under the known noise model (twice as many
+        when the paired difference is within 2 standard errors; the
+        replanner's own draws, once per replanner): these options with the rest of
+        the episode, or a receding window of half the task's horizon re-solved at
+        every step (mode ``always``); the first without noise (docs/replanning.md,
+        "A window chosen per noise level"). The choice: :attr:`Replanner.window`.
     steps: the episode's length in control steps (None: the task's horizon T).
         Longer than T only with a window (the trained plan covers T steps).
     noise_std: the known process noise, std of what is added to every control
@@ -109,7 +118,7 @@ class ReplanOptions:
     mode: str = "threshold"
     threshold: float = 1.0
     iterations: int = 3
-    window: int | None = None
+    window: int | str | None = None
     steps: int | None = None
     noise_std: float = 0.0
     margin: float = 0.5
@@ -136,8 +145,8 @@ class ReplanOptions:
         z = self.select_stop_z
         if z is not None and not (isinstance(z, (int, float)) and np.isfinite(z) and z >= 0):
             raise ValueError(f"--replan-select-stop-z must be a finite number >= 0 (or off), got {z}")
-        if self.window is not None and not (isinstance(self.window, int) and self.window >= 1):
-            raise ValueError(f"--replan-window must be a whole number >= 1, got {self.window}")
+        if self.window not in (None, "auto") and not (isinstance(self.window, int) and self.window >= 1):
+            raise ValueError(f"--replan-window must be a whole number >= 1 or auto, got {self.window}")
         if self.steps is not None and not (isinstance(self.steps, int) and self.steps >= 1):
             raise ValueError(f"--steps must be a whole number >= 1, got {self.steps}")
 
@@ -216,7 +225,37 @@ class Replanner:
                              "there needs a receding window (--replan-window W), the trained plan ends at it")
         self.initial_plan = policy_plan(policy, task.feedback)
         self.gains = self.options.gains if self.options.gains != "auto" else self._choose_gains()
+        if self.options.window == "auto":
+            self.options = self._choose_window()
+        self.window: int | None = self.options.window  # type: ignore[assignment]  # what ``auto`` chose
         self.reset()
+
+    def _choose_window(self) -> ReplanOptions:
+        """``auto`` window: the options (of two, see :class:`ReplanOptions`) whose simulated replanning episodes
+        have the lower mean task cost under the known noise model (the same WINDOW_SAMPLES draws for both)."""
+        receding = dataclasses.replace(self.options, window=max(1, self.task.horizon // 2), mode="always",
+                                       gains=self.gains)
+        if self.steps > self.task.horizon:  # past the deadline only a window replans
+            return dataclasses.replace(receding, mode=self.options.mode)
+        shrinking = dataclasses.replace(self.options, window=None, gains=self.gains)
+        if self.options.noise_std == 0:
+            return shrinking
+        w = np.random.default_rng([self.seed, 3]).standard_normal(
+            (2 * WINDOW_SAMPLES, self.steps, self.system.nu)) * self.options.noise_std
+        candidates = [Replanner(self.task, self.policy, options, system=self.system, seed=self.seed,
+                                ilqr_options=self.ilqr_options) for options in (shrinking, receding)]
+
+        def costs(rp: Replanner, noise: np.ndarray) -> np.ndarray:
+            ep = run_episodes(rp, noise)
+            x = np.nan_to_num(ep.x)  # a stopped run's states are judged inf below
+            cost = np.asarray(self.task.cost.total(x, ep.u, self.system.sensors(x)), dtype=float)
+            return np.where(ep.diverged, np.inf, cost)
+
+        # As a replan's judgement: a close call on the first draws (within 2 standard errors) rolls out as many more.
+        J = [costs(rp, w[:WINDOW_SAMPLES]) for rp in candidates]
+        if not clear_difference(J[1] - J[0], 2.0):
+            J = [np.concatenate([j, costs(rp, w[WINDOW_SAMPLES:])]) for j, rp in zip(J, candidates)]
+        return receding if np.mean(J[1]) < np.mean(J[0]) else shrinking
 
     def _choose_gains(self) -> str:
         """``auto``: the gains (feedback or cost) whose closed loop of the trained plan has the lower mean task
@@ -274,8 +313,7 @@ class Replanner:
         return np.clip(u, self.task.control_low, self.task.control_high)
 
     # -------------------------------------------------------------- replans
-    def _problem(self, t: int, full: np.ndarray) -> Problem:
-        end = self.steps if self.options.window is None else min(self.steps, t + self.options.window)
+    def _problem(self, t: int, full: np.ndarray, end: int) -> Problem:
         low, high = self.task.control_low, self.task.control_high
         m = np.minimum(self.options.margin * self.options.noise_std, 0.45 * (high - low))
         return Problem(system=self.system, cost=self._cost(t, end), x0=full, horizon=end - t, control_low=low + m,
@@ -349,8 +387,31 @@ class Replanner:
 
     def replan_steps(self, plan: Plan, t: int, full: np.ndarray, run: int = 0) -> Generator[Any, Any, Plan]:
         """The generator of one replan from full state ``full`` at step t (a new plan)."""
-        problem = self._problem(t, full)
-        rng = np.random.default_rng([self.seed, run, t])
+        end = self.steps if self.options.window is None else min(self.steps, t + self.options.window)
+        new = yield from self._resolve(plan, t, full, end, np.random.default_rng([self.seed, run, t]))
+        if self.options.select_samples == 0 or self.options.noise_std == 0:
+            return new
+        # The certainty-equivalent re-solve ignores the noise; judged under sampled noise it is often
+        # worse than the plan it replaces (docs/replanning.md, "Keeping a replan only if it is better").
+        S = self.options.select_samples
+        w = np.random.default_rng([self.seed, run, t, 1]).standard_normal(
+            (S, end - t, self.system.nu)) * self.options.noise_std
+        # Sequential: the first half of the draws decides when the paired difference is clear; only close
+        # calls roll out the second half (then the decision is the one over all S, as without this rule).
+        first = S // 2 if S >= 2 * _MIN_FIRST and self.options.select_stop_z is not None else S
+        cost = self._cost(t, end)  # (with a window: the old plan, continued past its end, is judged over the new one's steps)
+        J_new = yield from self.noisy_costs_steps(new, t, full, w[:first], cost)
+        J_old = yield from self.noisy_costs_steps(plan, t, full, w[:first], cost)
+        if first < S and not clear_difference(J_new - J_old, self.options.select_stop_z):
+            more_new = yield from self.noisy_costs_steps(new, t, full, w[first:], cost)
+            more_old = yield from self.noisy_costs_steps(plan, t, full, w[first:], cost)
+            J_new, J_old = np.concatenate([J_new, more_new]), np.concatenate([J_old, more_old])
+        return new if np.mean(J_new) <= np.mean(J_old) else dataclasses.replace(plan, kept_at=t)
+
+    def _resolve(self, plan: Plan, t: int, full: np.ndarray, end: int,
+                 rng: np.random.Generator) -> Generator[Any, Any, Plan]:
+        """A re-solve over steps t..end from full state ``full``, warm-started from ``plan``, with its LQR gains."""
+        problem = self._problem(t, full, end)
         # Identified afresh around the warm start: starting from the plan's own A_t, B_t (one identification
         # fewer) made the first step poor (cart-pole, 15 runs: 1.35 / 2.13 vs 0.94 / 1.17 at 10 / 25 % noise).
         u0 = self._warm_start(plan, t, problem.horizon)
@@ -369,25 +430,7 @@ class Replanner:
             # error, which is why ``auto`` judges them per noise level (docs/replanning.md).
             stiff = cost_gains(problem.cost, state.A, state.B, state.x, state.u, state.sensordata)
             K = K if stiff is None else stiff
-        new = Plan(start=t, u=state.u, x=state.x, K=K, P=P, A=state.A, B=state.B)
-        if self.options.select_samples == 0 or self.options.noise_std == 0:
-            return new
-        # The certainty-equivalent re-solve ignores the noise; judged under sampled noise it is often
-        # worse than the plan it replaces (docs/replanning.md, "Keeping a replan only if it is better").
-        S = self.options.select_samples
-        w = np.random.default_rng([self.seed, run, t, 1]).standard_normal(
-            (S, problem.horizon, self.system.nu)) * self.options.noise_std
-        # Sequential: the first half of the draws decides when the paired difference is clear; only close
-        # calls roll out the second half (then the decision is the one over all S, as without this rule).
-        first = S // 2 if S >= 2 * _MIN_FIRST and self.options.select_stop_z is not None else S
-        cost = problem.cost  # (with a window: the old plan, continued past its end, is judged over the new one's steps)
-        J_new = yield from self.noisy_costs_steps(new, t, full, w[:first], cost)
-        J_old = yield from self.noisy_costs_steps(plan, t, full, w[:first], cost)
-        if first < S and not clear_difference(J_new - J_old, self.options.select_stop_z):
-            more_new = yield from self.noisy_costs_steps(new, t, full, w[first:], cost)
-            more_old = yield from self.noisy_costs_steps(plan, t, full, w[first:], cost)
-            J_new, J_old = np.concatenate([J_new, more_new]), np.concatenate([J_old, more_old])
-        return new if np.mean(J_new) <= np.mean(J_old) else dataclasses.replace(plan, kept_at=t)
+        return Plan(start=t, u=state.u, x=state.x, K=K, P=P, A=state.A, B=state.B)
 
     def noisy_costs_steps(self, plan: Plan, t: int, full: np.ndarray, noise: np.ndarray,
                           cost: Any = None) -> Generator[Any, Any, np.ndarray]:
@@ -422,7 +465,8 @@ class Replanner:
 class Episodes:
     """Outcome of :func:`run_episodes`: x (N, T+1, nq+nv), the controls applied u (N, T, nu), sensordata at x_T (N, nsensordata),
     diverged (N,), replans (N,) re-solves per run, kept (N,) of them those that replaced the plan, replan_seconds: wall time per replan, one entry per batch of replans
-    (the batch's time divided by its size), gains: the replans' gains (:attr:`Replanner.gains`)."""
+    (the batch's time divided by its size), gains: the replans' gains (:attr:`Replanner.gains`), window: their window
+    (:attr:`Replanner.window`)."""
 
     x: np.ndarray
     u: np.ndarray
@@ -432,6 +476,7 @@ class Episodes:
     kept: np.ndarray
     replan_seconds: list[float]
     gains: str = "feedback"
+    window: int | None = None
 
 
 class _Simulations:
@@ -536,4 +581,4 @@ def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None 
             on_step()
     sens = sims.sensors(us[:, -1]) if horizon else np.empty((n, system.nsensordata))
     return Episodes(x=xs, u=us, sensordata=sens, diverged=sims.stopped.copy(), replans=replans,
-                    kept=kept, replan_seconds=seconds, gains=rp.gains)
+                    kept=kept, replan_seconds=seconds, gains=rp.gains, window=rp.window)
