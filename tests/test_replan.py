@@ -496,6 +496,15 @@ def test_evaluate_with_a_window_records_it_and_replans_over_it(run_dir):
     assert res["levels"][0]["replanning"]["replans_per_run"] == task_horizon_minus_one(res)
 
 
+def test_evaluate_with_the_auto_window_records_each_levels_choice(run_dir):
+    r = d2c("evaluate", str(run_dir), "--noise", "0,0.3", "--runs", "2", "--replan", "threshold", "--replan-window", "auto")
+    assert r.returncode == 0, r.stderr
+    res = json.loads((run_dir / "evaluation.json").read_text())
+    assert res["replanning_options"]["window"] == "auto"
+    windows = [e["replanning"]["window"] for e in res["levels"]]
+    assert windows[0] is None and windows[1] in (None, 15)  # no noise: the rest of the horizon
+
+
 def task_horizon_minus_one(res):
     return 29.0  # mode always replans at every step but the first of the pendulum's 30
 
