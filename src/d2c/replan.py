@@ -16,7 +16,8 @@ it draws itself. Between replans the plan's LQR feedback runs. The replanner
 only ever sees x_t, never future noise.
 
 ``window`` (optional) replans over a fixed number of steps W instead of the
-shrinking rest of the episode: each re-solve covers min(W, steps - t) steps with
+shrinking rest of the episode (``auto``: chosen per noise level from simulated
+episodes): each re-solve covers min(W, steps - t) steps with
 the task's running cost on every one and its terminal cost on the plan's last
 state (the receding-horizon form; MuJoCo MPC does the same). With a window an
 episode may run past the task's horizon T (``steps``, e.g. holding a pendulum up
@@ -81,8 +82,10 @@ class ReplanOptions:
         when the paired difference is within 2 standard errors; the
         replanner's own draws, once per replanner): these options with the rest of
         the episode, or a receding window of half the task's horizon re-solved at
-        every step (mode ``always``); the first without noise (docs/replanning.md,
-        "A window chosen per noise level"). The choice: :attr:`Replanner.window`.
+        every step (mode ``always``); the first without noise, the window (in the
+        given mode) for episodes past T (docs/replanning.md, "A window chosen per
+        noise level"; not the default: it costs 2-6x an evaluation's time). The
+        choice: :attr:`Replanner.window`.
     steps: the episode's length in control steps (None: the task's horizon T).
         Longer than T only with a window (the trained plan covers T steps).
     noise_std: the known process noise, std of what is added to every control
