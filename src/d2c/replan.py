@@ -84,7 +84,7 @@ class ReplanOptions:
         the episode, or a receding window of half the task's horizon re-solved at
         every step (mode ``always``); the first without noise, the window (in the
         given mode) for episodes past T (docs/replanning.md, "A window chosen per
-        noise level"; not the default: it costs 2-6x an evaluation's time). The
+        noise level"; not the default: it costs 1.5-6x an evaluation's time). The
         choice: :attr:`Replanner.window`.
     steps: the episode's length in control steps (None: the task's horizon T).
         Longer than T only with a window (the trained plan covers T steps).
