@@ -82,13 +82,11 @@ def _replan(mode: str | None, **options):
     from d2c.replan import ReplanOptions
 
     window = options.get("window")
-    if isinstance(window, str) and window.strip().lower() != "auto":
+    if isinstance(window, str):  # the CLI's W|auto
         try:
-            options["window"] = int(window)
+            options["window"] = "auto" if window.strip().lower() == "auto" else int(window)
         except ValueError:
             raise ValueError(f"--replan-window must be a whole number >= 1 or auto, got {window!r}") from None
-    elif isinstance(window, str):
-        options["window"] = "auto"
     replan = ReplanOptions(mode=mode, **options)
     replan.check()
     return replan

@@ -230,8 +230,12 @@ class Replanner:
         self.gains = self.options.gains if self.options.gains != "auto" else self._choose_gains()
         if self.options.window == "auto":
             self.options = self._choose_window()
-        self.window: int | None = self.options.window  # type: ignore[assignment]  # what ``auto`` chose
         self.reset()
+
+    @property
+    def window(self) -> int | None:
+        """The replans' window (None: the rest of the episode); with ``auto``, the one chosen."""
+        return self.options.window  # type: ignore[return-value]  # never "auto" once constructed
 
     def _choose_window(self) -> ReplanOptions:
         """``auto`` window: the options (of two, see :class:`ReplanOptions`) whose simulated replanning episodes
