@@ -1,12 +1,16 @@
-"""The race's merge tolerance (:data:`d2c.starts.MERGE`) side by side: final cost, physics steps and
-open-loop seconds of the default command per task and seed, the tolerances interleaved seed by seed.
+"""The race's merge and mirror tolerances (:data:`d2c.starts.MERGE`, :data:`d2c.starts.MIRROR`) side by side.
+
+Final cost, physics steps and open-loop seconds of the default command per task and seed, the
+variants (every merge tolerance with every mirror tolerance) interleaved seed by seed.
 
     PYTHONPATH=src python benchmarks/merge_variants.py --tasks pendulum --seeds $(seq 0 19) --merges 0.01 0.05
     PYTHONPATH=src python benchmarks/heldout.py --keep /tmp/ho --tasks pendulum_pump --seeds 0  # writes the task file
     PYTHONPATH=src python benchmarks/merge_variants.py --tasks /tmp/ho/pendulum_pump.toml --name merge_variants-pump
+    PYTHONPATH=src python benchmarks/merge_variants.py --tasks pendulum cartpole --merges 0.05 --mirrors 0 0.05
 
 Costs and physics steps are deterministic; the seconds are one run each, interleaved, so compare them
-within one file. Writes ``--out/--name.{json,md}`` (docs/multistart.md, "Merging at 5 %").
+within one file. Writes ``--out/--name.{json,md}`` (docs/multistart.md, "Merging at 5 %",
+"Mirrored starts").
 """
 
 from __future__ import annotations
@@ -23,35 +27,42 @@ sys.path.insert(0, str(Path(__file__).parent))
 from seeds import machine_line, start_meta, write_results  # noqa: E402
 
 
-def run(task_arg: str, seed: int, merge: float, n_starts: int | None) -> dict:
+def run(task_arg: str, seed: int, merge: float, n_starts: int | None, mirror: float | None = None) -> dict:
     task = taskfile.load_task(task_arg)
-    saved = starts.MERGE
+    saved = starts.MERGE, starts.MIRROR
     starts.MERGE = merge
+    starts.MIRROR = saved[1] if mirror is None else mirror
     try:
         s = train(task, TrainConfig(task=task_arg, seed=seed, starts=n_starts)).summary
     finally:
-        starts.MERGE = saved
-    return {"task": task_arg, "seed": seed, "merge": merge, "final_cost": s["final_cost"],
+        starts.MERGE, starts.MIRROR = saved
+    return {"task": task_arg, "seed": seed, "merge": merge, "mirror": starts.MIRROR if mirror is None else mirror,
+            "final_cost": s["final_cost"],
             "terminal_error": s["terminal_error"], "physics_steps": s["physics_steps"],
             "open_loop_seconds": s["open_loop_seconds"]}
 
 
-def markdown(rows: list[dict], merges: list[float], meta: dict) -> str:
-    head = " | ".join(f"cost / physics / s at {m:g}" for m in merges)
-    out = [f"| task | seed | {head} |", "|---|---|" + "---|" * len(merges)]
-    by = {(r["task"], r["seed"], r["merge"]): r for r in rows}
+def label(merge: float, mirror: float) -> str:
+    return f"merge {merge:g}, mirror {mirror:g}"
+
+
+def markdown(rows: list[dict], variants: list[tuple[float, float]], meta: dict) -> str:
+    names = [label(*v) for v in variants]
+    head = " | ".join(f"cost / physics / s, {n}" for n in names)
+    out = [f"| task | seed | {head} |", "|---|---|" + "---|" * len(names)]
+    by = {(r["task"], r["seed"], label(r["merge"], r["mirror"])): r for r in rows}
     keys = sorted({(r["task"], r["seed"]) for r in rows})
     for t, s in keys:
-        cells = [f"{by[t, s, m]['final_cost']:.6g} / {by[t, s, m]['physics_steps']} / "
-                 f"{by[t, s, m]['open_loop_seconds']:.3g}" for m in merges]
+        cells = [f"{by[t, s, n]['final_cost']:.6g} / {by[t, s, n]['physics_steps']} / "
+                 f"{by[t, s, n]['open_loop_seconds']:.3g}" for n in names]
         out.append(f"| {t} | {s} | " + " | ".join(cells) + " |")
-    out += ["", "| task | merge | cost min - max (spread) | physics median / max | open-loop s median / max |",
+    out += ["", "| task | variant | cost min - max (spread) | physics median / max | open-loop s median / max |",
             "|---|---|---|---|---|"]
     for t in sorted({k[0] for k in keys}):
-        for m in merges:
-            rs = [r for r in rows if r["task"] == t and r["merge"] == m]
+        for n in names:
+            rs = [r for r in rows if r["task"] == t and label(r["merge"], r["mirror"]) == n]
             c, p, sec = ([r[k] for r in rs] for k in ("final_cost", "physics_steps", "open_loop_seconds"))
-            out.append(f"| {t} | {m:g} | {min(c):.6g} - {max(c):.6g} ({max(c) / min(c):.4f}) | "
+            out.append(f"| {t} | {n} | {min(c):.6g} - {max(c):.6g} ({max(c) / min(c):.4f}) | "
                        f"{statistics.median(p):.0f} / {max(p)} | {statistics.median(sec):.3g} / {max(sec):.3g} |")
     out += ["", machine_line(meta)]
     return "\n".join(out) + "\n"
@@ -62,21 +73,24 @@ def main(argv=None) -> int:
     ap.add_argument("--tasks", nargs="*", default=["pendulum"], help="built-in names or task files")
     ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2, 3, 4])
     ap.add_argument("--merges", nargs="*", type=float, default=[0.01, starts.MERGE])
+    ap.add_argument("--mirrors", nargs="*", type=float, default=[starts.MIRROR],
+                    help="mirror tolerances (d2c.starts.MIRROR), each run with every merge tolerance")
     ap.add_argument("--starts", type=int, default=None, help="override the default number of starts")
     ap.add_argument("--name", default="merge_variants", help="output file names: NAME.json, NAME.md")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = ap.parse_args(argv)
     meta = start_meta("merge_variants.py", argv)
-    run(args.tasks[0], args.seeds[0], args.merges[0], args.starts)  # not recorded: loads the compiled kernels
+    variants = [(m, r) for m in args.merges for r in args.mirrors]
+    run(args.tasks[0], args.seeds[0], *variants[0][:1], args.starts)  # not recorded: loads the compiled kernels
     rows = []
     for t in args.tasks:
         for seed in args.seeds:
-            for m in args.merges:
-                r = run(t, seed, m, args.starts)
+            for m, mirror in variants:
+                r = run(t, seed, m, args.starts, mirror)
                 rows.append(r)
-                print(f"{t:14s} seed {seed:2d} merge {m:<5g} cost {r['final_cost']:10.6g} physics "
+                print(f"{t:14s} seed {seed:2d} {label(m, mirror):22s} cost {r['final_cost']:10.6g} physics "
                       f"{r['physics_steps']:8d} {r['open_loop_seconds']:6.3f} s", flush=True)
-    write_results(args.out, args.name, rows, [], meta, lambda rows, _, meta: markdown(rows, args.merges, meta))
+    write_results(args.out, args.name, rows, [], meta, lambda rows, _, meta: markdown(rows, variants, meta))
     return 0
 
 

@@ -91,6 +91,44 @@ def test_starts_that_meet_merge_into_the_better_one(pendulum):
     assert off.alive == [0, 1, 2, 3]
 
 
+def test_mirrored_needs_reflected_controls_close_costs_and_controls_away_from_the_middle():
+    """Pure logic of the mirror rule (stand-in states: only u and cost are read)."""
+    State = dataclasses.make_dataclass("State", ["u", "cost"])
+    prob = type("P", (), {"control_low": np.array([0.0, -1.0]), "control_high": np.array([2.0, 1.0]),
+                          "half_range": np.array([1.0, 1.0])})()
+    u = np.array([[1.8, 0.9], [0.3, -0.6], [1.0, 0.0]])  # middle (1, 0)
+    reflected = 2 * np.array([1.0, 0.0]) - u
+    assert ms.mirrored(State(u, 10.0), State(reflected + 0.04, 10.4), prob, 0.05)
+    assert not ms.mirrored(State(u, 10.0), State(reflected + 0.06, 10.0), prob, 0.05)  # one step 6 % off
+    assert not ms.mirrored(State(u, 10.0), State(reflected, 10.6), prob, 0.05)  # 6 % dearer
+    assert not ms.mirrored(State(u, 0.0), State(reflected, 0.0), prob, 0.05)  # no cost scale
+    near = np.array([[1.02, 0.01], [0.99, -0.02], [1.0, 0.0]])  # barely off the middle: mirrors itself
+    assert not ms.mirrored(State(near, 10.0), State(2 * np.array([1.0, 0.0]) - near, 10.0), prob, 0.05)
+    assert not ms.mirrored(State(u, 10.0), State(u, 10.0), prob, 0.05)  # the same swing is no mirror
+
+
+def test_mirrored_starts_on_the_real_pendulum_merge_into_the_better_one(pendulum):
+    """The suite's pendulum is symmetric about hanging: a start and its reflection take mirrored steps at
+    nearly equal costs (each start's identification draws its own perturbations), on the task's problem
+    and on the two mirrored goal copies of the unwrapped stage alike; the worse one leaves at once."""
+    from d2c.starts import unwrapped_problems
+
+    task, prob = pendulum
+    u = np.clip(3.0 * np.random.default_rng(3).standard_normal((task.horizon, 1)), -10, 10)
+    rngs = [np.random.default_rng(i) for i in range(3)]
+    up, down = unwrapped_problems(task, prob, 2)
+    assert up is not down
+    for stage in (ms.Stage([prob, prob, prob]), ms.Stage([up, down, up])):
+        race = ms.init(ilqr, [stage], [u, -u, np.clip(u + 4.0, -10, 10)], ilqr.ILQROptions(), rngs)
+        nxt = ms.step(ilqr, [stage], race, ilqr.ILQROptions(), ms.RaceOptions(rung=100, mirror=0.05))
+        a, b = nxt.starts[0], nxt.starts[1]
+        assert np.max(np.abs(a.u + b.u)) <= 0.05 * prob.half_range[0] and abs(a.cost / b.cost - 1) <= 0.05
+        gone = 0 if (a.cost, 0) > (b.cost, 1) else 1
+        assert nxt.alive == sorted({0, 1, 2} - {gone}) and nxt.eliminated_at == {gone: 1}
+        off = ms.step(ilqr, [stage], race, ilqr.ILQROptions(), ms.RaceOptions(rung=100, mirror=0.0))
+        assert off.alive == [0, 1, 2]
+
+
 def test_a_race_of_one_is_the_single_solve_bit_for_bit(pendulum):
     task, prob = pendulum
     u0 = np.clip(3.0 * np.random.default_rng(4).standard_normal((task.horizon, 1)), -10, 10)

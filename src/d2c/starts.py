@@ -75,6 +75,9 @@ RUNG = 3
 # step have met in one basin; the worse leaves (why 5 %: docs/multistart.md,
 # "Merging at 5 %").
 MERGE = 0.05
+# Two starts whose controls mirror each other within this fraction of the half-range at every step, at costs
+# within it, are the two swings of a symmetric system; the worse leaves (docs/multistart.md, "Mirrored starts").
+MIRROR = 0.05
 # A task with wrapped angle goals whose iteration costs at most this many physics
 # steps (one identification: T x substeps x (nx + nu + 1)) races two starts per
 # goal copy plus its own through the unwrapped stage: a time budget (a race costs
@@ -276,7 +279,7 @@ def _record(race: multistart.RaceState, labels: list[str], goals: list[dict], wa
         rows.append(row)
     live = [s for s in race.starts if s is not None]
     return {
-        "starts": len(race.starts), "winner": race.best, "rounds": race.round, "rung": RUNG, "merge": MERGE,
+        "starts": len(race.starts), "winner": race.best, "rounds": race.round, "rung": RUNG, "merge": MERGE, "mirror": MIRROR,
         "warm_start": warm,
         "rollouts": sum(int(s.rollouts) for s in live) + int(warm.get("rollouts", 0)),
         "physics_steps": sum(int(s.physics_steps) for s in live) + int(warm.get("physics_steps", 0)),
@@ -308,7 +311,7 @@ def solve(method: ModuleType, problem: Problem, task: Task, options: Any, n: int
         if checkpoint is not None:
             checkpoint({**d, "ms_labels": labels, "ms_warm": warm})
 
-    race = multistart.solve(method, race_stages, u0s, options, rngs, multistart.RaceOptions(rung=RUNG, merge=MERGE), callback,
+    race = multistart.solve(method, race_stages, u0s, options, rngs, multistart.RaceOptions(rung=RUNG, merge=MERGE, mirror=MIRROR), callback,
                             save if checkpoint is not None else None, resume)
     record = _record(race, labels, goals, warm)
     record["winner_stage_history"] = race.stage_history.get(race.best, [])

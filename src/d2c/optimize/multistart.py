@@ -8,7 +8,11 @@ dropped (successive halving, ``keep`` of them stay), until one start is left; it
 then runs on to convergence. A start that converges early keeps its place in
 the race with its final cost. Starts that meet (their controls agree within
 ``merge`` of the half-range at every step, on the same problem) are in one
-basin: the worse one leaves at once, whatever the rung.
+basin: the worse one leaves at once, whatever the rung; so does the worse of
+two that mirror each other (``mirror``: the controls of one are those of the
+other reflected about the middle of the limits, at nearly the same cost): on a
+symmetric system the swings to the left and to the right cost the same at
+every iteration, so no rung could ever separate them.
 
 The race can run in *stages* (continuation): each stage gives every start its
 own :class:`~d2c.optimize.problem.Problem` (the same dynamics, another cost),
@@ -58,11 +62,18 @@ class RaceOptions:
     merge: two live starts on the same problem whose controls agree within
         this fraction of the half-range at every step are in one basin: the
         worse one leaves at once (0: never).
+    mirror: two live starts whose controls, reflected about the middle of the
+        limits, agree within this fraction of the half-range at every step and
+        whose costs agree within this fraction of the lower one are mirror
+        images (a symmetric system's swing to the left and to the right): the
+        worse one leaves at once (0: never). They may be on different problems
+        of a stage (mirrored goal copies).
     """
 
     rung: int = 3
     keep: float = 0.5
     merge: float = 0.0
+    mirror: float = 0.0
 
 
 @dataclass
@@ -91,20 +102,39 @@ class Stage:
     behind_factor: float = 3.0
 
 
-def merged(starts: list[Any], alive: list[int], problems: Sequence[Problem], merge: float) -> list[int]:
-    """The live starts that duplicate a better one (see :class:`RaceOptions`, ``merge``)."""
-    if merge <= 0:
+def merged(starts: list[Any], alive: list[int], problems: Sequence[Problem], merge: float,
+           mirror: float = 0.0) -> list[int]:
+    """The live starts that duplicate a better one or mirror it (see :class:`RaceOptions`, ``merge`` and
+    ``mirror``)."""
+    if merge <= 0 and mirror <= 0:
         return []
     out: set[int] = set()
     ranked = sorted(alive, key=lambda i: (starts[i].cost, i))
     for a, i in enumerate(ranked):
         if i in out:
             continue
+        p = problems[i]
         for j in ranked[a + 1:]:
-            if j not in out and problems[i] is problems[j] and np.all(
-                    np.abs(starts[i].u - starts[j].u) <= merge * problems[i].half_range):
+            if j in out:
+                continue
+            if merge > 0 and problems[j] is p and np.all(np.abs(starts[i].u - starts[j].u) <= merge * p.half_range):
+                out.add(j)
+            elif mirror > 0 and mirrored(starts[i], starts[j], p, mirror):
                 out.add(j)
     return sorted(out)
+
+
+def mirrored(better: Any, worse: Any, problem: Problem, tol: float) -> bool:
+    """Whether ``worse`` mirrors ``better`` (see :class:`RaceOptions`, ``mirror``): its controls reflected about the
+    middle of ``problem``'s limits within ``tol`` of the half-range at every step, its cost within ``tol`` of
+    the better one's (which must be finite and positive: a cost of 0 or below is no scale), and the two not
+    one sequence near the middle (apart by more than ``tol`` somewhere): controls that have barely left the
+    middle mirror anything, and starts on two goal copies must not merge for that."""
+    if not (0 < better.cost < np.inf) or worse.cost > (1 + tol) * better.cost:
+        return False
+    middle, bound = 0.5 * (problem.control_low + problem.control_high), tol * problem.half_range
+    return bool(np.all(np.abs((better.u - middle) + (worse.u - middle)) <= bound)
+                and np.any(np.abs(better.u - worse.u) > bound))
 
 
 def behind(starts: list[Any], alive: list[int], after: int | None, factor: float) -> list[int]:
@@ -221,7 +251,7 @@ def step(method: ModuleType, stages: Sequence[Stage], race: RaceState, options: 
         starts[i] = s
     alive, eliminated = list(race.alive), dict(race.eliminated_at)
     rnd = race.round + 1
-    gone = merged(starts, alive, problems, race_options.merge)
+    gone = merged(starts, alive, problems, race_options.merge, race_options.mirror)
     eliminated.update({i: rnd for i in gone})
     alive = [i for i in alive if i not in gone]
     if stages[race.stage].eliminate and len(alive) > 1 and rnd % max(1, race_options.rung) == 0:
