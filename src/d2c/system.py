@@ -239,13 +239,14 @@ class MujocoSystem:
         # A copy with sensors switched off, for rollouts that only need states
         # (identification): the suite models evaluate dozens of sensors per step.
         # Without sensors the model itself does (a copy costs 3-17 ms: the suite's
-        # models carry 12 MB of textures).
+        # models carry 12 MB of textures); the identification keeps MjData of its own
+        # either way, so that nothing an open-loop rollout leaves in one reaches it.
         if model.nsensor:
             self._model_nosensor = copy.copy(model)
             self._model_nosensor.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
-            self._nosensor_data = [mujoco.MjData(self._model_nosensor) for _ in range(self.nthread)]
         else:
-            self._model_nosensor, self._nosensor_data = model, self._thread_data
+            self._model_nosensor = model
+        self._nosensor_data = [mujoco.MjData(self._model_nosensor) for _ in range(self.nthread)]
         self._pool: ThreadedRollout | None = None
         self._feedback: FeedbackRollout | None = None  # made on first use
         mujoco.mj_resetData(model, self._data)
