@@ -149,6 +149,12 @@ def test_merge_variants_trains_with_the_tolerance_and_restores_the_default():
     plain = train.train(tasks.load("pendulum"), train.TrainConfig(task="pendulum")).summary
     assert (default["final_cost"], default["physics_steps"]) == (plain["final_cost"], plain["physics_steps"])
     assert tight["physics_steps"] > 1.2 * default["physics_steps"]
+    # Without the mirror rule seed 0's swings to the left and to the right both run to the end (docs/multistart.md,
+    # "Mirrored starts"): the same winner and cost, more physics; the default is restored.
+    no_mirror = merge_variants.run("pendulum", 0, starts.MERGE, None, 0.0)
+    assert starts.MIRROR == 0.05 and default["mirror"] == 0.05 and no_mirror["mirror"] == 0.0
+    assert no_mirror["final_cost"] == default["final_cost"]
+    assert no_mirror["physics_steps"] > 1.3 * default["physics_steps"]
 
 
 def test_replan_noise_steps_confines_the_noise_to_its_steps():
