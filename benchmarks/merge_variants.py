@@ -29,15 +29,14 @@ from seeds import machine_line, start_meta, write_results  # noqa: E402
 
 def run(task_arg: str, seed: int, merge: float, n_starts: int | None, mirror: float | None = None) -> dict:
     task = taskfile.load_task(task_arg)
+    mirror = starts.MIRROR if mirror is None else mirror
     saved = starts.MERGE, starts.MIRROR
-    starts.MERGE = merge
-    starts.MIRROR = saved[1] if mirror is None else mirror
+    starts.MERGE, starts.MIRROR = merge, mirror
     try:
         s = train(task, TrainConfig(task=task_arg, seed=seed, starts=n_starts)).summary
     finally:
         starts.MERGE, starts.MIRROR = saved
-    return {"task": task_arg, "seed": seed, "merge": merge, "mirror": starts.MIRROR if mirror is None else mirror,
-            "final_cost": s["final_cost"],
+    return {"task": task_arg, "seed": seed, "merge": merge, "mirror": mirror, "final_cost": s["final_cost"],
             "terminal_error": s["terminal_error"], "physics_steps": s["physics_steps"],
             "open_loop_seconds": s["open_loop_seconds"]}
 
@@ -81,7 +80,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     meta = start_meta("merge_variants.py", argv)
     variants = [(m, r) for m in args.merges for r in args.mirrors]
-    run(args.tasks[0], args.seeds[0], *variants[0][:1], args.starts)  # not recorded: loads the compiled kernels
+    run(args.tasks[0], args.seeds[0], variants[0][0], args.starts, variants[0][1])  # not recorded: loads the kernels
     rows = []
     for t in args.tasks:
         for seed in args.seeds:
