@@ -123,6 +123,30 @@ def judgement_draws(seed: int, t: int, samples: int, task, opts: ReplanOptions) 
     return np.random.default_rng([seed, 0, t, 1]).standard_normal((samples, task.horizon - t, task.nu)) * opts.noise_std
 
 
+def test_with_noise_a_replan_arrives_settle_steps_early_and_is_judged_on_the_task_cost(trained):
+    """settle = 1: the re-solve also scores x_{T-1} with the terminal weights, so its plan is at the goal a
+    step before the deadline where the plain re-solve is still braking onto it; the judgement's cost is the
+    task's, and without noise the re-solves minimise the task's cost as it is."""
+    task, policy = trained["cartpole"]
+    T, t = task.horizon, 20
+    u_max = float(np.max(np.abs(policy.u_nominal)))
+    with task.system(1) as system:
+        full = drifted_full(system, policy, t, 0, 0.1)
+        plans = {}
+        for settle in (0, 1):
+            opts = ReplanOptions(mode="always", noise_std=0.1 * u_max, select_samples=0, settle=settle)
+            rp = Replanner(task, policy, opts, system=system)
+            assert rp._cost(t, T) is task.cost  # the judgement
+            plans[settle] = serve(system, rp.replan_steps(rp.initial_plan, t, full.copy()))
+        assert rp._plan_cost(t, T).hold == T - 1 - t and rp._plan_cost(t, T).hold is not None
+        quiet = Replanner(task, policy, ReplanOptions(settle=1), system=system)
+        assert quiet._plan_cost(t, T) is task.cost
+        error = {k: task.cost.terminal_error(p.x, system.sensors(p.x)) for k, p in plans.items()}
+    # one step before the deadline the settled plan is at the goal, the plain one is not
+    assert error[1][-2] < 0.1 and error[0][-2] > 3 * error[1][-2], (error[0][-2:], error[1][-2:])
+    assert error[1][-1] < 0.1  # and it still ends there
+
+
 @pytest.mark.parametrize("seed, kept", [(0, False), (4, True)])  # one drifted state of each outcome
 def test_a_replan_is_kept_only_if_its_sampled_cost_is_lower(trained, seed, kept):
     from d2c.optimize.problem import serve
@@ -337,6 +361,7 @@ def test_evaluate_with_auto_gains_records_each_levels_choice(run_dir):
     (["--replan", "threshold", "--replan-select-stop-z", "-1"], "--replan-select-stop-z"),
     (["--replan", "threshold", "--replan-select-stop-z", "often"], "--replan-select-stop-z"),
     (["--replan", "threshold", "--replan-gains", "stiff"], "--replan-gains"),
+    (["--replan", "threshold", "--replan-settle", "-1"], "--replan-settle must be a whole number >= 0"),
 ])
 def test_bad_replanning_options_are_one_line_errors_and_write_nothing(run_dir, args, needle):
     before = (run_dir / "evaluation.json").read_bytes() if (run_dir / "evaluation.json").exists() else None

@@ -13,7 +13,10 @@ weights or of the task cost's own expansion there, ``gains``). Knowing the noise
 model (``noise_std``), it keeps the new plan only if its LQR closed loop has a
 lower mean cost than the current plan's over ``select_samples`` noise sequences
 it draws itself. Between replans the plan's LQR feedback runs. The replanner
-only ever sees x_t, never future noise.
+only ever sees x_t, never future noise. With noise, a re-solve that reaches the
+deadline aims to arrive ``settle`` steps before it and stay (its cost scores those
+states with the terminal weights too); the judgement and the episodes' score stay
+on the task's own cost.
 
 ``window`` (optional) replans over a fixed number of steps W instead of the
 shrinking rest of the episode (``auto``: chosen per noise level from simulated
@@ -103,6 +106,13 @@ class ReplanOptions:
         the episode's noise), over the replan's steps (with a window the current
         plan continued past its end by the law that holds its last state).
         0: always keep it.
+    settle: with noise, a re-solve that reaches the task's deadline T scores the
+        ``settle`` states before it (x_{T-settle}..x_{T-1}) with the task's terminal
+        weights as well as x_T: the plan arrives at the goal that many control steps
+        early and stays there, so the last steps' noise meets a system at rest near the
+        goal rather than one still braking onto it (docs/replanning.md, "Arriving a step
+        early"). Only the plans change: a replan is judged (select_samples) and the
+        episode scored on the task's own cost. 0: the task's cost.
     select_stop_z: the judgement rolls out the first half of the draws, and the
         second half only if the mean paired cost difference of the first is within
         this many standard errors of zero (None: always all of them).
@@ -129,6 +139,7 @@ class ReplanOptions:
     select_samples: int = 16
     select_stop_z: float | None = 2.0
     gains: str = "auto"
+    settle: int = 1
 
     def check(self) -> None:
         if self.mode not in MODES:
@@ -148,6 +159,8 @@ class ReplanOptions:
         z = self.select_stop_z
         if z is not None and not (isinstance(z, (int, float)) and np.isfinite(z) and z >= 0):
             raise ValueError(f"--replan-select-stop-z must be a finite number >= 0 (or off), got {z}")
+        if not (isinstance(self.settle, int) and self.settle >= 0):
+            raise ValueError(f"--replan-settle must be a whole number >= 0, got {self.settle}")
         if self.window not in (None, "auto") and not (isinstance(self.window, int) and self.window >= 1):
             raise ValueError(f"--replan-window must be a whole number >= 1 or auto, got {self.window}")
         if self.steps is not None and not (isinstance(self.steps, int) and self.steps >= 1):
@@ -323,19 +336,24 @@ class Replanner:
     def _problem(self, t: int, full: np.ndarray, end: int) -> Problem:
         low, high = self.task.control_low, self.task.control_high
         m = np.minimum(self.options.margin * self.options.noise_std, 0.45 * (high - low))
-        return Problem(system=self.system, cost=self._cost(t, end), x0=full, horizon=end - t, control_low=low + m,
+        return Problem(system=self.system, cost=self._plan_cost(t, end), x0=full, horizon=end - t, control_low=low + m,
                        control_high=high - m)
 
-    def _cost(self, t: int, end: int) -> Any:
+    def _cost(self, t: int, end: int, settle: int = 0) -> Any:
         """The cost of a plan over steps t..end: the task's, with the states from its deadline T on scored by
-        the terminal weights where the plan runs past it (the goal, to stay at)."""
+        the terminal weights where the plan runs past it (the goal, to stay at), and from ``settle`` steps
+        before the deadline on where the plan reaches it."""
         T = self.task.horizon
-        if end <= T:
+        if end < T or (end == T and settle == 0):
             return self.task.cost
-        hold = max(T - t, 0)
+        hold = max(T - settle - t, 0)
         if hold not in self._held:
             self._held[hold] = self.task.cost.held_from(hold)
         return self._held[hold]
+
+    def _plan_cost(self, t: int, end: int) -> Any:
+        """The cost a re-solve over steps t..end minimises: :meth:`_cost` with the ``settle`` steps (with noise)."""
+        return self._cost(t, end, self.options.settle if self.options.noise_std > 0 else 0)
 
     def _warm_start(self, plan: Plan, t: int, horizon: int) -> np.ndarray:
         """The plan's controls from t on, held at its last control where it ends before t + horizon."""
