@@ -141,6 +141,10 @@ def test_with_noise_a_replan_arrives_settle_steps_early_and_is_judged_on_the_tas
         assert rp._plan_cost(t, T).hold == T - 1 - t and rp._plan_cost(t, T).hold is not None
         quiet = Replanner(task, policy, ReplanOptions(settle=1), system=system)
         assert quiet._plan_cost(t, T) is task.cost
+        # an episode that goes on past the deadline holds the goal from T on, as without settle
+        held = Replanner(task, policy, ReplanOptions(window=10, steps=T + 10, noise_std=0.1 * u_max, settle=1),
+                         system=system)
+        assert held._plan_cost(25, 35).hold == T - 25 and held._plan_cost(t, T).hold is None
         error = {k: task.cost.terminal_error(p.x, system.sensors(p.x)) for k, p in plans.items()}
     # one step before the deadline the settled plan is at the goal, the plain one is not
     assert error[1][-2] < 0.1 and error[0][-2] > 3 * error[1][-2], (error[0][-2:], error[1][-2:])

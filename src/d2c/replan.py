@@ -13,7 +13,7 @@ weights or of the task cost's own expansion there, ``gains``). Knowing the noise
 model (``noise_std``), it keeps the new plan only if its LQR closed loop has a
 lower mean cost than the current plan's over ``select_samples`` noise sequences
 it draws itself. Between replans the plan's LQR feedback runs. The replanner
-only ever sees x_t, never future noise. With noise, a re-solve that reaches the
+only ever sees x_t, never future noise. With noise, a re-solve that ends at the
 deadline aims to arrive ``settle`` steps before it and stay (its cost scores those
 states with the terminal weights too); the judgement and the episodes' score stay
 on the task's own cost.
@@ -106,9 +106,9 @@ class ReplanOptions:
         the episode's noise), over the replan's steps (with a window the current
         plan continued past its end by the law that holds its last state).
         0: always keep it.
-    settle: with noise, a re-solve that reaches the task's deadline T scores the
-        ``settle`` states before it (x_{T-settle}..x_{T-1}) with the task's terminal
-        weights as well as x_T: the plan arrives at the goal that many control steps
+    settle: with noise, in an episode that ends at the task's deadline T (``steps``
+        = T), a re-solve over the rest of it scores the ``settle`` states before it
+        (x_{T-settle}..x_{T-1}) with the task's terminal weights as well as x_T: the plan arrives at the goal that many control steps
         early and stays there, so the last steps' noise meets a system at rest near the
         goal rather than one still braking onto it (docs/replanning.md, "Arriving a step
         early"). Only the plans change: a replan is judged (select_samples) and the
@@ -342,18 +342,20 @@ class Replanner:
     def _cost(self, t: int, end: int, settle: int = 0) -> Any:
         """The cost of a plan over steps t..end: the task's, with the states from its deadline T on scored by
         the terminal weights where the plan runs past it (the goal, to stay at), and from ``settle`` steps
-        before the deadline on where the plan reaches it."""
+        before the deadline on where the plan ends at it."""
         T = self.task.horizon
         if end < T or (end == T and settle == 0):
             return self.task.cost
-        hold = max(T - settle - t, 0)
+        hold = max((T if end > T else T - settle) - t, 0)
         if hold not in self._held:
             self._held[hold] = self.task.cost.held_from(hold)
         return self._held[hold]
 
     def _plan_cost(self, t: int, end: int) -> Any:
-        """The cost a re-solve over steps t..end minimises: :meth:`_cost` with the ``settle`` steps (with noise)."""
-        return self._cost(t, end, self.options.settle if self.options.noise_std > 0 else 0)
+        """The cost a re-solve over steps t..end minimises: :meth:`_cost` with the ``settle`` steps (with noise, in
+        an episode that ends at the deadline; one that goes on past it holds the goal from T on instead)."""
+        settles = self.options.noise_std > 0 and self.steps == self.task.horizon
+        return self._cost(t, end, self.options.settle if settles else 0)
 
     def _warm_start(self, plan: Plan, t: int, horizon: int) -> np.ndarray:
         """The plan's controls from t on, held at its last control where it ends before t + horizon."""
