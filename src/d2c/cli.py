@@ -263,7 +263,7 @@ def evaluate_cmd(
     replan_select_stop_z: str = typer.Option("2", help="Judge a replan on the first half of those sequences when their paired cost difference is this many standard errors from zero, else on all ('off': always all)."),
     replan_gains: str = typer.Option("auto", help="Feedback of a replanned plan: auto (per noise level, whichever of the two others gives the trained plan's closed loop the lower mean cost under the known noise), feedback (the LQR of the task's feedback weights, as the trained policy's) or cost (of the task cost's own expansion around it: stiffer)."),
     replan_window: Optional[str] = typer.Option(None, metavar="W|auto", help="Re-solve over the next W steps (a receding window, the task's terminal cost at its end) instead of the rest of the horizon; auto: per noise level, whichever of the rest of the horizon and a window of half of it re-solved every step does better in simulated noisy episodes."),
-    replan_settle: int = typer.Option(1, help="With noise, re-solves that reach the deadline score the last N states before it with the terminal weights too: plans arrive N steps early and stay (0: the task's cost as it is)."),
+    replan_settle: int = typer.Option(1, help="With noise, re-solves that end at the deadline score the last N states before it with the terminal weights too: plans arrive N steps early and stay (0: the task's cost as it is)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar (shown while replanning runs)."),
 ) -> None:
     """Terminal error vs process noise, closed loop, open loop (and replanning); writes DIR/evaluation.json."""

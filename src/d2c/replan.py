@@ -108,11 +108,12 @@ class ReplanOptions:
         0: always keep it.
     settle: with noise, in an episode that ends at the task's deadline T (``steps``
         = T), a re-solve over the rest of it scores the ``settle`` states before it
-        (x_{T-settle}..x_{T-1}) with the task's terminal weights as well as x_T: the plan arrives at the goal that many control steps
-        early and stays there, so the last steps' noise meets a system at rest near the
-        goal rather than one still braking onto it (docs/replanning.md, "Arriving a step
-        early"). Only the plans change: a replan is judged (select_samples) and the
-        episode scored on the task's own cost. 0: the task's cost.
+        (x_{T-settle}..x_{T-1}) with the task's terminal weights as well as x_T: the
+        plan arrives at the goal that many control steps early and stays there, so the
+        last steps' noise meets a system at rest near the goal rather than one still
+        braking onto it (docs/replanning.md, "Arriving a step early"). Only the plans
+        change: a replan is judged (select_samples) and the episode scored on the
+        task's own cost. 0: the task's cost.
     select_stop_z: the judgement rolls out the first half of the draws, and the
         second half only if the mean paired cost difference of the first is within
         this many standard errors of zero (None: always all of them).
@@ -340,13 +341,13 @@ class Replanner:
                        control_high=high - m)
 
     def _cost(self, t: int, end: int, settle: int = 0) -> Any:
-        """The cost of a plan over steps t..end: the task's, with the states from its deadline T on scored by
-        the terminal weights where the plan runs past it (the goal, to stay at), and from ``settle`` steps
-        before the deadline on where the plan ends at it."""
+        """The cost of a plan over steps t..end: the task's, with the states from ``settle`` steps before its
+        deadline T on scored by the terminal weights where the plan reaches T (the goal, to be at and stay at)."""
         T = self.task.horizon
-        if end < T or (end == T and settle == 0):
+        first = T - settle  # the first state scored as the goal
+        if end < T or first >= end:  # ends before the deadline, or scores only its last state so
             return self.task.cost
-        hold = max((T if end > T else T - settle) - t, 0)
+        hold = max(first - t, 0)
         if hold not in self._held:
             self._held[hold] = self.task.cost.held_from(hold)
         return self._held[hold]
