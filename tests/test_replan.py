@@ -14,7 +14,7 @@ from conftest import d2c, d2c_foreground
 from d2c import tasks
 from d2c.evaluate import evaluate, replanning_lanes
 from d2c.optimize.problem import serve
-from d2c.replan import Replanner, ReplanOptions, run_episodes
+from d2c.replan import Replanner, ReplanOptions, clear_difference, run_episodes
 from d2c.train import TrainConfig, train
 
 
@@ -160,7 +160,8 @@ def test_a_replan_is_kept_only_if_its_sampled_cost_is_lower(trained, seed, kept)
     t = 10
     with task.system(1) as system:
         # the feedback gains: the drifted states were picked for one outcome each under them
-        opts = ReplanOptions(mode="always", noise_std=0.5 * u_max, select_samples=8, select_stop_z=None, gains="feedback")
+        opts = ReplanOptions(mode="always", noise_std=0.5 * u_max, select_samples=8, select_stop_z=None, gains="feedback",
+                             extra_iterations=0)  # one candidate (more: the extra_iterations test)
         rp = Replanner(task, policy, opts, system=system, seed=seed)
         full = drifted_full(system, policy, t, seed, 0.3)
         chosen = serve(system, rp.replan_steps(rp.initial_plan, t, full.copy()))
@@ -174,6 +175,50 @@ def test_a_replan_is_kept_only_if_its_sampled_cost_is_lower(trained, seed, kept)
         np.testing.assert_array_equal(chosen.u, new.u)
     else:
         assert chosen.start == 0 and chosen.kept_at == t and chosen.u is rp.initial_plan.u
+
+
+def test_extra_iterations_add_the_longer_solve_as_a_candidate_and_the_judgement_keeps_the_cheapest(trained):
+    """extra_iterations = 3: the re-solve's plan after ``iterations`` is the plain replan's bit for bit, the
+    same solve 3 iterations on is a second candidate (no worse on the noiseless cost it minimises), and the
+    replan is whichever of the two and the current plan has the lowest mean cost on the judgement's draws."""
+    task, policy = trained["cartpole"]
+    u_max = float(np.max(np.abs(policy.u_nominal)))
+    T, t = task.horizon, 6
+    with task.system(1) as system:
+        opts = ReplanOptions(mode="always", noise_std=0.1 * u_max, select_samples=16, extra_iterations=3)
+        outcomes = set()
+        for seed in range(4):
+            full = drifted_full(system, policy, t, seed, 0.15)
+            rp = Replanner(task, policy, opts, system=system, seed=seed)
+            short, long = serve(system, rp._resolve(rp.initial_plan, t, full.copy(), T,
+                                                    np.random.default_rng([seed, 0, t])))
+            plain = unselected_replan(task, policy, dataclasses.replace(opts, extra_iterations=0), system, seed, t, full)
+            np.testing.assert_array_equal(short.u, plain.u)
+            np.testing.assert_array_equal(short.K, plain.K)
+            cost = rp._plan_cost(t, T)
+            J_short, J_long = (float(cost.total(p.x, p.u, system.sensors(p.x))) for p in (short, long))
+            assert J_long <= J_short and not np.array_equal(long.u, short.u)
+            w = judgement_draws(seed, t, 16, task, opts)
+            candidates = (short, long, rp.initial_plan)
+            J = np.array([serve(system, rp.noisy_costs_steps(p, t, full, w)) for p in candidates])  # (3, 16)
+            # on all 16 draws (select_stop_z None), and sequentially: the first 8 decide when every paired
+            # difference to their cheapest is clear
+            first = int(np.argmin(J[:, :8].mean(1)))
+            clear = all(clear_difference(J[i, :8] - J[first, :8], 2.0) for i in range(3) if i != first)
+            for z, best in ((None, int(np.argmin(J.mean(1)))), (2.0, first if clear else int(np.argmin(J.mean(1))))):
+                rz = Replanner(task, policy, dataclasses.replace(opts, select_stop_z=z), system=system, seed=seed)
+                chosen = serve(system, rz.replan_steps(rz.initial_plan, t, full.copy()))
+                outcomes.add(best)
+                if best == 2:
+                    assert chosen.start == 0 and chosen.kept_at == t
+                else:
+                    assert chosen.start == t
+                    np.testing.assert_array_equal(chosen.u, candidates[best].u)
+        # without noise or without draws there is no judgement, and no extra solve
+        quiet = Replanner(task, policy, dataclasses.replace(opts, noise_std=0.0), system=system)
+        unjudged = Replanner(task, policy, dataclasses.replace(opts, select_samples=0), system=system)
+        assert quiet.ilqr_options.max_iterations == unjudged.ilqr_options.max_iterations == opts.iterations
+    assert len(outcomes) >= 2, outcomes  # the drifted states were not all decided the same way
 
 
 @pytest.mark.parametrize("gains", ["cost", "feedback"])
@@ -247,7 +292,6 @@ def test_auto_gains_are_the_ones_whose_sampled_closed_loop_costs_less(trained):
 
 
 def test_clear_difference_is_a_paired_z_test():
-    from d2c.replan import clear_difference
 
     d = np.array([1.0, 1.2, 0.9, 1.1])  # mean 1.05, standard error 0.065
     assert clear_difference(d, 2.0) and clear_difference(-d, 2.0) and not clear_difference(d, 20.0)
@@ -261,13 +305,13 @@ def test_the_sequential_judgement_decides_on_the_first_half_only_when_it_is_clea
     """With the early stop, the decision is the first half's when its paired difference is clear,
     else the one over all draws, which is exactly the decision without the early stop."""
     from d2c.optimize.problem import serve
-    from d2c.replan import clear_difference
 
     task, policy = trained["cartpole"]
     u_max = float(np.max(np.abs(policy.u_nominal)))
     t = 8
     with task.system(1) as system:
-        opts = ReplanOptions(mode="always", noise_std=0.5 * u_max, select_samples=16, select_stop_z=2.0)
+        opts = ReplanOptions(mode="always", noise_std=0.5 * u_max, select_samples=16, select_stop_z=2.0,
+                             extra_iterations=0)  # one candidate (more: the extra_iterations test)
         rp = Replanner(task, policy, opts, system=system, seed=seed)
         full = drifted_full(system, policy, t, seed, 0.2)
         chosen = serve(system, rp.replan_steps(rp.initial_plan, t, full.copy()))
@@ -366,6 +410,7 @@ def test_evaluate_with_auto_gains_records_each_levels_choice(run_dir):
     (["--replan", "threshold", "--replan-select-stop-z", "often"], "--replan-select-stop-z"),
     (["--replan", "threshold", "--replan-gains", "stiff"], "--replan-gains"),
     (["--replan", "threshold", "--replan-settle", "-1"], "--replan-settle must be a whole number >= 0"),
+    (["--replan", "always", "--replan-extra-iterations", "-2"], "--replan-extra-iterations must be a whole number >= 0"),
 ])
 def test_bad_replanning_options_are_one_line_errors_and_write_nothing(run_dir, args, needle):
     before = (run_dir / "evaluation.json").read_bytes() if (run_dir / "evaluation.json").exists() else None

@@ -264,6 +264,7 @@ def evaluate_cmd(
     replan_gains: str = typer.Option("auto", help="Feedback of a replanned plan: auto (per noise level, whichever of the two others gives the trained plan's closed loop the lower mean cost under the known noise), feedback (the LQR of the task's feedback weights, as the trained policy's) or cost (of the task cost's own expansion around it: stiffer)."),
     replan_window: Optional[str] = typer.Option(None, metavar="W|auto", help="Re-solve over the next W steps (a receding window, the task's terminal cost at its end) instead of the rest of the horizon; auto: per noise level, whichever of the rest of the horizon and a window of half of it re-solved every step does better in simulated noisy episodes."),
     replan_settle: int = typer.Option(1, help="With noise, re-solves that end at the deadline score the last N states before it with the terminal weights too: plans arrive N steps early and stay (0: the task's cost as it is)."),
+    replan_extra_iterations: int = typer.Option(3, help="With noise, each re-solve also goes on for N more iterations, and the judgement keeps whichever of the two plans and the current one has the lowest sampled cost."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar (shown while replanning runs)."),
 ) -> None:
     """Terminal error vs process noise, closed loop, open loop (and replanning); writes DIR/evaluation.json."""
@@ -279,7 +280,7 @@ def evaluate_cmd(
         options = _replan(replan, threshold=replan_threshold, iterations=replan_iterations,
                           min_interval=replan_min_interval, select_samples=replan_select_samples,
                           select_stop_z=_stop_z(replan_select_stop_z), gains=replan_gains, window=replan_window,
-                          settle=replan_settle)
+                          settle=replan_settle, extra_iterations=replan_extra_iterations)
         policy, task, _ = rundir.load(run_dir)
         from tqdm import tqdm
 

@@ -127,6 +127,16 @@ class ReplanOptions:
         noise model (the replanner's own draws, once per replanner, i.e. per noise
         level; ``feedback`` without noise; the default: docs/replanning.md, "Gains chosen
         per noise level"). The trained plan keeps its own gains until the first replan.
+    extra_iterations: with noise and a judgement (select_samples > 0), the re-solve
+        goes on for this many more iterations after ``iterations``, and the plans
+        after both (one if the solve stopped before) are candidates: the judgement
+        keeps whichever of them and the current plan has the lowest mean sampled
+        cost (with select_stop_z the first half of the draws decides when every
+        paired difference to the cheapest is clear). A re-solve from a state the
+        early noise moved is under-converged after a few iterations, a converged one
+        brittle under the noise still to come; the judgement picks per replan
+        (docs/replanning.md, "A longer re-solve as a second candidate"). 0: one
+        plan, as without the option.
     """
 
     mode: str = "threshold"
@@ -141,6 +151,7 @@ class ReplanOptions:
     select_stop_z: float | None = 2.0
     gains: str = "auto"
     settle: int = 1
+    extra_iterations: int = 3
 
     def check(self) -> None:
         if self.mode not in MODES:
@@ -162,6 +173,8 @@ class ReplanOptions:
             raise ValueError(f"--replan-select-stop-z must be a finite number >= 0 (or off), got {z}")
         if not (isinstance(self.settle, int) and self.settle >= 0):
             raise ValueError(f"--replan-settle must be a whole number >= 0, got {self.settle}")
+        if not (isinstance(self.extra_iterations, int) and self.extra_iterations >= 0):
+            raise ValueError(f"--replan-extra-iterations must be a whole number >= 0, got {self.extra_iterations}")
         if self.window not in (None, "auto") and not (isinstance(self.window, int) and self.window >= 1):
             raise ValueError(f"--replan-window must be a whole number >= 1 or auto, got {self.window}")
         if self.steps is not None and not (isinstance(self.steps, int) and self.steps >= 1):
@@ -233,8 +246,11 @@ class Replanner:
         self.seed = seed
         # Without the momentum: a re-solve's few iterations are no creep, and with it the cart-pole's
         # replanning ended worse at high noise (docs/replanning.md, measured 2026-12-22).
+        # the extra solve only offers a candidate to the judgement (there is none without noise or draws)
+        judged = self.options.noise_std > 0 and self.options.select_samples > 0
+        self._extra_iterations = self.options.extra_iterations if judged else 0
         self.ilqr_options = dataclasses.replace(ilqr_options or ilqr.ILQROptions(momentum=()),
-                                                max_iterations=self.options.iterations)
+                                                max_iterations=self.options.iterations + self._extra_iterations)
         self.steps = task.horizon if self.options.steps is None else self.options.steps
         self._held: dict[int, Any] = {}  # costs of plans past the deadline, by the step it falls on
         if self.steps > task.horizon and self.options.window is None:
@@ -418,27 +434,33 @@ class Replanner:
         end = self.steps if self.options.window is None else min(self.steps, t + self.options.window)
         new = yield from self._resolve(plan, t, full, end, np.random.default_rng([self.seed, run, t]))
         if self.options.select_samples == 0 or self.options.noise_std == 0:
-            return new
+            return new[-1]
         # The certainty-equivalent re-solve ignores the noise; judged under sampled noise it is often
         # worse than the plan it replaces (docs/replanning.md, "Keeping a replan only if it is better").
         S = self.options.select_samples
         w = np.random.default_rng([self.seed, run, t, 1]).standard_normal(
             (S, end - t, self.system.nu)) * self.options.noise_std
-        # Sequential: the first half of the draws decides when the paired difference is clear; only close
+        # Sequential: the first half of the draws decides when the paired differences are clear; only close
         # calls roll out the second half (then the decision is the one over all S, as without this rule).
         first = S // 2 if S >= 2 * _MIN_FIRST and self.options.select_stop_z is not None else S
         cost = self._cost(t, end)  # (with a window: the old plan, continued past its end, is judged over the new one's steps)
-        J_new = yield from self.noisy_costs_steps(new, t, full, w[:first], cost)
-        J_old = yield from self.noisy_costs_steps(plan, t, full, w[:first], cost)
-        if first < S and not clear_difference(J_new - J_old, self.options.select_stop_z):
-            more_new = yield from self.noisy_costs_steps(new, t, full, w[first:], cost)
-            more_old = yield from self.noisy_costs_steps(plan, t, full, w[first:], cost)
-            J_new, J_old = np.concatenate([J_new, more_new]), np.concatenate([J_old, more_old])
-        return new if np.mean(J_new) <= np.mean(J_old) else dataclasses.replace(plan, kept_at=t)
+        candidates = new + [plan]  # the old plan last: a tie keeps a new one
+        J = []
+        for c in candidates:
+            J.append((yield from self.noisy_costs_steps(c, t, full, w[:first], cost)))
+        best = int(np.argmin([np.mean(j) for j in J]))
+        if first < S and not all(clear_difference(J[i] - J[best], self.options.select_stop_z)
+                                 for i in range(len(J)) if i != best):
+            for i, c in enumerate(candidates):
+                J[i] = np.concatenate([J[i], (yield from self.noisy_costs_steps(c, t, full, w[first:], cost))])
+            best = int(np.argmin([np.mean(j) for j in J]))
+        return candidates[best] if best < len(new) else dataclasses.replace(plan, kept_at=t)
 
     def _resolve(self, plan: Plan, t: int, full: np.ndarray, end: int,
-                 rng: np.random.Generator) -> Generator[Any, Any, Plan]:
-        """A re-solve over steps t..end from full state ``full``, warm-started from ``plan``, with its LQR gains."""
+                 rng: np.random.Generator) -> Generator[Any, Any, list[Plan]]:
+        """Re-solves over steps t..end from full state ``full``, warm-started from ``plan``, with their LQR gains:
+        the plan after ``iterations`` iLQR iterations and, with ``extra_iterations``, the one the same solve
+        reaches after that many more (one plan if it stopped before)."""
         problem = self._problem(t, full, end)
         # Identified afresh around the warm start: starting from the plan's own A_t, B_t (one identification
         # fewer) made the first step poor (cart-pole, 15 runs: 1.35 / 2.13 vs 0.94 / 1.17 at 10 / 25 % noise).
@@ -446,8 +468,17 @@ class Replanner:
         if plan.at(t) + problem.horizon > plan.u.shape[0]:  # a window past the plan's end
             u0 = yield from self._extended_warm_start(plan, t, full, problem.horizon, u0)
         state = yield from ilqr.init_steps(problem, u0, self.ilqr_options, rng)
+        plans = []
         while not state.done:
             state = yield from ilqr.step_steps(problem, state, self.ilqr_options)
+            if state.iteration == self.options.iterations and not state.done and self._extra_iterations:
+                plans.append(self._plan_of(problem, t, state))
+        if not plans or state.iteration > self.options.iterations:
+            plans.append(self._plan_of(problem, t, state))
+        return plans
+
+    def _plan_of(self, problem: Problem, t: int, state: ilqr.ILQRState) -> Plan:
+        """The plan of a re-solve's iLQR state, with its LQR gains."""
         fb = self.task.feedback
         # P (the deviation a threshold is measured in) is the feedback design's in either case, as the trained plan's.
         K, P = tvlqr(state.A, state.B, fb.Q, fb.R, fb.QT)
