@@ -12,7 +12,8 @@ the new nominal (its last identification, as in training; of the feedback
 weights or of the task cost's own expansion there, ``gains``). Knowing the noise
 model (``noise_std``), it keeps the new plan only if its LQR closed loop has a
 lower mean cost than the current plan's over ``select_samples`` noise sequences
-it draws itself. Between replans the plan's LQR feedback runs. The replanner
+it draws itself; the same solve continued for ``extra_iterations`` more is a
+second candidate there. Between replans the plan's LQR feedback runs. The replanner
 only ever sees x_t, never future noise. With noise, a re-solve that ends at the
 deadline aims to arrive ``settle`` steps before it and stay (its cost scores those
 states with the terminal weights too); the judgement and the episodes' score stay
