@@ -292,7 +292,6 @@ def test_auto_gains_are_the_ones_whose_sampled_closed_loop_costs_less(trained):
 
 
 def test_clear_difference_is_a_paired_z_test():
-
     d = np.array([1.0, 1.2, 0.9, 1.1])  # mean 1.05, standard error 0.065
     assert clear_difference(d, 2.0) and clear_difference(-d, 2.0) and not clear_difference(d, 20.0)
     assert not clear_difference(np.array([1.0, -1.0, 2.0, -2.0]), 0.1)  # mean 0

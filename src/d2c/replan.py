@@ -245,11 +245,12 @@ class Replanner:
         self.options.check()
         self.system = system if system is not None else task.system(1)
         self.seed = seed
+        # A replan is judged under sampled noise only with noise and draws; the extra iterations only offer
+        # the judgement a second candidate.
+        self._judged = self.options.noise_std > 0 and self.options.select_samples > 0
+        self._extra_iterations = self.options.extra_iterations if self._judged else 0
         # Without the momentum: a re-solve's few iterations are no creep, and with it the cart-pole's
         # replanning ended worse at high noise (docs/replanning.md, measured 2026-12-22).
-        # the extra solve only offers a candidate to the judgement (there is none without noise or draws)
-        judged = self.options.noise_std > 0 and self.options.select_samples > 0
-        self._extra_iterations = self.options.extra_iterations if judged else 0
         self.ilqr_options = dataclasses.replace(ilqr_options or ilqr.ILQROptions(momentum=()),
                                                 max_iterations=self.options.iterations + self._extra_iterations)
         self.steps = task.horizon if self.options.steps is None else self.options.steps
@@ -434,7 +435,7 @@ class Replanner:
         """The generator of one replan from full state ``full`` at step t (a new plan)."""
         end = self.steps if self.options.window is None else min(self.steps, t + self.options.window)
         new = yield from self._resolve(plan, t, full, end, np.random.default_rng([self.seed, run, t]))
-        if self.options.select_samples == 0 or self.options.noise_std == 0:
+        if not self._judged:
             return new[-1]
         # The certainty-equivalent re-solve ignores the noise; judged under sampled noise it is often
         # worse than the plan it replaces (docs/replanning.md, "Keeping a replan only if it is better").
