@@ -60,13 +60,14 @@ def rl_curves(name: str) -> dict | None:
 
 def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, iterations: int, threshold: float,
              gains: str = ReplanOptions.gains, settle: int = ReplanOptions.settle,
-             extra_iterations: int = ReplanOptions.extra_iterations) -> dict:
+             extra_iterations: int = ReplanOptions.extra_iterations,
+             second_settle: int | None = ReplanOptions.second_settle) -> dict:
     task = tasks.load(name)
     result = train(task, TrainConfig(task=name, threads=threads))
     policy = result.policy
     levels = parse_levels(LEVELS[name])
     options = ReplanOptions(mode=mode, threshold=threshold, iterations=iterations, min_interval=MIN_INTERVAL.get(name, 1),
-                            gains=gains, settle=settle, extra_iterations=extra_iterations)
+                            gains=gains, settle=settle, extra_iterations=extra_iterations, second_settle=second_settle)
     with task.system(threads) as system:
         t0 = time.perf_counter()
         ev = evaluate(system, policy, task.cost, task.x0, levels, runs, seed=0, replan=(task, options))
@@ -75,7 +76,8 @@ def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, ite
         sp = evaluate(system, policy, task.cost, task.x0, speed_level, speed_runs, seed=1,
                       replan=(task, ReplanOptions(mode="always", iterations=iterations,
                                                   min_interval=MIN_INTERVAL.get(name, 1), gains=gains,
-                                                  settle=settle, extra_iterations=extra_iterations)), loops=())
+                                                  settle=settle, extra_iterations=extra_iterations,
+                                                  second_settle=second_settle)), loops=())
     rl = rl_curves(name)
     algos = sorted(rl["curves"]) if rl else []
     rows = []
@@ -161,6 +163,8 @@ def main() -> None:
     parser.add_argument("--settle", type=int, default=ReplanOptions.settle, help="ReplanOptions.settle")
     parser.add_argument("--extra-iterations", type=int, default=ReplanOptions.extra_iterations,
                         help="ReplanOptions.extra_iterations")
+    parser.add_argument("--second-settle", type=int, default=ReplanOptions.second_settle,
+                        help="ReplanOptions.second_settle (default: none)")
     parser.add_argument("--runs", type=int, default=100)
     parser.add_argument("--speed-runs", type=int, default=20)
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
@@ -180,13 +184,13 @@ def main() -> None:
     records = []
     for name in args.tasks:
         rec = run_task(name, args.mode, args.runs, args.speed_runs, args.threads, args.iterations, args.threshold,
-                       args.gains, args.settle, args.extra_iterations)
+                       args.gains, args.settle, args.extra_iterations, args.second_settle)
         records.append(rec)
         print(f"{name}: evaluation {rec['evaluation_seconds']:.1f} s, replan median "
               f"{1e3 * rec['replan_seconds_always']['median']:.3g} ms; <= LQR everywhere: {rec['wins_vs_lqr']}, "
               f"<= each RL algorithm everywhere: {rec['wins_vs_rl']}", flush=True)
     meta = {"mode": args.mode, "iterations": args.iterations, "threshold": args.threshold, "settle": args.settle,
-            "extra_iterations": args.extra_iterations,
+            "extra_iterations": args.extra_iterations, "second_settle": args.second_settle,
             "machine": f"{os.cpu_count()} cores, {platform.platform()}, mujoco {mujoco.__version__}",
             "load_start": load_start, "load_end": os.getloadavg()[0],
             "command": "PYTHONPATH=src python benchmarks/replan.py " + " ".join(

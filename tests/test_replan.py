@@ -221,6 +221,47 @@ def test_extra_iterations_add_the_longer_solve_as_a_candidate_and_the_judgement_
     assert len(outcomes) >= 2, outcomes  # the drifted states were not all decided the same way
 
 
+def test_a_second_settle_adds_the_earlier_arriving_re_solve_as_a_candidate(trained):
+    """second_settle = 3: next to the re-solve's plans (settle 1, after 3 and 6 iterations) the replan re-solves
+    from the same state for a plan that arrives 3 steps early, bit for bit the plain settle-3 replan of 3
+    iterations; the judgement keeps the cheapest of the four on its draws. No second re-solve without noise, with
+    the settle it would repeat, or past the deadline."""
+    task, policy = trained["cartpole"]
+    u_max = float(np.max(np.abs(policy.u_nominal)))
+    T, t = task.horizon, 6
+    with task.system(1) as system:
+        opts = ReplanOptions(mode="always", noise_std=0.2 * u_max, select_samples=16, select_stop_z=None,
+                             second_settle=3)
+        outcomes = set()
+        for seed in range(4):
+            full = drifted_full(system, policy, t, seed, 0.15)
+            rp = Replanner(task, policy, opts, system=system, seed=seed)
+            first = serve(system, rp._resolve(rp.initial_plan, t, full.copy(), T, np.random.default_rng([seed, 0, t])))
+            (early,) = serve(system, rp._resolve(rp.initial_plan, t, full.copy(), T,
+                                                 np.random.default_rng([seed, 0, t]), settle=3))
+            plain = unselected_replan(task, policy, dataclasses.replace(opts, settle=3, second_settle=None), system,
+                                      seed, t, full)
+            np.testing.assert_array_equal(early.u, plain.u)
+            np.testing.assert_array_equal(early.K, plain.K)
+            assert len(first) == 2 and not np.array_equal(early.u, first[0].u)
+            w = judgement_draws(seed, t, 16, task, opts)
+            candidates = (*first, early, rp.initial_plan)
+            J = np.array([serve(system, rp.noisy_costs_steps(p, t, full, w)) for p in candidates])
+            best = int(np.argmin(J.mean(1)))
+            outcomes.add(best)
+            chosen = serve(system, rp.replan_steps(rp.initial_plan, t, full.copy()))
+            if best == 3:
+                assert chosen.start == 0 and chosen.kept_at == t
+            else:
+                np.testing.assert_array_equal(chosen.u, candidates[best].u)
+        assert 2 in outcomes, outcomes  # the earlier-arriving plan was kept from some drifted state
+        for other in (dataclasses.replace(opts, noise_std=0.0), dataclasses.replace(opts, second_settle=1),
+                      dataclasses.replace(opts, select_samples=0),
+                      dataclasses.replace(opts, window=10, steps=T + 10)):
+            assert Replanner(task, policy, other, system=system)._second_settle is None
+        assert Replanner(task, policy, opts, system=system)._second_settle == 3
+
+
 @pytest.mark.parametrize("gains", ["cost", "feedback"])
 def test_a_replanned_plan_runs_the_gains_asked_for(trained, gains):
     """gains="cost": a replan's gains are those of iLQR's own backward pass on the task cost around the new nominal
@@ -410,6 +451,7 @@ def test_evaluate_with_auto_gains_records_each_levels_choice(run_dir):
     (["--replan", "threshold", "--replan-gains", "stiff"], "--replan-gains"),
     (["--replan", "threshold", "--replan-settle", "-1"], "--replan-settle must be a whole number >= 0"),
     (["--replan", "always", "--replan-extra-iterations", "-2"], "--replan-extra-iterations must be a whole number >= 0"),
+    (["--replan", "always", "--replan-second-settle", "-1"], "--replan-second-settle must be a whole number >= 0"),
 ])
 def test_bad_replanning_options_are_one_line_errors_and_write_nothing(run_dir, args, needle):
     before = (run_dir / "evaluation.json").read_bytes() if (run_dir / "evaluation.json").exists() else None

@@ -138,6 +138,14 @@ class ReplanOptions:
         brittle under the noise still to come; the judgement picks per replan
         (docs/replanning.md, "A longer re-solve as a second candidate"). 0: one
         plan, as without the option.
+    second_settle: with noise and a judgement, in an episode that ends at the
+        deadline, each replan also re-solves from the same state for a plan that
+        arrives this many steps early (``settle`` = second_settle, ``iterations``
+        iterations, warm-started from the same tail), and its plan is one more
+        candidate of the judgement. Long settles hold the goal against the late
+        noise but cost the early steps; the judgement picks per replan which
+        pays (docs/replanning.md, "A second re-solve that arrives earlier"). About
+        1.6x the replans' time on the cart-pole. None: no second re-solve.
     """
 
     mode: str = "threshold"
@@ -153,6 +161,7 @@ class ReplanOptions:
     gains: str = "auto"
     settle: int = 1
     extra_iterations: int = 3
+    second_settle: int | None = None
 
     def check(self) -> None:
         if self.mode not in MODES:
@@ -176,6 +185,8 @@ class ReplanOptions:
             raise ValueError(f"--replan-settle must be a whole number >= 0, got {self.settle}")
         if not (isinstance(self.extra_iterations, int) and self.extra_iterations >= 0):
             raise ValueError(f"--replan-extra-iterations must be a whole number >= 0, got {self.extra_iterations}")
+        if self.second_settle is not None and not (isinstance(self.second_settle, int) and self.second_settle >= 0):
+            raise ValueError(f"--replan-second-settle must be a whole number >= 0, got {self.second_settle}")
         if self.window not in (None, "auto") and not (isinstance(self.window, int) and self.window >= 1):
             raise ValueError(f"--replan-window must be a whole number >= 1 or auto, got {self.window}")
         if self.steps is not None and not (isinstance(self.steps, int) and self.steps >= 1):
@@ -254,6 +265,10 @@ class Replanner:
         self.ilqr_options = dataclasses.replace(ilqr_options or ilqr.ILQROptions(momentum=()),
                                                 max_iterations=self.options.iterations + self._extra_iterations)
         self.steps = task.horizon if self.options.steps is None else self.options.steps
+        # The second re-solve only where settling applies (judged, ending at the deadline) and differs from the first.
+        second = self.options.second_settle
+        self._second_settle = second if (self._judged and self.steps == task.horizon and second is not None
+                                         and second != self.options.settle) else None
         self._held: dict[int, Any] = {}  # costs of plans past the deadline, by the step it falls on
         if self.steps > task.horizon and self.options.window is None:
             raise ValueError(f"--steps {self.steps} runs past the task's horizon of {task.horizon} steps: replanning "
@@ -352,10 +367,10 @@ class Replanner:
         return np.clip(u, self.task.control_low, self.task.control_high)
 
     # -------------------------------------------------------------- replans
-    def _problem(self, t: int, full: np.ndarray, end: int) -> Problem:
+    def _problem(self, t: int, full: np.ndarray, end: int, settle: int | None = None) -> Problem:
         low, high = self.task.control_low, self.task.control_high
         m = np.minimum(self.options.margin * self.options.noise_std, 0.45 * (high - low))
-        return Problem(system=self.system, cost=self._plan_cost(t, end), x0=full, horizon=end - t, control_low=low + m,
+        return Problem(system=self.system, cost=self._plan_cost(t, end, settle), x0=full, horizon=end - t, control_low=low + m,
                        control_high=high - m)
 
     def _cost(self, t: int, end: int, settle: int = 0) -> Any:
@@ -370,11 +385,12 @@ class Replanner:
             self._held[hold] = self.task.cost.held_from(hold)
         return self._held[hold]
 
-    def _plan_cost(self, t: int, end: int) -> Any:
-        """The cost a re-solve over steps t..end minimises: :meth:`_cost` with the ``settle`` steps (with noise, in
-        an episode that ends at the deadline; one that goes on past it holds the goal from T on instead)."""
+    def _plan_cost(self, t: int, end: int, settle: int | None = None) -> Any:
+        """The cost a re-solve over steps t..end minimises: :meth:`_cost` with the ``settle`` steps (the options',
+        or ``settle``; with noise, in an episode that ends at the deadline; one that goes on past it holds the goal
+        from T on instead)."""
         settles = self.options.noise_std > 0 and self.steps == self.task.horizon
-        return self._cost(t, end, self.options.settle if settles else 0)
+        return self._cost(t, end, (self.options.settle if settle is None else settle) if settles else 0)
 
     def _warm_start(self, plan: Plan, t: int, horizon: int) -> np.ndarray:
         """The plan's controls from t on, held at its last control where it ends before t + horizon."""
@@ -437,6 +453,9 @@ class Replanner:
         new = yield from self._resolve(plan, t, full, end, np.random.default_rng([self.seed, run, t]))
         if not self._judged:
             return new[-1]
+        if self._second_settle is not None and end == self.steps:
+            new += yield from self._resolve(plan, t, full, end, np.random.default_rng([self.seed, run, t]),
+                                            settle=self._second_settle)
         # The certainty-equivalent re-solve ignores the noise; judged under sampled noise it is often
         # worse than the plan it replaces (docs/replanning.md, "Keeping a replan only if it is better").
         S = self.options.select_samples
@@ -458,22 +477,26 @@ class Replanner:
             best = int(np.argmin([np.mean(j) for j in J]))
         return candidates[best] if best < len(new) else dataclasses.replace(plan, kept_at=t)
 
-    def _resolve(self, plan: Plan, t: int, full: np.ndarray, end: int,
-                 rng: np.random.Generator) -> Generator[Any, Any, list[Plan]]:
+    def _resolve(self, plan: Plan, t: int, full: np.ndarray, end: int, rng: np.random.Generator,
+                 settle: int | None = None) -> Generator[Any, Any, list[Plan]]:
         """Re-solves over steps t..end from full state ``full``, warm-started from ``plan``, with their LQR gains:
         the plan after ``iterations`` iLQR iterations and, with ``extra_iterations``, the one the same solve
-        reaches after that many more (one plan if it stopped before)."""
-        problem = self._problem(t, full, end)
+        reaches after that many more (one plan if it stopped before). ``settle``: a second re-solve's (see
+        :attr:`ReplanOptions.second_settle`): its own settle, ``iterations`` iterations only."""
+        problem = self._problem(t, full, end, settle)
+        options, extra = self.ilqr_options, self._extra_iterations
+        if settle is not None:
+            options, extra = dataclasses.replace(options, max_iterations=self.options.iterations), 0
         # Identified afresh around the warm start: starting from the plan's own A_t, B_t (one identification
         # fewer) made the first step poor (cart-pole, 15 runs: 1.35 / 2.13 vs 0.94 / 1.17 at 10 / 25 % noise).
         u0 = self._warm_start(plan, t, problem.horizon)
         if plan.at(t) + problem.horizon > plan.u.shape[0]:  # a window past the plan's end
             u0 = yield from self._extended_warm_start(plan, t, full, problem.horizon, u0)
-        state = yield from ilqr.init_steps(problem, u0, self.ilqr_options, rng)
+        state = yield from ilqr.init_steps(problem, u0, options, rng)
         plans = []
         while not state.done:
-            state = yield from ilqr.step_steps(problem, state, self.ilqr_options)
-            if state.iteration == self.options.iterations and not state.done and self._extra_iterations:
+            state = yield from ilqr.step_steps(problem, state, options)
+            if state.iteration == self.options.iterations and not state.done and extra:
                 plans.append(self._plan_of(problem, t, state))
         if not plans or state.iteration > self.options.iterations:
             plans.append(self._plan_of(problem, t, state))
