@@ -123,7 +123,8 @@ def wins(rows: list[dict], algos: list[str]) -> dict:
 
 
 def markdown(records: list[dict], meta: dict) -> str:
-    out = [f"# Replanning vs LQR vs RL ({meta['mode']} mode, {meta['iterations']} iLQR iterations per replan (+{meta.get('extra_iterations', 0)} for a second candidate), settle {meta.get('settle', 0)})", "",
+    out = [f"# Replanning vs LQR vs RL ({meta['mode']} mode, {meta['iterations']} iLQR iterations per replan (+{meta.get('extra_iterations', 0)} for a second candidate), settle {meta.get('settle', 0)}"
+           + ("" if meta.get("second_settle") is None else f", second settle {meta['second_settle']}") + ")", "",
            "RL: the committed comparison's runs (benchmarks/results/compare-TASK, tuned preset), per level the mean over "
            "seeds of each seed's mean terminal error; the same noise definition and u_max. \"<=\" counts means equal "
            f"to within {ROUNDING:g} relative (rounding) as not worse.", ""]

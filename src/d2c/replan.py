@@ -144,8 +144,8 @@ class ReplanOptions:
         iterations, warm-started from the same tail), and its plan is one more
         candidate of the judgement. Long settles hold the goal against the late
         noise but cost the early steps; the judgement picks per replan which
-        pays (docs/replanning.md, "A second re-solve that arrives earlier"). About
-        1.6x the replans' time on the cart-pole. None: no second re-solve.
+        pays (docs/replanning.md, "A second re-solve that arrives earlier"). It
+        costs a re-solve more per replan. None: no second re-solve.
     """
 
     mode: str = "threshold"
