@@ -164,8 +164,8 @@ def main() -> None:
     parser.add_argument("--settle", type=int, default=ReplanOptions.settle, help="ReplanOptions.settle")
     parser.add_argument("--extra-iterations", type=int, default=ReplanOptions.extra_iterations,
                         help="ReplanOptions.extra_iterations")
-    parser.add_argument("--second-settle", type=int, default=ReplanOptions.second_settle,
-                        help="ReplanOptions.second_settle (default: none)")
+    parser.add_argument("--second-settle", type=lambda v: None if v.lower() in ("off", "none") else int(v),
+                        default=ReplanOptions.second_settle, help="ReplanOptions.second_settle ('off': none)")
     parser.add_argument("--runs", type=int, default=100)
     parser.add_argument("--speed-runs", type=int, default=20)
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)

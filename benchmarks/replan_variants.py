@@ -30,7 +30,8 @@ def parse_variant(text: str) -> ReplanOptions:
         key, value = item.split("=", 1)
         kind = types[key]
         kwargs[key] = (value.lower() in ("1", "true", "yes") if "bool" in str(kind)
-                       else value if value == "auto" else int(value) if "int" in str(kind)
+                       else value if value == "auto" else None if value in ("none", "off") and "None" in str(kind)
+                       else int(value) if "int" in str(kind)
                        else float(value) if "float" in str(kind) else value)
     return ReplanOptions(**kwargs)
 

@@ -161,7 +161,7 @@ def test_a_replan_is_kept_only_if_its_sampled_cost_is_lower(trained, seed, kept)
     with task.system(1) as system:
         # the feedback gains: the drifted states were picked for one outcome each under them
         opts = ReplanOptions(mode="always", noise_std=0.5 * u_max, select_samples=8, select_stop_z=None, gains="feedback",
-                             extra_iterations=0)  # one candidate (more: the extra_iterations test)
+                             extra_iterations=0, second_settle=None)  # one candidate (more: the extra_iterations test)
         rp = Replanner(task, policy, opts, system=system, seed=seed)
         full = drifted_full(system, policy, t, seed, 0.3)
         chosen = serve(system, rp.replan_steps(rp.initial_plan, t, full.copy()))
@@ -185,7 +185,8 @@ def test_extra_iterations_add_the_longer_solve_as_a_candidate_and_the_judgement_
     u_max = float(np.max(np.abs(policy.u_nominal)))
     T, t = task.horizon, 6
     with task.system(1) as system:
-        opts = ReplanOptions(mode="always", noise_std=0.1 * u_max, select_samples=16, extra_iterations=3)
+        opts = ReplanOptions(mode="always", noise_std=0.1 * u_max, select_samples=16, extra_iterations=3,
+                             second_settle=None)  # the two plans of one solve (a second re-solve: its own test)
         outcomes = set()
         for seed in range(4):
             full = drifted_full(system, policy, t, seed, 0.15)
@@ -351,7 +352,7 @@ def test_the_sequential_judgement_decides_on_the_first_half_only_when_it_is_clea
     t = 8
     with task.system(1) as system:
         opts = ReplanOptions(mode="always", noise_std=0.5 * u_max, select_samples=16, select_stop_z=2.0,
-                             extra_iterations=0)  # one candidate (more: the extra_iterations test)
+                             extra_iterations=0, second_settle=None)  # one candidate (more: the extra_iterations test)
         rp = Replanner(task, policy, opts, system=system, seed=seed)
         full = drifted_full(system, policy, t, seed, 0.2)
         chosen = serve(system, rp.replan_steps(rp.initial_plan, t, full.copy()))
@@ -452,6 +453,7 @@ def test_evaluate_with_auto_gains_records_each_levels_choice(run_dir):
     (["--replan", "threshold", "--replan-settle", "-1"], "--replan-settle must be a whole number >= 0"),
     (["--replan", "always", "--replan-extra-iterations", "-2"], "--replan-extra-iterations must be a whole number >= 0"),
     (["--replan", "always", "--replan-second-settle", "-1"], "--replan-second-settle must be a whole number >= 0"),
+    (["--replan", "always", "--replan-second-settle", "early"], "--replan-second-settle must be a whole number >= 0 or 'off'"),
 ])
 def test_bad_replanning_options_are_one_line_errors_and_write_nothing(run_dir, args, needle):
     before = (run_dir / "evaluation.json").read_bytes() if (run_dir / "evaluation.json").exists() else None

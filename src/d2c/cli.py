@@ -92,6 +92,16 @@ def _replan(mode: str | None, **options):
     return replan
 
 
+def _second_settle(text: str) -> int | None:
+    """--replan-second-settle: a whole number, or 'off'."""
+    if text.strip().lower() == "off":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(f"--replan-second-settle must be a whole number >= 0 or 'off', got {text!r}") from None
+
+
 def _stop_z(text: str) -> float | None:
     """--replan-select-stop-z: a number, or 'off'."""
     if text.strip().lower() == "off":
@@ -265,7 +275,7 @@ def evaluate_cmd(
     replan_window: Optional[str] = typer.Option(None, metavar="W|auto", help="Re-solve over the next W steps (a receding window, the task's terminal cost at its end) instead of the rest of the horizon; auto: per noise level, whichever of the rest of the horizon and a window of half of it re-solved every step does better in simulated noisy episodes."),
     replan_settle: int = typer.Option(1, help="With noise, re-solves that end at the deadline score the last N states before it with the terminal weights too: plans arrive N steps early and stay (0: the task's cost as it is)."),
     replan_extra_iterations: int = typer.Option(3, help="With noise, each re-solve also goes on for N more iterations, and the judgement keeps whichever of the two plans and the current one has the lowest sampled cost."),
-    replan_second_settle: Optional[int] = typer.Option(None, help="With noise, each replan also re-solves for a plan that arrives N steps before the deadline and stays, one more candidate of the judgement (about 1.45x the evaluation's time on the cart-pole; default: none)."),
+    replan_second_settle: str = typer.Option("3", help="With noise, each replan also re-solves for a plan that arrives N steps before the deadline and stays, one more candidate of the judgement ('off': none; it costs a re-solve per replan)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar (shown while replanning runs)."),
 ) -> None:
     """Terminal error vs process noise, closed loop, open loop (and replanning); writes DIR/evaluation.json."""
@@ -282,7 +292,7 @@ def evaluate_cmd(
                           min_interval=replan_min_interval, select_samples=replan_select_samples,
                           select_stop_z=_stop_z(replan_select_stop_z), gains=replan_gains, window=replan_window,
                           settle=replan_settle, extra_iterations=replan_extra_iterations,
-                          second_settle=replan_second_settle)
+                          second_settle=_second_settle(replan_second_settle))
         policy, task, _ = rundir.load(run_dir)
         from tqdm import tqdm
 

@@ -161,7 +161,7 @@ class ReplanOptions:
     gains: str = "auto"
     settle: int = 1
     extra_iterations: int = 3
-    second_settle: int | None = None
+    second_settle: int | None = 3
 
     def check(self) -> None:
         if self.mode not in MODES:
