@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import Any, Callable, Optional
 
 # No BLAS thread variables (OPENBLAS_NUM_THREADS, ...) here: OpenBLAS reads them
 # once, when numpy first loads it, so setting them would work only if nothing
@@ -92,24 +92,22 @@ def _replan(mode: str | None, **options):
     return replan
 
 
-def _second_settle(text: str) -> int | None:
-    """--replan-second-settle: a whole number, or 'off'."""
+def _or_off(text: str, flag: str, parse: Callable[[str], Any], what: str) -> Any:
+    """The value of an option that takes a number or 'off' (None)."""
     if text.strip().lower() == "off":
         return None
     try:
-        return int(text)
+        return parse(text)
     except ValueError:
-        raise ValueError(f"--replan-second-settle must be a whole number >= 0 or 'off', got {text!r}") from None
+        raise ValueError(f"{flag} must be {what} or 'off', got {text!r}") from None
+
+
+def _second_settle(text: str) -> int | None:
+    return _or_off(text, "--replan-second-settle", int, "a whole number >= 0")
 
 
 def _stop_z(text: str) -> float | None:
-    """--replan-select-stop-z: a number, or 'off'."""
-    if text.strip().lower() == "off":
-        return None
-    try:
-        return float(text)
-    except ValueError:
-        raise ValueError(f"--replan-select-stop-z must be a number >= 0 or 'off', got {text!r}") from None
+    return _or_off(text, "--replan-select-stop-z", float, "a number >= 0")
 
 
 @app.command("tasks")
