@@ -177,3 +177,23 @@ def test_replan_hold_runs_past_the_horizon_and_writes_its_table(tmp_path):
     assert all(r["steps"] == 60 and r["held_max"] < 1e-2 and r["above"] == 0 for r in rows)
     assert rows[1]["replans_per_run"] >= 3  # a 10-step plan past T runs out every 10 steps
     assert "| pendulum | 0 % | window=10 |" in (tmp_path / "replan_hold.md").read_text()
+
+
+def test_replan_candidates_counts_every_judged_replan_and_leaves_the_episodes_as_they_are():
+    # The counting replanner only records: its episodes make the plain replanner's re-solves, every row's
+    # fractions add up to 1, and on the cart-pole at 50 % each kind of candidate is kept somewhere.
+    from d2c.replan import Replanner, ReplanOptions, run_episodes
+    from d2c.train import TrainConfig, train
+
+    rc = _load("replan_candidates")
+    rows = rc.count("cartpole", [0.5], 3, 5, 0)
+    assert all(abs(sum(r[k] for k in rc.KINDS) - 1) < 1e-12 for r in rows)
+    assert all(any(r[k] > 0 for r in rows) for k in rc.KINDS)
+    task = tasks.load("cartpole")
+    policy = train(task, TrainConfig(task="cartpole", threads=1)).policy
+    std = 0.5 * float(np.max(np.abs(policy.u_nominal)))
+    with task.system(1) as system:
+        plain = Replanner(task, policy, ReplanOptions(noise_std=std), system=system, seed=0)
+        w = np.random.default_rng([0, 7]).standard_normal((3, task.horizon, task.nu)) * std
+        ep = run_episodes(plain, w)
+    assert sum(r["replans"] for r in rows) == int(ep.replans.sum()) > 0
