@@ -429,6 +429,20 @@ def test_evaluate_with_the_costs_gains_records_them_and_replans_differently(run_
     assert stiff["levels"][0]["replanning"]["mean"] != soft["levels"][0]["replanning"]["mean"]
 
 
+def test_evaluate_second_settle_off_records_it_and_keeps_the_draws(run_dir):
+    """--replan-second-settle off reaches the replanner (the options record None, the default 3) on the same
+    draws; on the pendulum at 50 % its early-arriving plans are kept now and then, so the curves differ."""
+    runs = ["--noise", "0.5", "--runs", "6", "--replan", "always"]
+    r = d2c("evaluate", str(run_dir), *runs, "--replan-second-settle", "off")
+    assert r.returncode == 0, r.stderr
+    off = json.loads((run_dir / "evaluation.json").read_text())
+    assert d2c("evaluate", str(run_dir), *runs).returncode == 0
+    on = json.loads((run_dir / "evaluation.json").read_text())
+    assert off["replanning_options"]["second_settle"] is None and on["replanning_options"]["second_settle"] == 3
+    assert on["levels"][0]["closed_loop"] == off["levels"][0]["closed_loop"]  # the same draws
+    assert on["levels"][0]["replanning"]["mean"] != off["levels"][0]["replanning"]["mean"]
+
+
 def test_evaluate_with_auto_gains_records_each_levels_choice(run_dir):
     """--replan-gains auto: each level's entry says which gains its replans ran (none without noise: feedback;
     the pendulum at 50 %: the cost's, whose closed loop of the trained plan costs less there)."""
