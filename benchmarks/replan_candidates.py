@@ -40,8 +40,8 @@ class CountingReplanner(Replanner):
         self.made: list[tuple[object, str]] = []
         self.choices: list[tuple[int, str]] = []  # (steps left, kind kept)
 
-    def _resolve(self, plan, t, full, end, rng, settle=None):
-        plans = yield from super()._resolve(plan, t, full, end, rng, settle)
+    def _resolve(self, plan, t, full, end, rng, settle=None, start=None):
+        plans = yield from super()._resolve(plan, t, full, end, rng, settle, start)
         for i, p in enumerate(plans):
             self.made.append((p, "early" if settle is not None else KINDS[min(i, 1)]))
         return plans

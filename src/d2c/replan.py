@@ -450,12 +450,15 @@ class Replanner:
     def replan_steps(self, plan: Plan, t: int, full: np.ndarray, run: int = 0) -> Generator[Any, Any, Plan]:
         """The generator of one replan from full state ``full`` at step t (a new plan)."""
         end = self.steps if self.options.window is None else min(self.steps, t + self.options.window)
-        new = yield from self._resolve(plan, t, full, end, np.random.default_rng([self.seed, run, t]))
+        rng = np.random.default_rng([self.seed, run, t])
+        start = yield from self._start_steps(plan, t, full, end, rng)
+        new = yield from self._resolve(plan, t, full, end, rng, start=start)
         if not self._judged:
             return new[-1]
         if self._second_settle is not None and end == self.steps:
-            new += yield from self._resolve(plan, t, full, end, np.random.default_rng([self.seed, run, t]),
-                                            settle=self._second_settle)
+            # Its initial rollout and identification would be the first re-solve's bit for bit (same state,
+            # warm start and draws; they do not depend on the cost): rebased, not repeated.
+            new += yield from self._resolve(plan, t, full, end, rng, settle=self._second_settle, start=start)
         # The certainty-equivalent re-solve ignores the noise; judged under sampled noise it is often
         # worse than the plan it replaces (docs/replanning.md, "Keeping a replan only if it is better").
         S = self.options.select_samples
@@ -477,22 +480,32 @@ class Replanner:
             best = int(np.argmin([np.mean(j) for j in J]))
         return candidates[best] if best < len(new) else dataclasses.replace(plan, kept_at=t)
 
-    def _resolve(self, plan: Plan, t: int, full: np.ndarray, end: int, rng: np.random.Generator,
-                 settle: int | None = None) -> Generator[Any, Any, list[Plan]]:
-        """Re-solves over steps t..end from full state ``full``, warm-started from ``plan``, with their LQR gains:
-        the plan after ``iterations`` iLQR iterations and, with ``extra_iterations``, the one the same solve
-        reaches after that many more (one plan if it stopped before). ``settle``: a second re-solve's (see
-        :attr:`ReplanOptions.second_settle`): its own settle, ``iterations`` iterations only."""
-        problem = self._problem(t, full, end, settle)
-        options, extra = self.ilqr_options, self._extra_iterations
-        if settle is not None:
-            options, extra = dataclasses.replace(options, max_iterations=self.options.iterations), 0
+    def _start_steps(self, plan: Plan, t: int, full: np.ndarray, end: int,
+                     rng: np.random.Generator) -> Generator[Any, Any, ilqr.ILQRState]:
+        """The iLQR state at iteration 0 of a re-solve over steps t..end from full state ``full``: the warm start
+        from ``plan`` rolled out and identified (with the options' cost; :func:`ilqr.rebase` moves it to another)."""
+        problem = self._problem(t, full, end)
         # Identified afresh around the warm start: starting from the plan's own A_t, B_t (one identification
         # fewer) made the first step poor (cart-pole, 15 runs: 1.35 / 2.13 vs 0.94 / 1.17 at 10 / 25 % noise).
         u0 = self._warm_start(plan, t, problem.horizon)
         if plan.at(t) + problem.horizon > plan.u.shape[0]:  # a window past the plan's end
             u0 = yield from self._extended_warm_start(plan, t, full, problem.horizon, u0)
-        state = yield from ilqr.init_steps(problem, u0, options, rng)
+        return (yield from ilqr.init_steps(problem, u0, self.ilqr_options, rng))
+
+    def _resolve(self, plan: Plan, t: int, full: np.ndarray, end: int, rng: np.random.Generator,
+                 settle: int | None = None, start: ilqr.ILQRState | None = None) -> Generator[Any, Any, list[Plan]]:
+        """Re-solves over steps t..end from full state ``full``, warm-started from ``plan``, with their LQR gains:
+        the plan after ``iterations`` iLQR iterations and, with ``extra_iterations``, the one the same solve
+        reaches after that many more (one plan if it stopped before). ``settle``: a second re-solve's (see
+        :attr:`ReplanOptions.second_settle`): its own settle, ``iterations`` iterations only. ``start``: the
+        :meth:`_start_steps` of the same arguments, if made already."""
+        problem = self._problem(t, full, end, settle)
+        options, extra = self.ilqr_options, self._extra_iterations
+        if settle is not None:
+            options, extra = dataclasses.replace(options, max_iterations=self.options.iterations), 0
+        if start is None:
+            start = yield from self._start_steps(plan, t, full, end, rng)
+        state = ilqr.rebase(problem, start, options)
         plans = []
         while not state.done:
             state = yield from ilqr.step_steps(problem, state, options)
