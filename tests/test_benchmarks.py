@@ -186,9 +186,12 @@ def test_replan_candidates_counts_every_judged_replan_and_leaves_the_episodes_as
     from d2c.train import TrainConfig, train
 
     rc = _load("replan_candidates")
-    rows = rc.count("cartpole", [0.5], 3, 5, 0)
+    rows, (work,) = rc.count("cartpole", [0.5], 3, 5, 0)
     assert all(abs(sum(r[k] for k in rc.KINDS) - 1) < 1e-12 for r in rows)
     assert all(any(r[k] > 0 for r in rows) for k in rc.KINDS)
+    # Every part simulates something, and the two re-solves of a replan share one initial rollout and identification.
+    assert all(work[part] > 0 for part in rc.PARTS) and work["starts_per_replan"] == 1
+    assert work["replans"] == sum(r["replans"] for r in rows)
     task = tasks.load("cartpole")
     policy = train(task, TrainConfig(task="cartpole", threads=1)).policy
     std = 0.5 * float(np.max(np.abs(policy.u_nominal)))
