@@ -14,7 +14,7 @@ from conftest import d2c, d2c_foreground
 from d2c import tasks
 from d2c.evaluate import evaluate, replanning_lanes
 from d2c.optimize.problem import serve
-from d2c.replan import Replanner, ReplanOptions, clear_difference, run_episodes
+from d2c.replan import Replanner, ReplanOptions, clear_difference, run_episodes, settled
 from d2c.train import TrainConfig, train
 
 
@@ -205,7 +205,8 @@ def test_extra_iterations_add_the_longer_solve_as_a_candidate_and_the_judgement_
             # on all 16 draws (select_stop_z None), and sequentially: the first 8 decide when every paired
             # difference to their cheapest is clear
             first = int(np.argmin(J[:, :8].mean(1)))
-            clear = all(clear_difference(J[i, :8] - J[first, :8], 2.0) for i in range(3) if i != first)
+            clear = all(settled(J[i, :8] - J[first, :8], float(J[first, :8].mean()), 2.0, opts.select_tolerance)
+                        for i in range(3) if i != first)
             for z, best in ((None, int(np.argmin(J.mean(1)))), (2.0, first if clear else int(np.argmin(J.mean(1))))):
                 rz = Replanner(task, policy, dataclasses.replace(opts, select_stop_z=z), system=system, seed=seed)
                 chosen = serve(system, rz.replan_steps(rz.initial_plan, t, full.copy()))
@@ -341,10 +342,22 @@ def test_clear_difference_is_a_paired_z_test():
     assert not clear_difference(np.array([1.0]), 0.0)
 
 
-@pytest.mark.parametrize("seed", range(6))
-def test_the_sequential_judgement_decides_on_the_first_half_only_when_it_is_clear(trained, seed):
-    """With the early stop, the decision is the first half's when its paired difference is clear,
-    else the one over all draws, which is exactly the decision without the early stop."""
+def test_settled_is_a_clear_difference_or_an_indifference_zone():
+    close = np.array([0.01, -0.005, 0.02, 0.0])  # mean 0.00625, standard error 0.0055: not clear at z = 2
+    assert not clear_difference(close, 2.0)
+    assert not settled(close, 100.0, 2.0, None)
+    assert settled(close, 100.0, 2.0, 0.01)  # 0.00625 + 2 x 0.0055 = 0.017 < 1 % of 100
+    assert not settled(close, 1.0, 2.0, 0.01)  # but not within 1 % of a mean cost of 1
+    assert settled(-close, 100.0, 2.0, 0.01)  # either sign
+    assert settled(np.array([1.0, 1.2, 0.9, 1.1]), 1.0, 2.0, None)  # a clear difference, as before
+    assert not settled(np.array([0.0, np.inf, 0.0, 0.0]), 100.0, 0.0, 1.0)  # a diverged draw: roll out the rest
+
+
+@pytest.mark.parametrize("seed, tolerance", [(s, None) for s in range(6)] + [(s, 0.05) for s in range(6)])
+def test_the_sequential_judgement_decides_on_the_first_half_only_when_it_is_clear(trained, seed, tolerance):
+    """With the early stop, the decision is the first half's when its paired difference is clear (or, with a
+    tolerance, within it of the cheaper's mean cost), else the one over all draws, which is exactly the decision
+    without the early stop."""
     from d2c.optimize.problem import serve
 
     task, policy = trained["cartpole"]
@@ -352,7 +365,8 @@ def test_the_sequential_judgement_decides_on_the_first_half_only_when_it_is_clea
     t = 8
     with task.system(1) as system:
         opts = ReplanOptions(mode="always", noise_std=0.5 * u_max, select_samples=16, select_stop_z=2.0,
-                             extra_iterations=0, second_settle=None)  # one candidate (more: the extra_iterations test)
+                             extra_iterations=0, second_settle=None,  # one candidate (more: the extra_iterations test)
+                             select_tolerance=tolerance)
         rp = Replanner(task, policy, opts, system=system, seed=seed)
         full = drifted_full(system, policy, t, seed, 0.2)
         chosen = serve(system, rp.replan_steps(rp.initial_plan, t, full.copy()))
@@ -360,9 +374,12 @@ def test_the_sequential_judgement_decides_on_the_first_half_only_when_it_is_clea
         chosen_all = serve(system, every.replan_steps(rp.initial_plan, t, full.copy()))
         new = unselected_replan(task, policy, opts, system, seed, t, full)
         w = judgement_draws(seed, t, 16, task, opts)
-        d = (serve(system, rp.noisy_costs_steps(new, t, full, w))
-             - serve(system, rp.noisy_costs_steps(rp.initial_plan, t, full, w)))
-    early = clear_difference(d[:8], 2.0)
+        J_new, J_plan = (serve(system, rp.noisy_costs_steps(p, t, full, w)) for p in (new, rp.initial_plan))
+        d = J_new - J_plan
+    cheaper = J_new if d[:8].mean() <= 0 else J_plan
+    early = settled(d[:8], float(np.mean(cheaper[:8])), 2.0, tolerance)
+    if tolerance is None:
+        assert early == clear_difference(d[:8], 2.0)
     expect_kept = (d[:8].mean() if early else d.mean()) <= 0
     assert (chosen.start == t) == expect_kept
     assert (chosen_all.start == t) == (d.mean() <= 0)
@@ -463,6 +480,8 @@ def test_evaluate_with_auto_gains_records_each_levels_choice(run_dir):
     (["--replan", "threshold", "--replan-select-samples", "-1"], "--replan-select-samples"),
     (["--replan", "threshold", "--replan-select-stop-z", "-1"], "--replan-select-stop-z"),
     (["--replan", "threshold", "--replan-select-stop-z", "often"], "--replan-select-stop-z"),
+    (["--replan", "threshold", "--replan-select-tolerance", "-0.1"], "--replan-select-tolerance must be a finite"),
+    (["--replan", "threshold", "--replan-select-tolerance", "close"], "--replan-select-tolerance must be a number >= 0 or 'off'"),
     (["--replan", "threshold", "--replan-gains", "stiff"], "--replan-gains"),
     (["--replan", "threshold", "--replan-settle", "-1"], "--replan-settle must be a whole number >= 0"),
     (["--replan", "always", "--replan-extra-iterations", "-2"], "--replan-extra-iterations must be a whole number >= 0"),

@@ -110,6 +110,10 @@ def _stop_z(text: str) -> float | None:
     return _or_off(text, "--replan-select-stop-z", float, "a number >= 0")
 
 
+def _tolerance(text: str) -> float | None:
+    return _or_off(text, "--replan-select-tolerance", float, "a number >= 0")
+
+
 @app.command("tasks")
 def tasks_cmd(
     toml: Optional[str] = typer.Option(None, "--toml", metavar="NAME", help="Print the built-in task NAME as a task file."),
@@ -269,6 +273,7 @@ def evaluate_cmd(
     replan_min_interval: int = typer.Option(1, help="Control steps at least between two replans of a run."),
     replan_select_samples: int = typer.Option(16, help="Keep a replan only if its mean cost over this many sampled noise sequences is below the current plan's (0: keep every replan)."),
     replan_select_stop_z: str = typer.Option("2", help="Judge a replan on the first half of those sequences when their paired cost difference is this many standard errors from zero, else on all ('off': always all)."),
+    replan_select_tolerance: str = typer.Option("0.01", help="Also judge on the first half when every other plan is within this fraction of the cheapest's mean cost at that many standard errors: a choice between near-equal plans ('off': only a clear difference stops)."),
     replan_gains: str = typer.Option("auto", help="Feedback of a replanned plan: auto (per noise level, whichever of the two others gives the trained plan's closed loop the lower mean cost under the known noise), feedback (the LQR of the task's feedback weights, as the trained policy's) or cost (of the task cost's own expansion around it: stiffer)."),
     replan_window: Optional[str] = typer.Option(None, metavar="W|auto", help="Re-solve over the next W steps (a receding window, the task's terminal cost at its end) instead of the rest of the horizon; auto: per noise level, whichever of the rest of the horizon and a window of half of it re-solved every step does better in simulated noisy episodes."),
     replan_settle: int = typer.Option(1, help="With noise, re-solves that end at the deadline score the last N states before it with the terminal weights too: plans arrive N steps early and stay (0: the task's cost as it is)."),
@@ -288,7 +293,8 @@ def evaluate_cmd(
         levels = parse_levels(noise)
         options = _replan(replan, threshold=replan_threshold, iterations=replan_iterations,
                           min_interval=replan_min_interval, select_samples=replan_select_samples,
-                          select_stop_z=_stop_z(replan_select_stop_z), gains=replan_gains, window=replan_window,
+                          select_stop_z=_stop_z(replan_select_stop_z),
+                          select_tolerance=_tolerance(replan_select_tolerance), gains=replan_gains, window=replan_window,
                           settle=replan_settle, extra_iterations=replan_extra_iterations,
                           second_settle=_second_settle(replan_second_settle))
         policy, task, _ = rundir.load(run_dir)

@@ -73,6 +73,18 @@ def clear_difference(d: np.ndarray, z: float) -> bool:
     return abs(float(np.mean(d))) > z * se
 
 
+def settled(d: np.ndarray, reference: float, z: float, tolerance: float | None) -> bool:
+    """Whether paired cost differences d (n,) of a candidate to the cheapest decide the judgement: clearly non-zero
+    (:func:`clear_difference`), or, with ``tolerance``, within tolerance x |reference| of zero at z standard
+    errors (an indifference zone: either choice costs at most that fraction of the cheapest's mean cost)."""
+    if clear_difference(d, z):
+        return True
+    if tolerance is None or d.size < 2 or not np.all(np.isfinite(d)):
+        return False
+    se = float(np.std(d, ddof=1)) / np.sqrt(d.size)
+    return abs(float(np.mean(d))) + z * se < tolerance * abs(reference)
+
+
 @dataclass
 class ReplanOptions:
     """When and how to replan.
@@ -146,6 +158,11 @@ class ReplanOptions:
         noise but cost the early steps; the judgement picks per replan which
         pays (docs/replanning.md, "A second re-solve that arrives earlier"). It
         costs a re-solve more per replan. None: no second re-solve.
+    select_tolerance: with select_stop_z, the first half of the draws also decides
+        when every other candidate's paired difference to the cheapest is within
+        this fraction of the cheapest's mean cost at select_stop_z standard errors
+        (:func:`settled`): the plans are that close to equal, and the second half
+        would only pick between them. None: only clear differences stop early.
     """
 
     mode: str = "threshold"
@@ -162,6 +179,7 @@ class ReplanOptions:
     settle: int = 1
     extra_iterations: int = 3
     second_settle: int | None = 3
+    select_tolerance: float | None = 0.01
 
     def check(self) -> None:
         if self.mode not in MODES:
@@ -187,6 +205,9 @@ class ReplanOptions:
             raise ValueError(f"--replan-extra-iterations must be a whole number >= 0, got {self.extra_iterations}")
         if self.second_settle is not None and not (isinstance(self.second_settle, int) and self.second_settle >= 0):
             raise ValueError(f"--replan-second-settle must be a whole number >= 0, got {self.second_settle}")
+        tol = self.select_tolerance
+        if tol is not None and not (isinstance(tol, (int, float)) and np.isfinite(tol) and tol >= 0):
+            raise ValueError(f"--replan-select-tolerance must be a finite number >= 0 (or off), got {tol}")
         if self.window not in (None, "auto") and not (isinstance(self.window, int) and self.window >= 1):
             raise ValueError(f"--replan-window must be a whole number >= 1 or auto, got {self.window}")
         if self.steps is not None and not (isinstance(self.steps, int) and self.steps >= 1):
@@ -473,7 +494,8 @@ class Replanner:
         for c in candidates:
             J.append((yield from self.noisy_costs_steps(c, t, full, w[:first], cost)))
         best = int(np.argmin([np.mean(j) for j in J]))
-        if first < S and not all(clear_difference(J[i] - J[best], self.options.select_stop_z)
+        ref = float(np.mean(J[best]))
+        if first < S and not all(settled(J[i] - J[best], ref, self.options.select_stop_z, self.options.select_tolerance)
                                  for i in range(len(J)) if i != best):
             for i, c in enumerate(candidates):
                 J[i] = np.concatenate([J[i], (yield from self.noisy_costs_steps(c, t, full, w[first:], cost))])
