@@ -61,13 +61,15 @@ def rl_curves(name: str) -> dict | None:
 def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, iterations: int, threshold: float,
              gains: str = ReplanOptions.gains, settle: int = ReplanOptions.settle,
              extra_iterations: int = ReplanOptions.extra_iterations,
-             second_settle: int | None = ReplanOptions.second_settle) -> dict:
+             second_settle: int | None = ReplanOptions.second_settle,
+             select_tolerance: float | None = ReplanOptions.select_tolerance) -> dict:
     task = tasks.load(name)
     result = train(task, TrainConfig(task=name, threads=threads))
     policy = result.policy
     levels = parse_levels(LEVELS[name])
     options = ReplanOptions(mode=mode, threshold=threshold, iterations=iterations, min_interval=MIN_INTERVAL.get(name, 1),
-                            gains=gains, settle=settle, extra_iterations=extra_iterations, second_settle=second_settle)
+                            gains=gains, settle=settle, extra_iterations=extra_iterations, second_settle=second_settle,
+                            select_tolerance=select_tolerance)
     with task.system(threads) as system:
         t0 = time.perf_counter()
         ev = evaluate(system, policy, task.cost, task.x0, levels, runs, seed=0, replan=(task, options))
@@ -77,7 +79,8 @@ def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, ite
                       replan=(task, ReplanOptions(mode="always", iterations=iterations,
                                                   min_interval=MIN_INTERVAL.get(name, 1), gains=gains,
                                                   settle=settle, extra_iterations=extra_iterations,
-                                                  second_settle=second_settle)), loops=())
+                                                  second_settle=second_settle, select_tolerance=select_tolerance)),
+                      loops=())
     rl = rl_curves(name)
     algos = sorted(rl["curves"]) if rl else []
     rows = []
@@ -124,7 +127,8 @@ def wins(rows: list[dict], algos: list[str]) -> dict:
 
 def markdown(records: list[dict], meta: dict) -> str:
     out = [f"# Replanning vs LQR vs RL ({meta['mode']} mode, {meta['iterations']} iLQR iterations per replan (+{meta.get('extra_iterations', 0)} for a second candidate), settle {meta.get('settle', 0)}"
-           + ("" if meta.get("second_settle") is None else f", second settle {meta['second_settle']}") + ")", "",
+           + ("" if meta.get("second_settle") is None else f", second settle {meta['second_settle']}")
+           + ("" if meta.get("select_tolerance") is None else f", select tolerance {meta['select_tolerance']:g}") + ")", "",
            "RL: the committed comparison's runs (benchmarks/results/compare-TASK, tuned preset), per level the mean over "
            "seeds of each seed's mean terminal error; the same noise definition and u_max. \"<=\" counts means equal "
            f"to within {ROUNDING:g} relative (rounding) as not worse.", ""]
@@ -166,6 +170,8 @@ def main() -> None:
                         help="ReplanOptions.extra_iterations")
     parser.add_argument("--second-settle", type=lambda v: None if v.lower() in ("off", "none") else int(v),
                         default=ReplanOptions.second_settle, help="ReplanOptions.second_settle ('off': none)")
+    parser.add_argument("--select-tolerance", type=lambda v: None if v.lower() in ("off", "none") else float(v),
+                        default=ReplanOptions.select_tolerance, help="ReplanOptions.select_tolerance ('off': none)")
     parser.add_argument("--runs", type=int, default=100)
     parser.add_argument("--speed-runs", type=int, default=20)
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
@@ -185,13 +191,14 @@ def main() -> None:
     records = []
     for name in args.tasks:
         rec = run_task(name, args.mode, args.runs, args.speed_runs, args.threads, args.iterations, args.threshold,
-                       args.gains, args.settle, args.extra_iterations, args.second_settle)
+                       args.gains, args.settle, args.extra_iterations, args.second_settle, args.select_tolerance)
         records.append(rec)
         print(f"{name}: evaluation {rec['evaluation_seconds']:.1f} s, replan median "
               f"{1e3 * rec['replan_seconds_always']['median']:.3g} ms; <= LQR everywhere: {rec['wins_vs_lqr']}, "
               f"<= each RL algorithm everywhere: {rec['wins_vs_rl']}", flush=True)
     meta = {"mode": args.mode, "iterations": args.iterations, "threshold": args.threshold, "settle": args.settle,
             "extra_iterations": args.extra_iterations, "second_settle": args.second_settle,
+            "select_tolerance": args.select_tolerance,
             "machine": f"{os.cpu_count()} cores, {platform.platform()}, mujoco {mujoco.__version__}",
             "load_start": load_start, "load_end": os.getloadavg()[0],
             "command": "PYTHONPATH=src python benchmarks/replan.py " + " ".join(
