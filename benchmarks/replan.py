@@ -158,6 +158,11 @@ def markdown(records: list[dict], meta: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+def _or_off(kind):
+    """An argparse type: ``kind`` of the text, or None for 'off' / 'none'."""
+    return lambda text: None if text.lower() in ("off", "none") else kind(text)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", nargs="*", default=list(LEVELS))
@@ -168,10 +173,10 @@ def main() -> None:
     parser.add_argument("--settle", type=int, default=ReplanOptions.settle, help="ReplanOptions.settle")
     parser.add_argument("--extra-iterations", type=int, default=ReplanOptions.extra_iterations,
                         help="ReplanOptions.extra_iterations")
-    parser.add_argument("--second-settle", type=lambda v: None if v.lower() in ("off", "none") else int(v),
-                        default=ReplanOptions.second_settle, help="ReplanOptions.second_settle ('off': none)")
-    parser.add_argument("--select-tolerance", type=lambda v: None if v.lower() in ("off", "none") else float(v),
-                        default=ReplanOptions.select_tolerance, help="ReplanOptions.select_tolerance ('off': none)")
+    parser.add_argument("--second-settle", type=_or_off(int), default=ReplanOptions.second_settle,
+                        help="ReplanOptions.second_settle ('off': none)")
+    parser.add_argument("--select-tolerance", type=_or_off(float), default=ReplanOptions.select_tolerance,
+                        help="ReplanOptions.select_tolerance ('off': none)")
     parser.add_argument("--runs", type=int, default=100)
     parser.add_argument("--speed-runs", type=int, default=20)
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
