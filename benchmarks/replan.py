@@ -62,14 +62,15 @@ def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, ite
              gains: str = ReplanOptions.gains, settle: int = ReplanOptions.settle,
              extra_iterations: int = ReplanOptions.extra_iterations,
              second_settle: int | None = ReplanOptions.second_settle,
-             select_tolerance: float | None = ReplanOptions.select_tolerance) -> dict:
+             select_tolerance: float | None = ReplanOptions.select_tolerance,
+             candidates: str = ReplanOptions.candidates) -> dict:
     task = tasks.load(name)
     result = train(task, TrainConfig(task=name, threads=threads))
     policy = result.policy
     levels = parse_levels(LEVELS[name])
     options = ReplanOptions(mode=mode, threshold=threshold, iterations=iterations, min_interval=MIN_INTERVAL.get(name, 1),
                             gains=gains, settle=settle, extra_iterations=extra_iterations, second_settle=second_settle,
-                            select_tolerance=select_tolerance)
+                            select_tolerance=select_tolerance, candidates=candidates)
     with task.system(threads) as system:
         t0 = time.perf_counter()
         ev = evaluate(system, policy, task.cost, task.x0, levels, runs, seed=0, replan=(task, options))
@@ -79,7 +80,8 @@ def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, ite
                       replan=(task, ReplanOptions(mode="always", iterations=iterations,
                                                   min_interval=MIN_INTERVAL.get(name, 1), gains=gains,
                                                   settle=settle, extra_iterations=extra_iterations,
-                                                  second_settle=second_settle, select_tolerance=select_tolerance)),
+                                                  second_settle=second_settle, select_tolerance=select_tolerance,
+                                                  candidates=candidates)),
                       loops=())
     rl = rl_curves(name)
     algos = sorted(rl["curves"]) if rl else []
@@ -90,6 +92,7 @@ def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, ite
                "replanning": e["replanning"]["mean"], "replanning_std": e["replanning"]["std"],
                "replans_per_run": e["replanning"]["replans_per_run"], "kept_per_run": e["replanning"]["kept_per_run"],
                "diverged": e["replanning"]["diverged"], "gains": e["replanning"].get("gains"),
+               "candidates": e["replanning"].get("candidates"),
                "rl": {a: rl["curves"][a].get(lv) for a in algos}}
         known = [v for v in row["rl"].values() if v is not None]
         row["best_rl"] = min(known) if known else None
@@ -128,7 +131,8 @@ def wins(rows: list[dict], algos: list[str]) -> dict:
 def markdown(records: list[dict], meta: dict) -> str:
     out = [f"# Replanning vs LQR vs RL ({meta['mode']} mode, {meta['iterations']} iLQR iterations per replan (+{meta.get('extra_iterations', 0)} for a second candidate), settle {meta.get('settle', 0)}"
            + ("" if meta.get("second_settle") is None else f", second settle {meta['second_settle']}")
-           + ("" if meta.get("select_tolerance") is None else f", select tolerance {meta['select_tolerance']:g}") + ")", "",
+           + ("" if meta.get("select_tolerance") is None else f", select tolerance {meta['select_tolerance']:g}")
+           + ("" if meta.get("candidates", "all") == "all" else f", candidates {meta['candidates']}") + ")", "",
            "RL: the committed comparison's runs (benchmarks/results/compare-TASK, tuned preset), per level the mean over "
            "seeds of each seed's mean terminal error; the same noise definition and u_max. \"<=\" counts means equal "
            f"to within {ROUNDING:g} relative (rounding) as not worse.", ""]
@@ -140,11 +144,12 @@ def markdown(records: list[dict], meta: dict) -> str:
         out += [f"## {r['task']} ({r['runs']} runs per level, u_max {r['u_max']:.4g}; RL u_max "
                 f"{fmt(r['rl_u_max'])}; {steps})", "",
                 "| noise | LQR | open loop | replanning | " + " | ".join(a.upper() for a in algos)
-                + " | replans (kept) per run | replans' gains |", "|---" * (6 + len(algos)) + "|"]
+                + " | replans (kept) per run | replans' gains | candidates |", "|---" * (7 + len(algos)) + "|"]
         for row in r["levels"]:
             out.append(f"| {100 * row['noise']:g} % | {fmt(row['lqr'])} | {fmt(row['open_loop'])} | "
                        f"**{fmt(row['replanning'])}** | " + "".join(f"{fmt(row['rl'][a])} | " for a in algos)
-                       + f"{row['replans_per_run']:.1f} ({row['kept_per_run']:.1f}) | {row.get('gains') or '–'} |")
+                       + f"{row['replans_per_run']:.1f} ({row['kept_per_run']:.1f}) | {row.get('gains') or '–'} | "
+                       + ("+".join(row["candidates"]) if row.get("candidates") else "–") + " |")
         a = r["replan_seconds_always"]
         wins = "; ".join(f"<= {k.upper()} at every level: {v}" for k, v in r["wins_vs_rl"].items())
         out += ["", f"Evaluation wall time {r['evaluation_seconds']:.1f} s; one replan (mode always, batched): median "
@@ -177,6 +182,7 @@ def main() -> None:
                         help="ReplanOptions.second_settle ('off': none)")
     parser.add_argument("--select-tolerance", type=_or_off(float), default=ReplanOptions.select_tolerance,
                         help="ReplanOptions.select_tolerance ('off': none)")
+    parser.add_argument("--candidates", default=ReplanOptions.candidates, help="ReplanOptions.candidates: all or auto")
     parser.add_argument("--runs", type=int, default=100)
     parser.add_argument("--speed-runs", type=int, default=20)
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
@@ -196,14 +202,15 @@ def main() -> None:
     records = []
     for name in args.tasks:
         rec = run_task(name, args.mode, args.runs, args.speed_runs, args.threads, args.iterations, args.threshold,
-                       args.gains, args.settle, args.extra_iterations, args.second_settle, args.select_tolerance)
+                       args.gains, args.settle, args.extra_iterations, args.second_settle, args.select_tolerance,
+                       args.candidates)
         records.append(rec)
         print(f"{name}: evaluation {rec['evaluation_seconds']:.1f} s, replan median "
               f"{1e3 * rec['replan_seconds_always']['median']:.3g} ms; <= LQR everywhere: {rec['wins_vs_lqr']}, "
               f"<= each RL algorithm everywhere: {rec['wins_vs_rl']}", flush=True)
     meta = {"mode": args.mode, "iterations": args.iterations, "threshold": args.threshold, "settle": args.settle,
             "extra_iterations": args.extra_iterations, "second_settle": args.second_settle,
-            "select_tolerance": args.select_tolerance,
+            "select_tolerance": args.select_tolerance, "candidates": args.candidates,
             "machine": f"{os.cpu_count()} cores, {platform.platform()}, mujoco {mujoco.__version__}",
             "load_start": load_start, "load_end": os.getloadavg()[0],
             "command": "PYTHONPATH=src python benchmarks/replan.py " + " ".join(

@@ -6,7 +6,9 @@ random numbers). A variant is a comma list of KEY=VALUE options, or "defaults".
 
     PYTHONPATH=src python benchmarks/replan_variants.py cartpole --runs 30 defaults "iterations=5" "mode=always"
 
-Prints one line per variant (mean terminal error per level, the evaluation's wall seconds).
+Prints one line per variant (mean terminal error per level, the evaluation's wall seconds; "(cost)": the
+replans ran the cost's gains, "(wW)": a window of W steps, "[...]": the kinds of candidate ``candidates=auto``
+chose).
 """
 
 from __future__ import annotations
@@ -50,11 +52,12 @@ def main() -> None:
     with task.system(1) as system:
         for variant in args.variants:
             start = time.perf_counter()
-            ev = evaluate(system, policy, task.cost, task.x0, levels, args.runs, seed=0,
-                          replan=(task, parse_variant(variant)))
+            options = parse_variant(variant)
+            ev = evaluate(system, policy, task.cost, task.x0, levels, args.runs, seed=0, replan=(task, options))
             lqr = " / ".join(f"{e['closed_loop']['mean']:.3g}" for e in ev["levels"])
             rp = " / ".join(f"{e['replanning']['mean']:.3g}" + ("" if e["replanning"]["gains"] == "feedback" else " (cost)")
                             + ("" if e["replanning"]["window"] is None else f" (w{e['replanning']['window']})")
+                            + ("" if options.candidates != "auto" else f" [{'+'.join(e['replanning']['candidates'])}]")
                             for e in ev["levels"])
             print(f"{variant:40s} LQR {lqr}   replanning {rp}   {time.perf_counter() - start:.0f} s",
                   flush=True)

@@ -14,7 +14,7 @@ from conftest import d2c, d2c_foreground
 from d2c import tasks
 from d2c.evaluate import evaluate, replanning_lanes
 from d2c.optimize.problem import serve
-from d2c.replan import Replanner, ReplanOptions, clear_difference, run_episodes, settled
+from d2c.replan import Replanner, ReplanOptions, clear_difference, judged_loss, leave_out, run_episodes, settled
 from d2c.train import TrainConfig, train
 
 
@@ -401,9 +401,11 @@ def test_evaluate_with_replanning_writes_the_schema(run_dir):
     res = json.loads((run_dir / "evaluation.json").read_text())
     for e in res["levels"]:
         assert set(e["replanning"]) == {"mean", "std", "median", "diverged", "replans_per_run", "kept_per_run", "gains",
-                                        "window"}
+                                        "window", "candidates"}
         assert e["replanning"]["kept_per_run"] <= e["replanning"]["replans_per_run"]
     assert res["levels"][0]["replanning"]["replans_per_run"] == 0.0
+    # all three kinds of plan with noise (the default candidates), the re-solve alone without (nothing is judged)
+    assert [e["replanning"]["candidates"] for e in res["levels"]] == [["re-solve"], ["re-solve", "extra", "second"]]
     assert set(res["replanning_seconds_per_step"]) == {"median", "p95"}
     assert "replanning mean" in r.stdout and (run_dir / "noise.png").is_file()
     assert res["replanning_options"]["gains"] == "auto"
@@ -487,6 +489,7 @@ def test_evaluate_with_auto_gains_records_each_levels_choice(run_dir):
     (["--replan", "always", "--replan-extra-iterations", "-2"], "--replan-extra-iterations must be a whole number >= 0"),
     (["--replan", "always", "--replan-second-settle", "-1"], "--replan-second-settle must be a whole number >= 0"),
     (["--replan", "always", "--replan-second-settle", "early"], "--replan-second-settle must be a whole number >= 0 or 'off'"),
+    (["--replan", "always", "--replan-candidates", "some"], "--replan-candidates 'some' is not a choice of candidates"),
 ])
 def test_bad_replanning_options_are_one_line_errors_and_write_nothing(run_dir, args, needle):
     before = (run_dir / "evaluation.json").read_bytes() if (run_dir / "evaluation.json").exists() else None
@@ -778,6 +781,81 @@ def test_ctrl_c_during_replanning_lanes_exits_at_once_with_one_line_and_no_file(
 
 def _episode_costs(task, system, ep) -> np.ndarray:
     return task.cost.total(ep.x, ep.u, system.sensors(ep.x))
+
+
+def test_judged_loss_is_the_share_of_the_judged_cost_the_left_out_kinds_add():
+    inf = float("inf")
+    J = [(["re-solve", "extra", "current"], [2.0, 1.0, 3.0]), (["re-solve", "extra", "current"], [4.0, 5.0, 4.5]),
+         (["re-solve", "extra", "current"], [inf, inf, inf])]  # a judgement with nothing finite says nothing
+    assert judged_loss(J, {"extra"}) == (2.0 - 1.0) / (1.0 + 4.0)
+    assert judged_loss(J, {"re-solve"}) == (4.5 - 4.0) / 5.0
+    assert judged_loss(J, set()) == 0.0 and judged_loss([], {"extra"}) == 0.0
+    assert judged_loss([(["re-solve", "current"], [1.0, inf])], {"re-solve"}) == inf
+
+
+def test_leave_out_drops_the_kinds_whose_absence_costs_within_the_tolerance_one_at_a_time():
+    J = [(["re-solve", "extra", "second", "current"], [10.0, 9.9, 12.0, 11.0]),
+         (["re-solve", "extra", "second", "current"], [5.0, 5.2, 4.0, 6.0])]
+    # without "second": 9.9 + 5.0 against the best 9.9 + 4.0, a loss of 1.0 in 13.9 (7.2 %); without "extra": 0.1
+    # (0.7 %); without both 10 + 5, 1.1 (7.9 %)
+    assert leave_out(J, ("second", "extra"), 0.05) == {"extra"}
+    assert leave_out(J, ("second", "extra"), 0.075) == {"second"}  # then both: 7.9 % > 7.5 %
+    assert leave_out(J, ("extra", "second"), 0.075) == {"extra"}  # the order decides between the two
+    assert leave_out(J, ("second", "extra"), 0.1) == {"second", "extra"}
+    assert leave_out(J, ("second",), 0.0) == set()
+    # substitutes: each alone is free, both together are not; the first tried leaves, the second stays
+    S = [(["re-solve", "extra", "second", "current"], [10.0, 8.0, 8.0, 10.0])]
+    assert leave_out(S, ("second", "extra"), 0.01) == {"second"}
+    # a judgement whose cheapest is infinite says nothing; one where only the left-out kind is finite keeps it
+    inf = float("inf")
+    assert leave_out([(["re-solve", "extra", "current"], [inf, inf, inf])] + J, ("extra",), 0.05) == {"extra"}
+    assert leave_out([(["re-solve", "extra", "current"], [inf, 3.0, inf])], ("extra",), 0.5) == set()
+    assert leave_out([], ("extra",), 0.5) == set()
+    assert leave_out(J, ("extra",), 0.05, minimum=3) == set()  # too few judgements to leave anything out
+    assert leave_out(J, ("extra",), 0.05, minimum=2) == {"extra"}
+
+
+def test_auto_candidates_are_the_options_the_pilots_judgements_choose_and_run_as_those(trained):
+    """--replan-candidates auto: the pilot's own episodes (8, the replanner's draws) record every judgement, and
+    the replanner runs the options without the kinds leave_out drops, bit for bit as if they had been given.
+    The pendulum at 50 % needs neither extra plan (the judged cost they save is tenths of a %), the cart-pole
+    keeps the second re-solve (it saves 15-25 % there); without noise there is nothing to judge."""
+    from d2c.replan import CANDIDATE_TOLERANCE, PILOT_JUDGEMENTS, PILOT_RUNS, _PILOT_SEED
+
+    chosen = {}
+    for name in ("pendulum", "cartpole"):
+        task, policy = trained[name]
+        std = 0.5 * float(np.max(np.abs(policy.u_nominal)))
+        with task.system(1) as system:
+            rp = Replanner(task, policy, ReplanOptions(mode="always", noise_std=std, candidates="auto"), system=system)
+            full = dataclasses.replace(ReplanOptions(mode="always", noise_std=std), gains=rp.gains)
+            pilot = Replanner(task, policy, full, system=system, seed=_PILOT_SEED)
+            pilot._judgements = []
+            w = np.random.default_rng([0, 4]).standard_normal((PILOT_RUNS, task.horizon, task.nu)) * std
+            run_episodes(pilot, w)
+            dropped = leave_out(pilot._judgements, ("second", "extra"), CANDIDATE_TOLERANCE, PILOT_JUDGEMENTS)
+            assert set(pilot.candidates) - set(rp.candidates) == dropped
+            given = Replanner(task, policy, dataclasses.replace(
+                full, extra_iterations=0 if "extra" in dropped else 3,
+                second_settle=None if "second" in dropped else 3), system=system)
+            noise = np.random.default_rng(7).standard_normal((3, task.horizon, task.nu)) * std
+            a, b = run_episodes(rp, noise), run_episodes(given, noise)
+            np.testing.assert_array_equal(a.x, b.x)
+            assert a.candidates == rp.candidates == given.candidates
+            chosen[name] = rp.candidates
+            quiet = Replanner(task, policy, ReplanOptions(candidates="auto"), system=system)
+            assert quiet.candidates == ("re-solve",)
+    assert chosen["pendulum"] == ("re-solve",)
+    assert "second" in chosen["cartpole"]
+
+
+def test_evaluate_with_auto_candidates_records_each_levels_choice(run_dir):
+    r = d2c("evaluate", str(run_dir), "--noise", "0,0.5", "--runs", "2", "--replan", "always",
+            "--replan-candidates", "auto")
+    assert r.returncode == 0, r.stderr
+    res = json.loads((run_dir / "evaluation.json").read_text())
+    assert res["replanning_options"]["candidates"] == "auto"
+    assert [e["replanning"]["candidates"] for e in res["levels"]] == [["re-solve"], ["re-solve"]]
 
 
 def test_the_auto_window_is_the_replanner_whose_simulated_episodes_cost_less(trained):

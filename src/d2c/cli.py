@@ -279,6 +279,7 @@ def evaluate_cmd(
     replan_settle: int = typer.Option(1, help="With noise, re-solves that end at the deadline score the last N states before it with the terminal weights too: plans arrive N steps early and stay (0: the task's cost as it is)."),
     replan_extra_iterations: int = typer.Option(3, help="With noise, each re-solve also goes on for N more iterations, and the judgement keeps whichever of the two plans and the current one has the lowest sampled cost."),
     replan_second_settle: str = typer.Option("3", help="With noise, each replan also re-solves for a plan that arrives N steps before the deadline and stays, one more candidate of the judgement ('off': none; it costs a re-solve per replan)."),
+    replan_candidates: str = typer.Option("all", help="Which of those plans (the extra iterations', the second re-solve's) a replan makes: all, or auto (per noise level, from the judgements of 8 simulated episodes: the ones whose absence would have cost more than 1 % of the judged cost)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar (shown while replanning runs)."),
 ) -> None:
     """Terminal error vs process noise, closed loop, open loop (and replanning); writes DIR/evaluation.json."""
@@ -296,7 +297,7 @@ def evaluate_cmd(
                           select_stop_z=_stop_z(replan_select_stop_z),
                           select_tolerance=_tolerance(replan_select_tolerance), gains=replan_gains, window=replan_window,
                           settle=replan_settle, extra_iterations=replan_extra_iterations,
-                          second_settle=_second_settle(replan_second_settle))
+                          second_settle=_second_settle(replan_second_settle), candidates=replan_candidates)
         policy, task, _ = rundir.load(run_dir)
         from tqdm import tqdm
 

@@ -61,6 +61,15 @@ GAIN_SAMPLES = 64
 _MIN_FIRST = 4
 # Simulated episodes per candidate of the ``auto`` window's choice (paired: the same draws for both).
 WINDOW_SAMPLES = 16
+CANDIDATES = ("all", "auto")
+# ``auto`` candidates: simulated episodes of the pilot, and the share of the judged costs a kind of candidate may
+# save at most and still be left out (docs/replanning.md, "Candidates chosen per noise level").
+PILOT_RUNS = 8
+CANDIDATE_TOLERANCE = 0.01
+# Fewer judgements than this in the pilot (replans are rare, so the candidates cost little): all of them stay.
+PILOT_JUDGEMENTS = 40
+# The pilot's judgement draws come from its own seed, never the episodes' (which use seed, run, t).
+_PILOT_SEED = 2**40
 # Steps of the constant linearisation whose LQR gain holds a plan's last state past its end (Replanner._holding_law).
 HOLD_STEPS = 100
 
@@ -83,6 +92,34 @@ def settled(d: np.ndarray, reference: float, z: float, tolerance: float | None) 
         return False
     se = float(np.std(d, ddof=1)) / np.sqrt(d.size)
     return abs(float(np.mean(d))) + z * se < tolerance * abs(reference)
+
+
+def judged_loss(judgements: list[tuple[list[str], list[float]]], without: set[str]) -> float:
+    """The share of the chosen plans' judged cost that choosing without the kinds ``without`` would have added:
+    sum (cheapest without them - cheapest) / sum cheapest over the judgements, each (kinds, mean costs) of its
+    candidates; one without a finite cheapest is skipped, so inf where only the kinds left out were finite
+    (0 with nothing to go by)."""
+    added = total = 0.0
+    for names, costs in judgements:
+        best = min(costs)
+        if np.isfinite(best):
+            total += best
+            added += min(c for n, c in zip(names, costs) if n not in without) - best
+    return added / total if total > 0 else 0.0
+
+
+def leave_out(judgements: list[tuple[list[str], list[float]]], kinds: tuple[str, ...], tolerance: float,
+              minimum: int = 0) -> set[str]:
+    """The kinds of candidate (tried in the order given, each given those already left out) whose absence from
+    the recorded judgements costs at most ``tolerance`` (:func:`judged_loss`). Fewer than ``minimum``
+    judgements, or none with a finite cost: none."""
+    out: set[str] = set()
+    if len(judgements) < minimum or not any(np.isfinite(min(c)) for _, c in judgements):
+        return out
+    for kind in kinds:
+        if judged_loss(judgements, out | {kind}) <= tolerance:
+            out = out | {kind}
+    return out
 
 
 @dataclass
@@ -163,6 +200,16 @@ class ReplanOptions:
         this fraction of the cheapest's mean cost at select_stop_z standard errors
         (:func:`settled`): the plans are that close to equal, and the second half
         would only pick between them. None: only clear differences stop early.
+    candidates: which plans a judged replan makes. ``all``: the re-solve, its
+        extra iterations' plan and the second re-solve, as the options say;
+        ``auto``: before any episode, PILOT_RUNS simulated episodes with all of
+        them (the known noise model, the replanner's own draws) record every
+        judgement, and a kind of candidate is left out where choosing without it
+        would have raised the judged cost by at most CANDIDATE_TOLERANCE of the
+        judged cost in all (the second re-solve first, then the extra iterations;
+        all stay when the pilot judged fewer than PILOT_JUDGEMENTS replans; once per
+        replanner, i.e. per noise level: docs/replanning.md, "Candidates chosen per
+        noise level"). The choice: :attr:`Replanner.candidates`.
     """
 
     mode: str = "threshold"
@@ -180,10 +227,14 @@ class ReplanOptions:
     extra_iterations: int = 3
     second_settle: int | None = 3
     select_tolerance: float | None = 0.01
+    candidates: str = "all"
 
     def check(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"--replan {self.mode!r} is not a replanning mode; use one of {', '.join(MODES)}")
+        if self.candidates not in CANDIDATES:
+            raise ValueError(f"--replan-candidates {self.candidates!r} is not a choice of candidates; use one of "
+                             f"{', '.join(CANDIDATES)}")
         if self.gains not in GAINS:
             raise ValueError(f"--replan-gains {self.gains!r} is not a kind of gains; use one of {', '.join(GAINS)}")
         if not (isinstance(self.threshold, (int, float)) and np.isfinite(self.threshold) and self.threshold >= 0):
@@ -277,28 +328,64 @@ class Replanner:
         self.options.check()
         self.system = system if system is not None else task.system(1)
         self.seed = seed
+        self._base_ilqr = ilqr_options
+        self._judgements: list[tuple[list[str], list[float]]] | None = None  # a pilot's record (_choose_candidates)
+        self.steps = task.horizon if self.options.steps is None else self.options.steps
+        if self.steps > task.horizon and self.options.window is None:
+            raise ValueError(f"--steps {self.steps} runs past the task's horizon of {task.horizon} steps: replanning "
+                             "there needs a receding window (--replan-window W), the trained plan ends at it")
+        self._configure()
+        self._held: dict[int, Any] = {}  # costs of plans past the deadline, by the step it falls on
+        self.initial_plan = policy_plan(policy, task.feedback)
+        self.gains = self.options.gains if self.options.gains != "auto" else self._choose_gains()
+        if self.options.candidates == "auto":
+            self.options = self._choose_candidates()
+            self._configure()
+        if self.options.window == "auto":
+            self.options = self._choose_window()
+        self.reset()
+
+    def _configure(self) -> None:
+        """What the options make of a replan: whether it is judged, its iterations and its second re-solve."""
         # A replan is judged under sampled noise only with noise and draws; the extra iterations only offer
         # the judgement a second candidate.
         self._judged = self.options.noise_std > 0 and self.options.select_samples > 0
         self._extra_iterations = self.options.extra_iterations if self._judged else 0
         # Without the momentum: a re-solve's few iterations are no creep, and with it the cart-pole's
         # replanning ended worse at high noise (docs/replanning.md, measured 2026-12-22).
-        self.ilqr_options = dataclasses.replace(ilqr_options or ilqr.ILQROptions(momentum=()),
+        self.ilqr_options = dataclasses.replace(self._base_ilqr or ilqr.ILQROptions(momentum=()),
                                                 max_iterations=self.options.iterations + self._extra_iterations)
-        self.steps = task.horizon if self.options.steps is None else self.options.steps
         # The second re-solve only where settling applies (judged, ending at the deadline) and differs from the first.
         second = self.options.second_settle
-        self._second_settle = second if (self._judged and self.steps == task.horizon and second is not None
+        self._second_settle = second if (self._judged and self.steps == self.task.horizon and second is not None
                                          and second != self.options.settle) else None
-        self._held: dict[int, Any] = {}  # costs of plans past the deadline, by the step it falls on
-        if self.steps > task.horizon and self.options.window is None:
-            raise ValueError(f"--steps {self.steps} runs past the task's horizon of {task.horizon} steps: replanning "
-                             "there needs a receding window (--replan-window W), the trained plan ends at it")
-        self.initial_plan = policy_plan(policy, task.feedback)
-        self.gains = self.options.gains if self.options.gains != "auto" else self._choose_gains()
-        if self.options.window == "auto":
-            self.options = self._choose_window()
-        self.reset()
+
+    @property
+    def candidates(self) -> tuple[str, ...]:
+        """The kinds of plan a judged replan makes: ``re-solve``, ``extra`` (its extra iterations' plan) and
+        ``second`` (the second re-solve); with ``auto``, the ones chosen."""
+        if not self._judged:
+            return ("re-solve",)
+        return (("re-solve",) + (("extra",) if self._extra_iterations else ())
+                + (("second",) if self._second_settle is not None else ()))
+
+    def _choose_candidates(self) -> ReplanOptions:
+        """``auto`` candidates: the options without the kinds of candidate whose absence the pilot's judgements
+        say costs at most CANDIDATE_TOLERANCE of their judged cost (see :class:`ReplanOptions`)."""
+        full = dataclasses.replace(self.options, candidates="all", gains=self.gains,
+                                   window=None if self.options.window == "auto" else self.options.window)
+        if not self._judged or self.candidates == ("re-solve",):
+            return full
+        pilot = Replanner(self.task, self.policy, full, system=self.system, seed=_PILOT_SEED + self.seed,
+                          ilqr_options=self._base_ilqr)
+        pilot._judgements = []
+        w = np.random.default_rng([self.seed, 4]).standard_normal((PILOT_RUNS, self.steps, self.system.nu))
+        run_episodes(pilot, w * self.options.noise_std)
+        dropped = leave_out(pilot._judgements, ("second", "extra"), CANDIDATE_TOLERANCE, PILOT_JUDGEMENTS)
+        return dataclasses.replace(
+            full, second_settle=None if "second" in dropped else full.second_settle,
+            extra_iterations=0 if "extra" in dropped else full.extra_iterations,
+            window=self.options.window)
 
     @property
     def window(self) -> int | None:
@@ -476,10 +563,12 @@ class Replanner:
         new = yield from self._resolve(plan, t, full, end, rng, start=start)
         if not self._judged:
             return new[-1]
+        kinds = ["re-solve", "extra"][:len(new)]
         if self._second_settle is not None and end == self.steps:
             # Its initial rollout and identification would be the first re-solve's bit for bit (same state,
             # warm start and draws; they do not depend on the cost): rebased, not repeated.
             new += yield from self._resolve(plan, t, full, end, rng, settle=self._second_settle, start=start)
+            kinds.append("second")
         # The certainty-equivalent re-solve ignores the noise; judged under sampled noise it is often
         # worse than the plan it replaces (docs/replanning.md, "Keeping a replan only if it is better").
         S = self.options.select_samples
@@ -500,6 +589,8 @@ class Replanner:
             for i, c in enumerate(candidates):
                 J[i] = np.concatenate([J[i], (yield from self.noisy_costs_steps(c, t, full, w[first:], cost))])
             best = int(np.argmin([np.mean(j) for j in J]))
+        if self._judgements is not None:
+            self._judgements.append((kinds + ["current"], [float(np.mean(j)) for j in J]))
         return candidates[best] if best < len(new) else dataclasses.replace(plan, kept_at=t)
 
     def _start_steps(self, plan: Plan, t: int, full: np.ndarray, end: int,
@@ -585,7 +676,7 @@ class Episodes:
     """Outcome of :func:`run_episodes`: x (N, T+1, nq+nv), the controls applied u (N, T, nu), sensordata at x_T (N, nsensordata),
     diverged (N,), replans (N,) re-solves per run, kept (N,) of them those that replaced the plan, replan_seconds: wall time per replan, one entry per batch of replans
     (the batch's time divided by its size), gains: the replans' gains (:attr:`Replanner.gains`), window: their window
-    (:attr:`Replanner.window`)."""
+    (:attr:`Replanner.window`), candidates: the kinds of plan its judged replans made (:attr:`Replanner.candidates`)."""
 
     x: np.ndarray
     u: np.ndarray
@@ -596,6 +687,7 @@ class Episodes:
     replan_seconds: list[float]
     gains: str = "feedback"
     window: int | None = None
+    candidates: tuple[str, ...] = ("re-solve",)
 
 
 class _Simulations:
@@ -700,4 +792,5 @@ def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None 
             on_step()
     sens = sims.sensors(us[:, -1]) if horizon else np.empty((n, system.nsensordata))
     return Episodes(x=xs, u=us, sensordata=sens, diverged=sims.stopped.copy(), replans=replans,
-                    kept=kept, replan_seconds=seconds, gains=rp.gains, window=rp.window)
+                    kept=kept, replan_seconds=seconds, gains=rp.gains, window=rp.window,
+                    candidates=rp.candidates)
