@@ -1,7 +1,7 @@
 """What the pilot of ``--replan-candidates auto`` sees: the judged cost a kind of candidate saves (docs/replanning.md).
 
-For each task and noise level, pilots of ``PILOT_RUNS`` simulated episodes with all the candidates (on the
-pilot draws of replanner seeds 0 and 1, as :meth:`d2c.replan.Replanner._choose_candidates` makes them) record
+For each task and noise level, pilots of ``PILOT_RUNS`` simulated episodes with all the candidates (the
+pilot of replanner seeds 0 and 1, :meth:`d2c.replan.Replanner.pilot_judgements`) record
 every judgement; the table gives, per pilot, the share of the judged cost that choosing without the second
 re-solve, without the extra iterations' plan, or without both would have added, and what
 :func:`d2c.replan.leave_out` leaves out. Deterministic (no timing).
@@ -14,14 +14,13 @@ Writes benchmarks/results/replan_pilot.{json,md} (``--name`` changes the file na
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 
 import numpy as np
 
 from d2c import fileio, taskfile
-from d2c.replan import (CANDIDATE_TOLERANCE, PILOT_JUDGEMENTS, PILOT_RUNS, _PILOT_SEED, Replanner, ReplanOptions,
-                        judged_loss, leave_out, run_episodes)
+from d2c.replan import (CANDIDATE_TOLERANCE, PILOT_JUDGEMENTS, PILOT_RUNS, Replanner, ReplanOptions, judged_loss,
+                        leave_out)
 from d2c.train import TrainConfig, train
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -29,13 +28,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 def pilot(task, policy, system, std: float, seed: int) -> list[tuple[list[str], list[float]]]:
     """The judgements of the pilot a replanner of this seed runs at noise std ``std``."""
-    chooser = Replanner(task, policy, ReplanOptions(noise_std=std), system=system, seed=seed)
-    full = dataclasses.replace(chooser.options, gains=chooser.gains)
-    rp = Replanner(task, policy, full, system=system, seed=_PILOT_SEED + seed)
-    rp._judgements = []
-    w = np.random.default_rng([seed, 4]).standard_normal((PILOT_RUNS, rp.steps, system.nu))
-    run_episodes(rp, w * std)
-    return rp._judgements
+    return Replanner(task, policy, ReplanOptions(noise_std=std), system=system, seed=seed).pilot_judgements()
 
 
 def main() -> None:

@@ -829,10 +829,12 @@ def test_auto_candidates_are_the_options_the_pilots_judgements_choose_and_run_as
         with task.system(1) as system:
             rp = Replanner(task, policy, ReplanOptions(mode="always", noise_std=std, candidates="auto"), system=system)
             full = dataclasses.replace(ReplanOptions(mode="always", noise_std=std), gains=rp.gains)
+            # the pilot by hand: its own seed and draws, all the candidates
             pilot = Replanner(task, policy, full, system=system, seed=_PILOT_SEED)
             pilot._judgements = []
             w = np.random.default_rng([0, 4]).standard_normal((PILOT_RUNS, task.horizon, task.nu)) * std
             run_episodes(pilot, w)
+            assert pilot._judgements == rp.pilot_judgements() and len(pilot._judgements) >= PILOT_JUDGEMENTS
             dropped = leave_out(pilot._judgements, ("second", "extra"), CANDIDATE_TOLERANCE, PILOT_JUDGEMENTS)
             assert set(pilot.candidates) - set(rp.candidates) == dropped
             given = Replanner(task, policy, dataclasses.replace(

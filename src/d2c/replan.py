@@ -326,6 +326,7 @@ class Replanner:
         self.task, self.policy = task, policy
         self.options = options or ReplanOptions()
         self.options.check()
+        self._given = self.options  # (the auto choices below replace self.options)
         self.system = system if system is not None else task.system(1)
         self.seed = seed
         self._base_ilqr = ilqr_options
@@ -372,20 +373,31 @@ class Replanner:
     def _choose_candidates(self) -> ReplanOptions:
         """``auto`` candidates: the options without the kinds of candidate whose absence the pilot's judgements
         say costs at most CANDIDATE_TOLERANCE of their judged cost (see :class:`ReplanOptions`)."""
-        full = dataclasses.replace(self.options, candidates="all", gains=self.gains,
-                                   window=None if self.options.window == "auto" else self.options.window)
+        full = self._all_candidates()
         if not self._judged or self.candidates == ("re-solve",):
             return full
-        pilot = Replanner(self.task, self.policy, full, system=self.system, seed=_PILOT_SEED + self.seed,
-                          ilqr_options=self._base_ilqr)
-        pilot._judgements = []
-        w = np.random.default_rng([self.seed, 4]).standard_normal((PILOT_RUNS, self.steps, self.system.nu))
-        run_episodes(pilot, w * self.options.noise_std)
-        dropped = leave_out(pilot._judgements, ("second", "extra"), CANDIDATE_TOLERANCE, PILOT_JUDGEMENTS)
+        dropped = leave_out(self.pilot_judgements(), ("second", "extra"), CANDIDATE_TOLERANCE, PILOT_JUDGEMENTS)
         return dataclasses.replace(
             full, second_settle=None if "second" in dropped else full.second_settle,
             extra_iterations=0 if "extra" in dropped else full.extra_iterations,
             window=self.options.window)
+
+    def _all_candidates(self) -> ReplanOptions:
+        """The options as given, with every candidate (the chosen gains; the rest of the horizon for an auto window)."""
+        given = self._given
+        return dataclasses.replace(given, candidates="all", gains=self.gains,
+                                   window=None if given.window == "auto" else given.window)
+
+    def pilot_judgements(self) -> list[tuple[list[str], list[float]]]:
+        """The judgements (kinds, mean sampled costs of the candidates) of the ``auto`` candidates' pilot:
+        PILOT_RUNS simulated episodes of a replanner with all the candidates, under the known noise model on
+        draws of its own (its seed and noise are not the episodes')."""
+        pilot = Replanner(self.task, self.policy, self._all_candidates(), system=self.system,
+                          seed=_PILOT_SEED + self.seed, ilqr_options=self._base_ilqr)
+        pilot._judgements = []
+        w = np.random.default_rng([self.seed, 4]).standard_normal((PILOT_RUNS, self.steps, self.system.nu))
+        run_episodes(pilot, w * self.options.noise_std)
+        return pilot._judgements
 
     @property
     def window(self) -> int | None:
