@@ -47,7 +47,8 @@ def main() -> None:
             for level in args.levels:
                 for seed in args.seeds:
                     J = pilot(task, policy, system, level * u_max, seed)
-                    row = {"task": Path(name).stem if name.endswith(".toml") else name, "noise": level, "seed": seed, "judgements": len(J),
+                    row = {"task": Path(name).stem if name.endswith(".toml") else name, "noise": level, "seed": seed,
+                           "judgements": len(J),
                            "without_second": judged_loss(J, {"second"}), "without_extra": judged_loss(J, {"extra"}),
                            "without_both": judged_loss(J, {"second", "extra"}),
                            "left_out": sorted(leave_out(J, ("second", "extra"), CANDIDATE_TOLERANCE,

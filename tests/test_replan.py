@@ -847,6 +847,11 @@ def test_auto_candidates_are_the_options_the_pilots_judgements_choose_and_run_as
             chosen[name] = rp.candidates
             quiet = Replanner(task, policy, ReplanOptions(candidates="auto"), system=system)
             assert quiet.candidates == ("re-solve",)
+            if name == "cartpole":  # nothing to judge: the candidates' choice leaves an auto window's to it
+                unjudged = dict(noise_std=0.1 * std / 0.5, select_samples=0, window="auto")
+                alone = Replanner(task, policy, ReplanOptions(**unjudged), system=system)
+                both = Replanner(task, policy, ReplanOptions(candidates="auto", **unjudged), system=system)
+                assert both.window == alone.window == task.horizon // 2 and both.candidates == ("re-solve",)
     assert chosen["pendulum"] == ("re-solve",)
     assert "second" in chosen["cartpole"]
 

@@ -330,7 +330,7 @@ class Replanner:
         self.system = system if system is not None else task.system(1)
         self.seed = seed
         self._base_ilqr = ilqr_options
-        self._judgements: list[tuple[list[str], list[float]]] | None = None  # a pilot's record (_choose_candidates)
+        self._judgements: list[tuple[list[str], list[float]]] | None = None  # a pilot's record (pilot_judgements)
         self.steps = task.horizon if self.options.steps is None else self.options.steps
         if self.steps > task.horizon and self.options.window is None:
             raise ValueError(f"--steps {self.steps} runs past the task's horizon of {task.horizon} steps: replanning "
@@ -373,14 +373,12 @@ class Replanner:
     def _choose_candidates(self) -> ReplanOptions:
         """``auto`` candidates: the options without the kinds of candidate whose absence the pilot's judgements
         say costs at most CANDIDATE_TOLERANCE of their judged cost (see :class:`ReplanOptions`)."""
-        full = self._all_candidates()
+        chosen = dataclasses.replace(self.options, candidates="all")  # (an auto window's replanners run no pilot)
         if not self._judged or self.candidates == ("re-solve",):
-            return full
+            return chosen
         dropped = leave_out(self.pilot_judgements(), ("second", "extra"), CANDIDATE_TOLERANCE, PILOT_JUDGEMENTS)
-        return dataclasses.replace(
-            full, second_settle=None if "second" in dropped else full.second_settle,
-            extra_iterations=0 if "extra" in dropped else full.extra_iterations,
-            window=self.options.window)
+        return dataclasses.replace(chosen, second_settle=None if "second" in dropped else chosen.second_settle,
+                                   extra_iterations=0 if "extra" in dropped else chosen.extra_iterations)
 
     def _all_candidates(self) -> ReplanOptions:
         """The options as given, with every candidate (the chosen gains; the rest of the horizon for an auto window)."""
