@@ -152,3 +152,22 @@ def test_structured_identification_is_repeatable_resumable_and_cheaper_on_a_swim
         back = from_dict(type(s), to_dict(s))
         assert _equal(_snapshot(ilqr.step(prob, back, opts)), _snapshot(ilqr.step(prob, s, opts)))
         assert np.array_equal(s.A[:, :, :2], np.broadcast_to(np.eye(system.nx)[:, :2], s.A[:, :, :2].shape))
+
+
+@pytest.mark.parametrize("name", list(METHODS))
+def test_counted_requests_add_up_to_the_optimisers_own_physics_steps(pendulum, name):
+    # problem.counted is how replanning measures its simulator work; it must agree with the optimisers' tally
+    # (Counts) and leave the answers, hence the states, untouched.
+    method, opts = METHODS[name]
+    task, prob = pendulum
+    u0 = initial_controls(task, np.random.default_rng(0))
+    tally = [0]
+    state = problem_mod.serve(prob.system, problem_mod.counted(method.init_steps(prob, u0, opts, np.random.default_rng(0)),
+                                                               prob.system.substeps, tally))
+    alone = method.init(prob, u0, opts, np.random.default_rng(0))
+    for _ in range(3):
+        state = problem_mod.serve(prob.system, problem_mod.counted(method.step_steps(prob, state, opts),
+                                                                   prob.system.substeps, tally))
+        alone = method.step(prob, alone, opts)
+    assert state.physics_steps > 0 and tally[0] == state.physics_steps
+    assert _equal(_snapshot(state), _snapshot(alone))

@@ -401,9 +401,11 @@ def test_evaluate_with_replanning_writes_the_schema(run_dir):
     res = json.loads((run_dir / "evaluation.json").read_text())
     for e in res["levels"]:
         assert set(e["replanning"]) == {"mean", "std", "median", "diverged", "replans_per_run", "kept_per_run", "gains",
-                                        "window", "candidates"}
+                                        "window", "candidates", "physics_steps_per_replan"}
         assert e["replanning"]["kept_per_run"] <= e["replanning"]["replans_per_run"]
     assert res["levels"][0]["replanning"]["replans_per_run"] == 0.0
+    assert res["levels"][0]["replanning"]["physics_steps_per_replan"] is None  # nothing replanned
+    assert res["levels"][1]["replanning"]["physics_steps_per_replan"] > 0
     # all three kinds of plan with noise (the default candidates), the re-solve alone without (nothing is judged)
     assert [e["replanning"]["candidates"] for e in res["levels"]] == [["re-solve"], ["re-solve", "extra", "second"]]
     assert set(res["replanning_seconds_per_step"]) == {"median", "p95"}

@@ -128,7 +128,8 @@ def evaluate(
         stats[name] = (err, div.reshape(len(levels), runs))
     replans = kept = None
     if replan is not None:
-        err, div, replans, kept, seconds, gains, windows, kinds = _replanning(system, policy, replan, x0, levels, w, u_max, progress)
+        err, div, replans, kept, seconds, gains, windows, kinds, physics = _replanning(system, policy, replan, x0, levels, w,
+                                                                                      u_max, progress)
         stats["replanning"] = (err, div)
         result["replanning_options"] = dataclasses.asdict(replan[1])
         result["replanning_seconds_per_step"] = (
@@ -149,6 +150,9 @@ def evaluate(
             entry["replanning"]["gains"] = gains[i]  # what --replan-gains auto chose at this level
             entry["replanning"]["window"] = windows[i]  # and --replan-window auto (None: the rest of the horizon)
             entry["replanning"]["candidates"] = list(kinds[i])  # and --replan-candidates auto
+            # The simulator's work per replan, machine-independent (divide by the machine's physics steps per second).
+            entry["replanning"]["physics_steps_per_replan"] = (float(physics[i] / replans[i].sum()) if replans[i].sum()
+                                                               else None)
         result["levels"].append(entry)
     return result
 
@@ -156,7 +160,7 @@ def evaluate(
 def _replanning(system: MujocoSystem, policy: Policy, replan: tuple[Any, Any], x0: np.ndarray, levels: np.ndarray,
                 w: np.ndarray, u_max: float, progress: Callable[[int, int], Any] | None = None):
     """Terminal errors, diverged, re-solves and kept re-solves, each (L, runs), seconds per replan, and the
-    gains, windows and kinds of candidate of each level's replans.
+    gains, windows and kinds of candidate of each level's replans, and the physics steps they asked for in all.
 
     The levels run in :func:`replanning_lanes` lanes side by side, each on its own one-thread
     simulator and its own copy of the cost, taking the next level when done: a replan is mostly
@@ -221,7 +225,8 @@ def _replanning(system: MujocoSystem, policy: Policy, replan: tuple[Any, Any], x
     seconds = [s for ep in episodes for s in ep.replan_seconds]
     return (np.array(err), np.array([ep.diverged for ep in episodes]), np.array([ep.replans for ep in episodes]),
             np.array([ep.kept for ep in episodes]), seconds, [ep.gains for ep in episodes],
-            [ep.window for ep in episodes], [ep.candidates for ep in episodes])
+            [ep.window for ep in episodes], [ep.candidates for ep in episodes],
+            [ep.replan_physics_steps for ep in episodes])
 
 
 def replanning_lanes(system: MujocoSystem, levels: int) -> int:

@@ -49,7 +49,7 @@ import numpy as np
 from d2c.lqr import riccati, tvlqr
 from d2c.optimize import Problem, ilqr
 from d2c.optimize.batch import serve_many
-from d2c.optimize.problem import ClosedLoop, OneStep, serve
+from d2c.optimize.problem import ClosedLoop, OneStep, counted, serve
 from d2c.policy import Policy
 from d2c.system import MujocoSystem
 
@@ -686,7 +686,9 @@ class Episodes:
     """Outcome of :func:`run_episodes`: x (N, T+1, nq+nv), the controls applied u (N, T, nu), sensordata at x_T (N, nsensordata),
     diverged (N,), replans (N,) re-solves per run, kept (N,) of them those that replaced the plan, replan_seconds: wall time per replan, one entry per batch of replans
     (the batch's time divided by its size), gains: the replans' gains (:attr:`Replanner.gains`), window: their window
-    (:attr:`Replanner.window`), candidates: the kinds of plan its judged replans made (:attr:`Replanner.candidates`)."""
+    (:attr:`Replanner.window`), candidates: the kinds of plan its judged replans made (:attr:`Replanner.candidates`),
+    replan_physics_steps: the physics steps all the replans asked the simulator for (re-solves, identifications,
+    judging; the machine-independent cost of replanning)."""
 
     x: np.ndarray
     u: np.ndarray
@@ -698,6 +700,7 @@ class Episodes:
     gains: str = "feedback"
     window: int | None = None
     candidates: tuple[str, ...] = ("re-solve",)
+    replan_physics_steps: int = 0
 
 
 class _Simulations:
@@ -778,6 +781,7 @@ def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None 
     replans = np.zeros(n, dtype=int)
     kept = np.zeros(n, dtype=int)
     seconds: list[float] = []
+    physics = [0]
     us = np.empty((n, horizon, system.nu))
     for t in range(horizon):
         if stop is not None and stop.is_set():
@@ -786,8 +790,8 @@ def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None 
         due = [i for i in range(n) if not sims.stopped[i] and rp.wants_replan(plans[i], t, x[i])]
         if due:
             t0 = time.perf_counter()
-            new = serve_many(system, [rp.replan_steps(plans[i], t, sims.full[i].copy(), run=i) for i in due],
-                             errors="return")
+            new = serve_many(system, [counted(rp.replan_steps(plans[i], t, sims.full[i].copy(), run=i),
+                                              system.substeps, physics) for i in due], errors="return")
             seconds.append((time.perf_counter() - t0) / len(due))
             for i, plan in zip(due, new):
                 if isinstance(plan, Exception):  # a replan from a diverging state: keep the old plan
@@ -803,4 +807,4 @@ def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None 
     sens = sims.sensors(us[:, -1]) if horizon else np.empty((n, system.nsensordata))
     return Episodes(x=xs, u=us, sensordata=sens, diverged=sims.stopped.copy(), replans=replans,
                     kept=kept, replan_seconds=seconds, gains=rp.gains, window=rp.window,
-                    candidates=rp.candidates)
+                    candidates=rp.candidates, replan_physics_steps=physics[0])

@@ -128,6 +128,28 @@ class StepResult:
 Request = OpenLoop | ClosedLoop | OneStep
 
 
+def physics_steps(request: Request, substeps: int) -> int:
+    """The physics steps a request asks for, counted as the optimisers' :class:`~d2c.optimize.state.Counts`
+    do: n trajectories x (control steps x ``substeps`` + 1 for the sensors at the end), one-step
+    rollouts without that one."""
+    if isinstance(request, OneStep):
+        return int(request.starts.shape[0]) * int(substeps)
+    n, steps = (request.controls if isinstance(request, OpenLoop) else request.u_ff).shape[:2]
+    return int(n) * (int(steps) * int(substeps) + 1)
+
+
+def counted(steps: Generator[Request, Any, Any], substeps: int, tally: list[int]) -> Generator[Request, Any, Any]:
+    """``steps`` passed through unchanged, adding the physics steps of each of its requests to ``tally[0]``."""
+    answer = None
+    while True:
+        try:
+            request = steps.send(answer)
+        except StopIteration as stop:
+            return stop.value
+        tally[0] += physics_steps(request, substeps)
+        answer = yield request
+
+
 def serve(system: MujocoSystem, steps: Generator[Request, Any, Any]) -> Any:
     """Run an optimiser generator to its end, answering each request on ``system``; its return value."""
     answer = None
