@@ -6,6 +6,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from conftest import SRC
 from PIL import Image
 
@@ -93,3 +95,33 @@ def test_render_without_mujoco_gl(tmp_path):
     assert "GLFW" not in out.stderr
     with Image.open(gif) as im:
         assert im.size == (64, 48) and im.n_frames == 76
+
+
+_FIRST_CLOSED_LOOP = (
+    "import os\n"
+    "import numpy as np\n"
+    "import numba\n"
+    "from d2c import tasks\n"
+    "before = dict(os.environ)\n"
+    "task = tasks.load('pendulum')\n"
+    "with task.system(2) as system:\n"
+    "    x_ref = np.repeat(task.x0[None], 3, axis=0)\n"
+    "    system.closed_loop(system.full_state(task.x0), np.zeros((2, 3, task.nu)), None, x_ref,\n"
+    "                       task.control_low, task.control_high)\n"
+    "assert dict(os.environ) == before\n"
+    "print('layer', numba.threading_layer())\n"
+)
+
+
+def test_numba_threads_start_passive_unless_the_user_chose_and_the_environment_stays():
+    # libgomp prints the settings it read at load (OMP_DISPLAY_ENV): the compiled closed loop's pool must come up
+    # with threads that do not spin (they took the one-step rollouts' core, docs/design-ilqr.md), a user's own
+    # choice must win, and the process's environment must be as it was.
+    env = _env("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")
+    env.update(OMP_DISPLAY_ENV="VERBOSE", D2C_JIT="compile")
+    ours = _python(_FIRST_CLOSED_LOOP, env)
+    if "layer omp" not in ours.stdout or "GOMP_SPINCOUNT" not in ours.stderr:
+        pytest.skip("numba's threading layer here is not libgomp's OpenMP")
+    assert "GOMP_SPINCOUNT = '0'" in ours.stderr
+    theirs = _python(_FIRST_CLOSED_LOOP, dict(env, OMP_WAIT_POLICY="ACTIVE"))
+    assert "OMP_WAIT_POLICY = 'ACTIVE'" in theirs.stderr and "GOMP_SPINCOUNT = '0'" not in theirs.stderr

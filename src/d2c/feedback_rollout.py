@@ -37,7 +37,7 @@ import numba
 import numpy as np
 from numba import types
 
-from d2c import _jit, _mjcapi
+from d2c import _jit, _mjcapi, _numba_threads
 from d2c._mjcapi import memcpy, mj_differentiatePos, mj_getState, mj_resetData, mj_setState, mju_copy
 from d2c._mjguard import MESSAGE_BYTES, mj_step_guarded
 
@@ -69,6 +69,7 @@ _jit.register(__name__, kernel_is_cached, compiled_kernel)
 def compile_kernel(cache_key: str):
     """The closed-loop kernel, compiled, or loaded from numba's on-disk cache if
     one was compiled from this source under the same ``cache_key``."""
+    _numba_threads.launch()  # before numba's parallel machinery loads the OpenMP runtime
     return numba.njit(_SIGNATURE, cache=True, nogil=True, parallel=True)(kernel_source(cache_key))
 
 

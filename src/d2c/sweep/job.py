@@ -249,6 +249,9 @@ def _capped(threads: int) -> Iterator[None]:
     import numba
     from threadpoolctl import threadpool_limits
 
+    from d2c import _numba_threads
+
+    _numba_threads.launch()
     previous = numba.get_num_threads()
     numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
     try:
