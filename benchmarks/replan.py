@@ -93,6 +93,7 @@ def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, ite
                "replans_per_run": e["replanning"]["replans_per_run"], "kept_per_run": e["replanning"]["kept_per_run"],
                "diverged": e["replanning"]["diverged"], "gains": e["replanning"].get("gains"),
                "candidates": e["replanning"].get("candidates"),
+               "physics_steps_per_replan": e["replanning"].get("physics_steps_per_replan"),
                "rl": {a: rl["curves"][a].get(lv) for a in algos}}
         known = [v for v in row["rl"].values() if v is not None]
         row["best_rl"] = min(known) if known else None
@@ -105,6 +106,7 @@ def run_task(name: str, mode: str, runs: int, speed_runs: int, threads: int, ite
         "options": ev["replanning_options"], "runs": runs, "levels": rows, "evaluation_seconds": seconds,
         "replan_seconds_threshold_mode": ev["replanning_seconds_per_step"],
         "replan_seconds_always": per_replan,
+        "replan_physics_steps_always": sp["levels"][0]["replanning"].get("physics_steps_per_replan"),
         "replan_fraction_of_control_step": per_replan["median"] / task.control_dt if per_replan else None,
         **wins(rows, algos),
     }
@@ -154,7 +156,9 @@ def markdown(records: list[dict], meta: dict) -> str:
         wins = "; ".join(f"<= {k.upper()} at every level: {v}" for k, v in r["wins_vs_rl"].items())
         out += ["", f"Evaluation wall time {r['evaluation_seconds']:.1f} s; one replan (mode always, batched): median "
                 f"{1e3 * a['median']:.3g} ms, p95 {1e3 * a['p95']:.3g} ms = {100 * r['replan_fraction_of_control_step']:.3g} % "
-                f"of the {r['control_dt']:g} s control step. Replanning <= LQR at every level: {r['wins_vs_lqr']}; "
+                f"of the {r['control_dt']:g} s control step"
+                + ("" if r.get("replan_physics_steps_always") is None
+                   else f", {r['replan_physics_steps_always']:,.0f} physics steps per replan") + f". Replanning <= LQR at every level: {r['wins_vs_lqr']}; "
                 f"{wins}; <= the best RL algorithm at every level: {r['wins_vs_best_rl']}.", ""]
     out.append(f"Machine: {meta['machine']}; load average at start {meta['load_start']:.2f}, at end {meta['load_end']:.2f}. "
                f"Command: `{meta['command']}`.")
