@@ -21,7 +21,7 @@ PKG = Path(__file__).resolve().parents[1] / "src" / "d2c"
 # d2c/__init__.py, which re-exports from everywhere.
 LAYERS = [
     ["d2c.fileio", "d2c._mjguard", "d2c._mjcapi", "d2c._jit", "d2c._lqr_kernels", "d2c.runlock",
-     "d2c.rollout_threads"],
+     "d2c.rollout_threads", "d2c._numba_threads"],
     ["d2c.system", "d2c.feedback_rollout", "d2c.tangent", "d2c._tangent_kernels", "d2c.mjwarnings"],
     ["d2c.cost", "d2c.identify", "d2c.lqr", "d2c.model_derivatives"],
     ["d2c.taskspec", "d2c.task", "d2c.tasks", "d2c.taskfile"],
