@@ -406,6 +406,7 @@ def test_evaluate_with_replanning_writes_the_schema(run_dir):
     assert res["levels"][0]["replanning"]["replans_per_run"] == 0.0
     assert res["levels"][0]["replanning"]["physics_steps_per_replan"] is None  # nothing replanned
     assert res["levels"][1]["replanning"]["physics_steps_per_replan"] > 0
+    assert f"{res['levels'][1]['replanning']['physics_steps_per_replan']:,.0f} physics steps per replan" in r.stdout
     # all three kinds of plan with noise (the default candidates), the re-solve alone without (nothing is judged)
     assert [e["replanning"]["candidates"] for e in res["levels"]] == [["re-solve"], ["re-solve", "extra", "second"]]
     assert set(res["replanning_seconds_per_step"]) == {"median", "p95"}

@@ -255,5 +255,11 @@ def table_lines(result: dict) -> list[str]:
         lines.append(f"{e['noise']:>6.3g}" + "".join(f"  {fmt(e[k]['mean']):>16}  {fmt(e[k]['std']):>9}" for k in loops))
     seconds = result.get("replanning_seconds_per_step")
     if seconds:
-        lines.append(f"replanning: median {1e3 * seconds['median']:.3g} ms per replan (p95 {1e3 * seconds['p95']:.3g} ms)")
+        physics = [e["replanning"].get("physics_steps_per_replan") for e in result["levels"]]
+        physics = [v for v in physics if v is not None]
+        span = (f"{min(physics):,.0f}" if round(min(physics)) == round(max(physics))
+                else f"{min(physics):,.0f}-{max(physics):,.0f}") if physics else ""
+        work = f", {span} physics steps per replan" if physics else ""
+        lines.append(f"replanning: median {1e3 * seconds['median']:.3g} ms per replan (p95 {1e3 * seconds['p95']:.3g} ms)"
+                     + work)
     return lines
