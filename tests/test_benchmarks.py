@@ -200,3 +200,26 @@ def test_replan_candidates_counts_every_judged_replan_and_leaves_the_episodes_as
         w = np.random.default_rng([0, 7]).standard_normal((3, task.horizon, task.nu)) * std
         ep = run_episodes(plain, w)
     assert sum(r["replans"] for r in rows) == int(ep.replans.sum()) > 0
+
+
+def test_replan_floor_stays_below_what_replanning_takes_and_counts_what_the_replans_ask_for():
+    # The floor is physics steps x the fastest measured rate: the real replans must take longer (a count that
+    # double-counted, or a rate measured wrong, would put it above them), and the physics steps per replan must
+    # be what evaluation.json reports for the same options, draws and level.
+    from d2c.evaluate import evaluate
+    from d2c.train import TrainConfig, train
+
+    floor = _load("replan_floor")
+    rec = floor.measure("pendulum", ["defaults"], runs=1, speed_runs=2, threads=1)
+    rate = rec["seconds_per_physics_step"]
+    assert 0 < rate["floor"] == min(rate["closed_loop"], rate["one_step"])
+    row, = rec["rows"]
+    assert row["physics_steps_per_replan"] > 0
+    assert row["replan_floor_seconds"] < row["replan_seconds_median"]
+    assert 0 < row["evaluation_floor_seconds"] < row["evaluation_seconds_per_100_runs"]
+    task = tasks.load("pendulum")
+    policy = train(task, TrainConfig(task="pendulum", threads=1)).policy
+    with task.system(1) as system:
+        again = evaluate(system, policy, task.cost, task.x0, np.array([0.5]), 2, seed=1,
+                         replan=(task, floor.parse_variant("mode=always")), loops=())
+    assert again["levels"][0]["replanning"]["physics_steps_per_replan"] == row["physics_steps_per_replan"]
