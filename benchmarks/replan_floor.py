@@ -35,40 +35,13 @@ from d2c.evaluate import evaluate, parse_levels
 from d2c.train import TrainConfig, train
 
 sys.path.insert(0, str(Path(__file__).parent))
+from hostspeed import physics_rate  # noqa: E402
 from replan_variants import parse_variant  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 CONFIGS = ["defaults", "candidates=auto", "second_settle=off,extra_iterations=0"]
 TARGET_REPLAN_SECONDS = 0.010  # issue 11: median replan <= 10 % of the 0.1 s control step
 TARGET_EVALUATION_SECONDS = 120.0  # issue 11: 21 levels x 100 runs (cart-pole, threshold)
-
-
-def physics_rate(system, task, seconds: float = 0.5) -> dict:
-    """Seconds per physics step on all of ``system``'s threads: the compiled closed loop (K = 0) of 256 trajectories
-    over the horizon and batched one-step rollouts of 4096 states, each repeated for about ``seconds``."""
-    rng = np.random.default_rng(0)
-    T, n = task.horizon, 256
-    full0 = system.full_state(task.x0)
-    u = np.clip(rng.standard_normal((n, T, system.nu)) * 0.1 * task.control_high, task.control_low, task.control_high)
-    x_ref = np.repeat(system.state_of(full0)[None], T, axis=0)
-    out = {}
-
-    def timed(f, steps):
-        f()
-        reps, t0 = 0, time.perf_counter()
-        while time.perf_counter() - t0 < seconds:
-            f()
-            reps += 1
-        return (time.perf_counter() - t0) / (reps * steps)
-
-    out["closed_loop"] = timed(lambda: system.closed_loop(full0, u, None, x_ref, task.control_low, task.control_high),
-                               n * (T * system.substeps + 1))
-    rollout = system.rollout_full(full0, u[:16], check=False).full.reshape(-1, system.nstate)
-    starts = rollout[rng.integers(0, rollout.shape[0], 4096)]
-    controls = u.reshape(-1, system.nu)[rng.integers(0, n * T, 4096)]
-    out["one_step"] = timed(lambda: system.step_flagged(starts, controls), 4096 * system.substeps)
-    out["floor"] = min(out.values())
-    return out
 
 
 def measure(name: str, configs: list[str], runs: int, speed_runs: int, threads: int) -> dict:

@@ -35,6 +35,7 @@ from pathlib import Path
 import mujoco
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import hostspeed  # noqa: E402
 from table1 import SOLVED, TARGETS, replay_error  # noqa: E402
 
 from d2c import rundir, tasks  # noqa: E402
@@ -108,9 +109,10 @@ def row_lines(rows: list[dict]) -> list[str]:
 
 
 def machine_line(meta: dict) -> str:
+    speed = hostspeed.describe(meta.get("host_speed_start"), meta.get("host_speed_end"))
     return (f"Machine: {meta['cpu_count']} cores, {meta['platform']}, mujoco {meta['mujoco']}, load average "
             f"{meta['loadavg_start'][0]:.2f} at the start, {meta['loadavg_end'][0]:.2f} at the end. "
-            f"Command: `{meta['command']}`.")
+            + (speed + " " if speed else "") + f"Command: `{meta['command']}`.")
 
 
 def markdown(rows: list[dict], summary: list[dict], meta: dict) -> str:
@@ -152,12 +154,14 @@ def start_meta(script: str, argv: list[str] | None) -> dict:
     """The machine and command of a run of benchmarks/SCRIPT, and the load at its start."""
     return {"command": f"PYTHONPATH=src python benchmarks/{script} " + " ".join(argv if argv is not None else sys.argv[1:]),
             "cpu_count": os.cpu_count(), "platform": platform.platform(), "mujoco": mujoco.__version__,
-            "loadavg_start": list(os.getloadavg()), "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+            "loadavg_start": list(os.getloadavg()), "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "host_speed_start": hostspeed.speed()}
 
 
 def write_results(out: Path, name: str, rows: list[dict], summary: list[dict], meta: dict, markdown) -> None:
     """OUT/NAME.json (meta, rows, summary) and OUT/NAME.md (``markdown(rows, summary, meta)``, also printed)."""
     meta["loadavg_end"] = list(os.getloadavg())
+    meta["host_speed_end"] = hostspeed.speed()
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{name}.json").write_text(json.dumps({"meta": meta, "rows": rows, "summary": summary}, indent=2) + "\n")
     text = markdown(rows, summary, meta)

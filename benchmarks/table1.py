@@ -37,11 +37,14 @@ import mujoco
 import mujoco.rollout
 import numpy as np
 
-from d2c import rundir, tasks
-from d2c.evaluate import simulate
-from d2c.policy import Policy
-from d2c.system import MujocoSystem
-from d2c.train import TrainConfig, train
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import hostspeed  # noqa: E402
+
+from d2c import rundir, tasks  # noqa: E402
+from d2c.evaluate import simulate  # noqa: E402
+from d2c.policy import Policy  # noqa: E402
+from d2c.system import MujocoSystem  # noqa: E402
+from d2c.train import TrainConfig, train  # noqa: E402
 
 # Table I of the paper (training seconds, D2C open / closed loop) and the
 # authors' D2C 2.0 logs (facts.md sections 1 and 2); None: not reported.
@@ -208,7 +211,9 @@ def markdown(rows: list[dict], meta: dict) -> str:
     lines.append("")
     lines.append(f"Machine: {meta['cpu_count']} cores, {meta['platform']}, mujoco {meta['mujoco']}, "
                  f"load average at start {fmt(meta['loadavg_start'][0])}, at end {fmt(meta['loadavg_end'][0])} "
-                 f"(the benchmark's own threads count in it). Command: `{meta['command']}`.")
+                 f"(the benchmark's own threads count in it). "
+                 + (hostspeed.describe(meta.get("host_speed_start"), meta.get("host_speed_end")) + " "
+                    if meta.get("host_speed_start") else "") + f"Command: `{meta['command']}`.")
     return "\n".join(lines) + "\n"
 
 
@@ -232,6 +237,7 @@ def main(argv=None) -> int:
         "numpy": np.__version__,
         "loadavg_start": list(os.getloadavg()),
         "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "host_speed_start": hostspeed.speed(args.threads),
     }
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -240,6 +246,7 @@ def main(argv=None) -> int:
                 for momentum in args.momentum if args.momentum and method != "gd" else [None]:
                     rows.append(run_one(name, method, args.seed, args.threads, args.gd_cap, Path(tmp), momentum))
     meta["loadavg_end"] = list(os.getloadavg())
+    meta["host_speed_end"] = hostspeed.speed(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "table1.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
     (args.out / "table1.md").write_text(markdown(rows, meta))

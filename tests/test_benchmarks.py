@@ -102,10 +102,16 @@ def test_heldout_writes_loadable_task_files_and_solves_the_small_ones(tmp_path):
         task = taskfile.load(path)
         assert task.name == name and solved_below > 0
     heldout.main(["--tasks", "reacher", "point_mass", "--seeds", "0", "--out", str(tmp_path), "--name", "h"])
-    summary = json.loads((tmp_path / "h.json").read_text())["summary"]
+    written = json.loads((tmp_path / "h.json").read_text())
+    summary = written["summary"]
     assert [s["task"] for s in summary] == ["reacher", "point_mass"]
     assert all(s["solved"] == s["seeds"] == 1 for s in summary)
     assert "| reacher | 1 of 1" in (tmp_path / "h.md").read_text()
+    # The host's speed at both ends of the run (benchmarks/hostspeed.py), so that its seconds can be read later.
+    for end in ("host_speed_start", "host_speed_end"):
+        speed = written["meta"][end]
+        assert speed["task"] == "cartpole" and speed["closed_loop_us"] > 0 and speed["one_step_us"] > 0
+    assert f"{written['meta']['host_speed_start']['closed_loop_us']:.2f} / " in (tmp_path / "h.md").read_text()
 
 
 def test_cem_variants_trains_with_the_variant_and_restores_the_defaults(tmp_path):
