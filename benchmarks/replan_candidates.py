@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from d2c import fileio, taskfile
-from d2c.optimize.problem import ClosedLoop, OpenLoop
+from d2c.optimize.problem import ClosedLoop, OpenLoop, counted
 from d2c.replan import Replanner, ReplanOptions, run_episodes
 from d2c.train import TrainConfig, train
 
@@ -45,18 +45,6 @@ def _control_steps(request) -> int:
     return request.starts.shape[0]
 
 
-def _counted(steps, work: collections.Counter, part: str):
-    """The generator ``steps``, adding the control steps of each request it makes to work[part]."""
-    answer = None
-    while True:
-        try:
-            request = steps.send(answer)
-        except StopIteration as stop:
-            return stop.value
-        work[part] += _control_steps(request)
-        answer = yield request
-
-
 class CountingReplanner(Replanner):
     """The default replanner, recording which candidate each judged replan kept and how many steps were left."""
 
@@ -67,19 +55,23 @@ class CountingReplanner(Replanner):
         self.choices: list[tuple[int, str]] = []  # (steps left, kind kept)
         self.work: collections.Counter = collections.Counter()  # control steps simulated, by part
 
+    def _work_of(self, part: str):
+        """What :func:`d2c.optimize.problem.counted` calls per request: its control steps added to work[part]."""
+        return lambda request: self.work.update({part: _control_steps(request)})
+
     def _start_steps(self, plan, t, full, end, rng):
         self.work["starts"] += 1
-        return (yield from _counted(super()._start_steps(plan, t, full, end, rng), self.work, "start"))
+        return (yield from counted(super()._start_steps(plan, t, full, end, rng), self._work_of("start")))
 
     def noisy_costs_steps(self, *args, **kwargs):
         steps = super().noisy_costs_steps(*args, **kwargs)
         if not hasattr(self, "work"):  # the construction's choice of the gains: before any replan
             return (yield from steps)
-        return (yield from _counted(steps, self.work, "judgement"))
+        return (yield from counted(steps, self._work_of("judgement")))
 
     def _resolve(self, plan, t, full, end, rng, settle=None, start=None):
         part = "re-solve" if settle is None else "second re-solve"
-        plans = yield from _counted(super()._resolve(plan, t, full, end, rng, settle, start), self.work, part)
+        plans = yield from counted(super()._resolve(plan, t, full, end, rng, settle, start), self._work_of(part))
         for i, p in enumerate(plans):
             self.made.append((p, "early" if settle is not None else KINDS[min(i, 1)]))
         return plans

@@ -161,13 +161,16 @@ def test_counted_requests_add_up_to_the_optimisers_own_physics_steps(pendulum, n
     method, opts = METHODS[name]
     task, prob = pendulum
     u0 = initial_controls(task, np.random.default_rng(0))
-    tally = [0]
+    tally = []
+
+    def add(request):
+        tally.append(problem_mod.physics_steps(request, prob.system.substeps))
+
     state = problem_mod.serve(prob.system, problem_mod.counted(method.init_steps(prob, u0, opts, np.random.default_rng(0)),
-                                                               prob.system.substeps, tally))
+                                                               add))
     alone = method.init(prob, u0, opts, np.random.default_rng(0))
     for _ in range(3):
-        state = problem_mod.serve(prob.system, problem_mod.counted(method.step_steps(prob, state, opts),
-                                                                   prob.system.substeps, tally))
+        state = problem_mod.serve(prob.system, problem_mod.counted(method.step_steps(prob, state, opts), add))
         alone = method.step(prob, alone, opts)
-    assert state.physics_steps > 0 and tally[0] == state.physics_steps
+    assert state.physics_steps > 0 and sum(tally) == state.physics_steps
     assert _equal(_snapshot(state), _snapshot(alone))

@@ -49,7 +49,7 @@ import numpy as np
 from d2c.lqr import riccati, tvlqr
 from d2c.optimize import Problem, ilqr
 from d2c.optimize.batch import serve_many
-from d2c.optimize.problem import ClosedLoop, OneStep, counted, serve
+from d2c.optimize.problem import ClosedLoop, OneStep, counted, physics_steps, serve
 from d2c.policy import Policy
 from d2c.system import MujocoSystem
 
@@ -781,7 +781,12 @@ def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None 
     replans = np.zeros(n, dtype=int)
     kept = np.zeros(n, dtype=int)
     seconds: list[float] = []
-    physics = [0]
+    physics = 0
+
+    def add_physics(request: Any) -> None:
+        nonlocal physics
+        physics += physics_steps(request, system.substeps)
+
     us = np.empty((n, horizon, system.nu))
     for t in range(horizon):
         if stop is not None and stop.is_set():
@@ -790,8 +795,8 @@ def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None 
         due = [i for i in range(n) if not sims.stopped[i] and rp.wants_replan(plans[i], t, x[i])]
         if due:
             t0 = time.perf_counter()
-            new = serve_many(system, [counted(rp.replan_steps(plans[i], t, sims.full[i].copy(), run=i),
-                                              system.substeps, physics) for i in due], errors="return")
+            new = serve_many(system, [counted(rp.replan_steps(plans[i], t, sims.full[i].copy(), run=i), add_physics)
+                                      for i in due], errors="return")
             seconds.append((time.perf_counter() - t0) / len(due))
             for i, plan in zip(due, new):
                 if isinstance(plan, Exception):  # a replan from a diverging state: keep the old plan
@@ -807,4 +812,4 @@ def run_episodes(replanner: Replanner, noise: np.ndarray, x0: np.ndarray | None 
     sens = sims.sensors(us[:, -1]) if horizon else np.empty((n, system.nsensordata))
     return Episodes(x=xs, u=us, sensordata=sens, diverged=sims.stopped.copy(), replans=replans,
                     kept=kept, replan_seconds=seconds, gains=rp.gains, window=rp.window,
-                    candidates=rp.candidates, replan_physics_steps=physics[0])
+                    candidates=rp.candidates, replan_physics_steps=physics)

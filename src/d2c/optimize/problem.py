@@ -19,7 +19,7 @@ trajectories.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Generator
+from typing import Any, Callable, Generator
 
 import numpy as np
 
@@ -138,15 +138,16 @@ def physics_steps(request: Request, substeps: int) -> int:
     return int(n) * (int(steps) * int(substeps) + 1)
 
 
-def counted(steps: Generator[Request, Any, Any], substeps: int, tally: list[int]) -> Generator[Request, Any, Any]:
-    """``steps`` passed through unchanged, adding the physics steps of each of its requests to ``tally[0]``."""
+def counted(steps: Generator[Request, Any, Any], on_request: Callable[[Request], Any]) -> Generator[Request, Any, Any]:
+    """``steps`` passed through unchanged, ``on_request(request)`` called on each of its requests (e.g. to add up
+    their :func:`physics_steps`)."""
     answer = None
     while True:
         try:
             request = steps.send(answer)
         except StopIteration as stop:
             return stop.value
-        tally[0] += physics_steps(request, substeps)
+        on_request(request)
         answer = yield request
 
 
